@@ -1,0 +1,1 @@
+"""Benchmarks: quality against artist weights, speed and memory per stage."""

@@ -1,0 +1,189 @@
+"""Quality against the artists' weights: `python -m bench.quality [--resolution N] [--json FILE]`.
+
+For each model in ../shared/models: strip the weights, skin it, compare with the artist's
+(influence precision and recall, mean L1 error, strongest-bone agreement) and measure the
+linear-blend-skinning deformation error under the model's own animation frames and under
+random poses, in % of the bounding-box diagonal. The nearest-bone-by-distance baseline is
+measured the same way.
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from bench.models import artist_weights, densify, model_paths
+from worker import filaments, pipeline, weights
+from worker.asset import Asset
+from worker.formats import gltf
+from worker.params import SkinParams
+
+INFLUENCE_THRESHOLD = 0.01
+"""A joint 'influences' a vertex when its weight is above this."""
+RANDOM_POSES = 8
+RANDOM_POSE_MAX_DEGREES = 40.0
+ANIMATION_FRAMES_PER_CLIP = 6
+SEED = 7
+
+
+def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
+    axis = axis / np.linalg.norm(axis)
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def random_poses(asset: Asset, rng: np.random.Generator) -> list[np.ndarray]:
+    """(J, 4, 4) skinning matrices: every joint turned about its head, composed down the chain."""
+    skeleton = asset.skeleton
+    poses = []
+    for _ in range(RANDOM_POSES):
+        pose = np.zeros((len(skeleton), 4, 4))
+        for j in range(len(skeleton)):
+            turn = np.eye(4)
+            turn[:3, :3] = _rotation(rng.normal(size=3), np.radians(rng.uniform(0, RANDOM_POSE_MAX_DEGREES)))
+            head = skeleton.heads[j]
+            about_head = np.eye(4)
+            about_head[:3, 3] = head - turn[:3, :3] @ head
+            turn[:3, 3] = about_head[:3, 3]
+            parent = skeleton.parents[j]
+            pose[j] = turn if parent < 0 else pose[parent] @ turn
+        poses.append(pose)
+    return poses
+
+
+def _sample(times: np.ndarray, values: np.ndarray, t: float, rotation: bool) -> np.ndarray:
+    i = int(np.clip(np.searchsorted(times, t) - 1, 0, len(times) - 1))
+    if i + 1 >= len(times) or values.shape[0] < len(times):
+        return values[min(i, len(values) - 1)]
+    f = float(np.clip((t - times[i]) / max(times[i + 1] - times[i], 1e-9), 0, 1))
+    a, b = values[i], values[i + 1]
+    if rotation and np.dot(a, b) < 0:
+        b = -b
+    out = (1 - f) * a + f * b
+    return out / np.linalg.norm(out) if rotation else out
+
+
+def animation_poses(asset: Asset) -> list[np.ndarray]:
+    """(J, 4, 4) skinning matrices at evenly spaced times of each of the file's animations."""
+    document, binding = asset.document
+    doc = document.json
+    poses = []
+    for animation in doc.get("animations", []):
+        channels = []
+        end = 0.0
+        for channel in animation["channels"]:
+            sampler = animation["samplers"][channel["sampler"]]
+            if sampler.get("interpolation", "LINEAR") == "CUBICSPLINE" or channel["target"].get("path") == "weights":
+                continue
+            times = gltf.read_accessor(document, sampler["input"]).ravel()
+            values = gltf.read_accessor(document, sampler["output"]).astype(np.float64)
+            channels.append((channel["target"]["node"], channel["target"]["path"], times, values))
+            end = max(end, float(times.max()))
+        for t in np.linspace(0, end, ANIMATION_FRAMES_PER_CLIP):
+            nodes = json.loads(json.dumps(doc["nodes"]))
+            for node, path, times, values in channels:
+                nodes[node].pop("matrix", None)
+                nodes[node][path] = _sample(times, values, t, path == "rotation").tolist()
+            _, world = gltf._hierarchy({"nodes": nodes})
+            poses.append(world[list(binding.joint_nodes)] @ np.linalg.inv(asset.skeleton.bind))
+    return poses
+
+
+def deform(vertices: np.ndarray, dense: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Linear blend skinning of (V, 3) vertices with (V, J) weights under (J, 4, 4) matrices."""
+    moved = np.einsum("jab,vb->vja", pose[:, :3, :3], vertices) + pose[None, :, :3, 3]
+    return np.einsum("vj,vja->va", dense, moved)
+
+
+def nearest_bone(asset: Asset) -> list[np.ndarray]:
+    """The naive baseline: each vertex wholly on the bone segment nearest in straight line."""
+    sources = asset.skeleton.deform
+    segments, owner = filaments.bone_segments(asset.skeleton, sources)
+    out = []
+    for part in asset.parts:
+        mine = np.ones(len(owner), dtype=bool) if part.joint_mask is None else part.joint_mask[owner]
+        out.append(weights.nearest_bone_fallback(part.vertices, segments[mine], owner[mine], len(asset.skeleton)))
+    return out
+
+
+def compare(asset: Asset, ours: list[np.ndarray], truth: list[np.ndarray], poses: dict[str, list[np.ndarray]]) -> dict:
+    """Weight and deformation metrics of `ours` against `truth` (lists of (V, J) per part)."""
+    w, t = np.concatenate(ours), np.concatenate(truth)
+    vertices = np.concatenate([p.vertices for p in asset.parts])
+    ours_on, truth_on = w > INFLUENCE_THRESHOLD, t > INFLUENCE_THRESHOLD
+    both = (ours_on & truth_on).sum()
+    result = {
+        "precision": float(both / max(ours_on.sum(), 1)),
+        "recall": float(both / max(truth_on.sum(), 1)),
+        "l1": float(np.abs(w - t).sum(axis=1).mean()),
+        "dominant_agreement": float((w.argmax(axis=1) == t.argmax(axis=1)).mean()),
+        "unweighted_vertices": int((w.sum(axis=1) < 0.999).sum()),
+    }
+    for name, pose_list in poses.items():
+        errors = []
+        for pose in pose_list:
+            expected = deform(vertices, t, pose)
+            diagonal = np.linalg.norm(expected.max(axis=0) - expected.min(axis=0))
+            errors.append(np.linalg.norm(deform(vertices, w, pose) - expected, axis=1) / diagonal * 100)
+        if errors:
+            stacked = np.stack(errors)
+            result[f"{name}_mean_pct"] = float(stacked.mean())
+            result[f"{name}_max_pct"] = float(stacked.max())
+    return result
+
+
+def evaluate(path: Path, params: SkinParams) -> dict:
+    asset = gltf.read(path.read_bytes())
+    truth = artist_weights(asset)
+    skinned = pipeline.skin(asset, params)
+    ours = [densify(pw, len(asset.skeleton)) for pw in skinned.weights]
+    rng = np.random.default_rng(SEED)
+    poses = {"random": random_poses(asset, rng), "anim": animation_poses(asset)}
+    return {
+        "model": path.stem,
+        "heatskin": compare(asset, ours, truth, poses),
+        "nearest_bone": compare(asset, nearest_bone(asset), truth, poses),
+        "seconds": sum(s["seconds"] for s in skinned.report["stages"].values()),
+        "island_vertices": skinned.report["island_vertices"],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--resolution", type=int, default=SkinParams().resolution)
+    parser.add_argument("--sharpness", type=float, default=SkinParams().sharpness)
+    parser.add_argument("--min-weight", type=float, default=SkinParams().min_weight)
+    parser.add_argument("--json", type=Path, default=Path("bench/results/quality.json"))
+    parser.add_argument("models", nargs="*", help="model stems to run (default: all)")
+    args = parser.parse_args()
+    params = SkinParams(resolution=args.resolution, sharpness=args.sharpness, min_weight=args.min_weight)
+    rows = [evaluate(p, params) for p in model_paths() if not args.models or p.stem in args.models]
+    header = (
+        f"{'model':<16}{'prec':>6}{'rec':>6}{'L1':>6}{'dom%':>6}{'rand%':>7}{'max%':>7}{'anim%':>7}"
+        f"{'NB rand%':>9}{'NB anim%':>9}{'ratio':>7}"
+    )
+    print(header)
+    for r in rows:
+        h, nb = r["heatskin"], r["nearest_bone"]
+        ratio = h["random_mean_pct"] / nb["random_mean_pct"]
+        r["random_ratio_to_nearest_bone"] = ratio
+        print(
+            f"{r['model']:<16}{h['precision']:6.2f}{h['recall']:6.2f}{h['l1']:6.2f}{100 * h['dominant_agreement']:6.1f}"
+            f"{h['random_mean_pct']:7.2f}{h['random_max_pct']:7.1f}{h.get('anim_mean_pct', float('nan')):7.2f}"
+            f"{nb['random_mean_pct']:9.2f}{nb.get('anim_mean_pct', float('nan')):9.2f}{ratio:7.2f}"
+        )
+    mean_ratio = float(np.mean([r["random_ratio_to_nearest_bone"] for r in rows]))
+    mean_dom = float(np.mean([r["heatskin"]["dominant_agreement"] for r in rows]))
+    print(
+        f"mean random-pose error ratio to nearest bone: {mean_ratio:.2f}; "
+        f"mean strongest-bone agreement: {100 * mean_dom:.1f}%"
+    )
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(
+        json.dumps({"params": params.model_dump(), "models": rows, "mean_random_ratio": mean_ratio}, indent=2)
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,130 @@
+"""`heatskin`: skin files locally, or run and use the service."""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from worker.errors import HeatskinError
+from worker.formats import OUTPUT_FORMATS, skeleton_json
+from worker.local import skin_files
+from worker.params import SkinParams
+
+
+class ProgressBar:
+    """One line on stderr per stage, redrawn in place."""
+
+    WIDTH = 30
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if self.quiet:
+            return
+        filled = int(self.WIDTH * fraction)
+        sys.stderr.write(f"\r{stage:<10} [{'#' * filled}{'.' * (self.WIDTH - filled)}] {100 * fraction:5.1f}%")
+        if fraction >= 1:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _resources(path: Path) -> dict[str, bytes]:
+    """Files beside a .gltf that it may refer to (buffers, images)."""
+    if path.suffix.lower() != ".gltf":
+        return {}
+    return {p.name: p.read_bytes() for p in path.parent.iterdir() if p.is_file() and p != path}
+
+
+def _params(args: argparse.Namespace) -> SkinParams:
+    fields = {
+        "resolution": args.resolution,
+        "sharpness": args.sharpness,
+        "max_influences": args.max_influences,
+        "min_weight": args.min_weight,
+        "skeleton_root": args.skeleton_root,
+        "exclude_bones": [b for b in (args.exclude_bones or "").split(",") if b],
+    }
+    return SkinParams(**{k: v for k, v in fields.items() if v not in (None, [])})
+
+
+def cmd_skin(args: argparse.Namespace) -> int:
+    params = _params(args)
+    mesh_path = Path(args.input)
+    fmt = args.format or (Path(args.output).suffix.lstrip(".").lower() if args.output else None)
+    if fmt == "gltf":
+        fmt = "glb"
+    skeleton = (Path(args.skeleton).name, Path(args.skeleton).read_bytes()) if args.skeleton else None
+    outcome = skin_files(
+        (mesh_path.name, mesh_path.read_bytes()),
+        params,
+        fmt if fmt in OUTPUT_FORMATS or args.format else None,
+        skeleton,
+        _resources(mesh_path),
+        ProgressBar(args.quiet),
+    )
+    output = Path(args.output) if args.output else mesh_path.with_name(f"{mesh_path.stem}.skinned.{outcome.fmt}")
+    output.write_bytes(outcome.data)
+    if args.report:
+        Path(args.report).write_text(json.dumps(outcome.report, indent=2))
+    if not args.quiet:
+        for warning in outcome.report["warnings"]:
+            print(f"warning: {warning}", file=sys.stderr)
+        print(f"wrote {output} in {outcome.report['engine_seconds']:.2f} s", file=sys.stderr)
+    return 0
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    schema = skeleton_json.schema() if args.what == "skeleton" else SkinParams.model_json_schema()
+    print(json.dumps(schema, indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="heatskin", description="Automatic skin weights by volumetric heat diffusion."
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    skin = commands.add_parser("skin", help="skin a file on this machine, no server needed")
+    skin.add_argument("input", help="mesh: .glb/.gltf, .obj, .ply, .stl, .off or a reference .smd")
+    skin.add_argument("--skeleton", help="skeleton file for a mesh without one: .bvh, .smd or .json")
+    skin.add_argument("-o", "--output", help="output file (default: INPUT.skinned.<format>)")
+    skin.add_argument(
+        "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else the input's kind)"
+    )
+    skin.add_argument("--report", help="write the JSON report here")
+    skin.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    fields = SkinParams.model_fields
+    skin.add_argument("--resolution", type=int, help=fields["resolution"].description)
+    skin.add_argument("--sharpness", type=float, help=fields["sharpness"].description)
+    skin.add_argument("--max-influences", type=int, help=fields["max_influences"].description)
+    skin.add_argument("--min-weight", type=float, help=fields["min_weight"].description)
+    skin.add_argument("--exclude-bones", help="comma-separated: " + (fields["exclude_bones"].description or ""))
+    skin.add_argument("--skeleton-root", help=fields["skeleton_root"].description)
+    skin.set_defaults(run=cmd_skin)
+
+    schema = commands.add_parser("schema", help="print a JSON Schema: the skeleton format or the parameters")
+    schema.add_argument("what", choices=("skeleton", "params"))
+    schema.set_defaults(run=cmd_schema)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except HeatskinError as exc:
+        print(f"heatskin: error: {exc.message}", file=sys.stderr)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        print(f"heatskin: error: {'.'.join(map(str, first['loc']))}: {first['msg']}", file=sys.stderr)
+    except OSError as exc:
+        print(f"heatskin: error: {exc.strerror}: {exc.filename}", file=sys.stderr)
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

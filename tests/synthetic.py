@@ -1,0 +1,85 @@
+"""Synthetic characters for tests: capsule figures with a JSON-style skeleton."""
+
+import numpy as np
+import trimesh
+
+from worker.asset import Asset, MeshPart, Skeleton
+
+
+def skeleton(joints: list[tuple[str, int, tuple[float, float, float]]], deform: list[bool] | None = None) -> Skeleton:
+    """(name, parent index, head) triples -> Skeleton with translation-only bind matrices."""
+    bind = np.tile(np.eye(4), (len(joints), 1, 1))
+    bind[:, :3, 3] = [head for _, _, head in joints]
+    return Skeleton(
+        names=tuple(name for name, _, _ in joints),
+        parents=np.array([parent for _, parent, _ in joints], dtype=np.int64),
+        bind=bind,
+        deform=np.array(deform if deform is not None else [True] * len(joints)),
+    )
+
+
+def capsule(a: tuple[float, float, float], b: tuple[float, float, float], radius: float) -> trimesh.Trimesh:
+    """A closed capsule from a to b."""
+    a_, b_ = np.asarray(a, float), np.asarray(b, float)
+    axis = b_ - a_
+    mesh = trimesh.creation.capsule(height=float(np.linalg.norm(axis)), radius=radius, count=[16, 16])
+    mesh = mesh.subdivide_to_size(radius / 2)
+    mesh.apply_transform(trimesh.geometry.align_vectors([0, 0, 1], axis / np.linalg.norm(axis)))
+    mesh.apply_translation((a_ + b_) / 2)
+    return mesh
+
+
+def two_legged_figure(gap: float = 0.08, scale: float = 1.0) -> tuple[list[trimesh.Trimesh], Skeleton]:
+    """A 2-unit-tall biped whose legs are `gap` apart (before `scale`): torso, head, two legs.
+
+    Joints: hips, spine, head, and for each side upleg, leg, foot.
+    """
+    leg_radius = 0.12
+    x = leg_radius + gap / 2
+    parts = [
+        capsule((0, 0, 1.0), (0, 0, 1.45), 0.25),
+        capsule((0, 0, 1.85), (0, 0, 1.95), 0.15),
+        capsule((x, 0, 0.05), (x, 0, 1.0), leg_radius),
+        capsule((-x, 0, 0.05), (-x, 0, 1.0), leg_radius),
+    ]
+    joints = [
+        ("hips", -1, (0, 0, 1.0)),
+        ("spine", 0, (0, 0, 1.3)),
+        ("head", 1, (0, 0, 1.72)),
+        ("head_end", 2, (0, 0, 2.05)),
+        ("upleg.L", 0, (x, 0, 0.95)),
+        ("leg.L", 4, (x, 0, 0.5)),
+        ("foot.L", 5, (x, 0, 0.1)),
+        ("upleg.R", 0, (-x, 0, 0.95)),
+        ("leg.R", 7, (-x, 0, 0.5)),
+        ("foot.R", 8, (-x, 0, 0.1)),
+    ]
+    deform = [name != "head_end" for name, _, _ in joints]
+    for mesh in parts:
+        mesh.apply_scale(scale)
+    joints = [(n, p, tuple(scale * np.asarray(h))) for n, p, h in joints]
+    return parts, skeleton(joints, deform)
+
+
+def as_asset(meshes: list[trimesh.Trimesh], skel: Skeleton) -> Asset:
+    """An in-memory Asset of the meshes (one part each)."""
+    parts = tuple(
+        MeshPart(vertices=np.asarray(m.vertices, float), faces=np.asarray(m.faces, np.int64), name=f"part{i}")
+        for i, m in enumerate(meshes)
+    )
+    return Asset(parts=parts, skeleton=skel, kind="gltf")
+
+
+def skeleton_json(skel: Skeleton) -> dict:
+    """The Skeleton in Heatskin's JSON skeleton format."""
+    return {
+        "joints": [
+            {
+                "name": name,
+                "parent": None if skel.parents[j] < 0 else skel.names[skel.parents[j]],
+                "head": [float(v) for v in skel.heads[j]],
+                "deform": bool(skel.deform[j]),
+            }
+            for j, name in enumerate(skel.names)
+        ]
+    }

@@ -1,0 +1,61 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from tests import synthetic
+
+
+def _run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True)
+
+
+def test_skin_writes_output_and_report(tmp_path, shared_models, validator):
+    model = next(p for p in shared_models if p.stem == "RiggedSimple")
+    out, report = tmp_path / "out.glb", tmp_path / "report.json"
+    run = _run("skin", str(model), "-o", str(out), "--resolution", "48", "--report", str(report))
+    assert run.returncode == 0, run.stderr
+    assert "voxelize" in run.stderr and "diffuse" in run.stderr
+    validator(out.read_bytes())
+    data = json.loads(report.read_text())
+    assert {"voxelize", "diffuse", "weights", "load", "write"} <= set(data["stages"])
+    assert data["resolution"] == 48
+
+
+def test_quiet_mesh_and_skeleton_to_json(tmp_path):
+    meshes, skel = synthetic.two_legged_figure()
+    mesh = tmp_path / "fig.stl"
+    mesh.write_bytes(meshes[0].export(file_type="stl"))
+    skeleton = tmp_path / "fig.json"
+    skeleton.write_text(json.dumps(synthetic.skeleton_json(skel)))
+    out = tmp_path / "fig.json.out"
+    run = _run("skin", str(mesh), "--skeleton", str(skeleton), "-o", str(out), "--format", "json", "-q")
+    assert run.returncode == 0, run.stderr
+    assert run.stderr == ""
+    parts = json.loads(out.read_text())["parts"]
+    assert all(abs(sum(w) - 1) < 1e-4 for w in parts[0]["weights"])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["skin", "/nonexistent.glb", "-o", "x.glb"], "No such file"),
+        (["skin", __file__, "-o", "x.glb"], "not a format"),
+        (["skin", "MODEL", "--resolution", "1024", "-o", "x.glb"], "resolution"),
+        (["skin", "MODEL", "--max-influences", "9", "-o", "x.glb"], "max_influences"),
+    ],
+)
+def test_bad_input_exits_nonzero_with_one_line(args, message, shared_models, tmp_path):
+    model = next(p for p in shared_models if p.stem == "SimpleSkin")
+    run = _run(*[str(model) if a == "MODEL" else (str(tmp_path / a) if a == "x.glb" else a) for a in args])
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0] and lines[0].startswith("heatskin: error:")
+
+
+def test_mesh_without_skeleton_says_so(tmp_path):
+    mesh = tmp_path / "lonely.obj"
+    mesh.write_text(synthetic.capsule((0, 0, 0), (0, 0, 1), 0.2).export(file_type="obj"))
+    run = _run("skin", str(mesh), "-o", str(tmp_path / "x.glb"))
+    assert run.returncode == 2 and "no skeleton" in run.stderr

@@ -1,0 +1,185 @@
+"""Readers and writers: round trips of the shared models and the other input kinds."""
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import trimesh
+
+from bench.models import model_paths
+from tests import synthetic
+from worker import formats
+from worker.errors import InvalidAsset, UnsupportedFormat
+from worker.formats import gltf, smd
+from worker.local import skin_files
+from worker.params import SkinParams
+
+FAST = SkinParams(resolution=48)
+
+
+def _doc(data: bytes) -> gltf.Document:
+    return gltf.load_document(data)
+
+
+def _accessor_bytes(document: gltf.Document, index: int) -> bytes:
+    return gltf.read_accessor(document, index).tobytes()
+
+
+@pytest.mark.parametrize("path", model_paths(), ids=lambda p: p.stem)
+def test_shared_model_round_trip_keeps_everything_but_the_weights(path, validator):
+    original = path.read_bytes()
+    out = skin_files((path.name, original), FAST)
+    validator(out.data)
+    before, after = _doc(original), _doc(out.data)
+    for key in ("nodes", "materials", "animations", "images", "textures", "skins", "scenes", "asset"):
+        if key == "skins":
+            for a, b in zip(before.json.get(key, []), after.json.get(key, []), strict=True):
+                assert a["joints"] == b["joints"]
+            continue
+        assert before.json.get(key) == after.json.get(key), key
+    for mesh_before, mesh_after in zip(before.json["meshes"], after.json["meshes"], strict=True):
+        for prim_before, prim_after in zip(mesh_before["primitives"], mesh_after["primitives"], strict=True):
+            for name, index in prim_before["attributes"].items():
+                if name.startswith(("JOINTS_", "WEIGHTS_")):
+                    continue
+                assert prim_after["attributes"][name] == index
+                assert _accessor_bytes(before, index) == _accessor_bytes(after, index)
+            assert prim_after.get("indices") == prim_before.get("indices")
+            count = after.json["accessors"][prim_after["attributes"]["POSITION"]]["count"]
+            weights = gltf.read_accessor(after, prim_after["attributes"]["WEIGHTS_0"])
+            joints = gltf.read_accessor(after, prim_after["attributes"]["JOINTS_0"])
+            assert len(weights) == count
+            assert np.allclose(weights.sum(axis=1), 1, atol=1e-6)
+            for row_j, row_w in zip(joints, weights, strict=True):
+                used = row_j[row_w > 0]
+                assert len(set(used.tolist())) == len(used)
+
+
+def test_smd_round_trip_caps_links_at_three(shared_models):
+    cesium = next(p for p in shared_models if p.stem == "CesiumMan")
+    first = skin_files((cesium.name, cesium.read_bytes()), FAST, "smd")
+    assert any("max_influences forced to 3" in w for w in first.report["warnings"])
+    asset = smd.read(first.data)
+    assert len(asset.skeleton) == 19
+    again = skin_files(("cesium.smd", first.data), FAST)
+    assert again.fmt == "smd"
+    lines = again.data.decode().split("triangles\n")[1].splitlines()
+    corners = [line.split() for line in lines if len(line.split()) > 9]
+    assert len(corners) == len(asset.parts[0].vertices)
+    for corner in corners:
+        links = int(corner[9])
+        assert 1 <= links <= 3
+        assert abs(sum(float(w) for w in corner[11::2]) - 1) < 1e-4
+
+
+def test_obj_with_json_skeleton_becomes_a_skinned_glb(tmp_path, validator):
+    meshes, skel = synthetic.two_legged_figure()
+    obj = trimesh.util.concatenate(meshes).export(file_type="obj").encode()
+    skeleton = json.dumps(synthetic.skeleton_json(skel)).encode()
+    out = skin_files(("figure.obj", obj), FAST, skeleton=("figure.json", skeleton))
+    validator(out.data)
+    doc = _doc(out.data).json
+    assert len(doc["skins"]) == 1
+    assert [doc["nodes"][n]["name"] for n in doc["skins"][0]["joints"]] == [
+        n for n, d in zip(skel.names, skel.deform, strict=True) if d
+    ]
+
+
+BVH = b"""HIERARCHY
+ROOT hips
+{
+  OFFSET 0 1.0 0
+  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation
+  JOINT spine
+  {
+    OFFSET 0 0.4 0
+    CHANNELS 3 Zrotation Xrotation Yrotation
+    End Site
+    {
+      OFFSET 0 0.5 0
+    }
+  }
+}
+MOTION
+Frames: 1
+Frame Time: 0.033
+0 0 0 0 0 0 0 0 0
+"""
+
+
+def test_bvh_skeleton_with_ply_mesh(validator):
+    body = synthetic.capsule((0, 1.0, 0), (0, 1.8, 0), 0.2)
+    ply = body.export(file_type="ply")
+    skeleton = formats.read_skeleton("rig.bvh", BVH)
+    assert skeleton.names == ("hips", "spine", "spine_end")
+    assert list(skeleton.deform) == [True, True, False]
+    assert np.allclose(skeleton.heads[2], [0, 1.9, 0])
+    out = skin_files(("body.ply", ply), FAST, skeleton=("rig.bvh", BVH))
+    validator(out.data)
+
+
+def test_gltf_without_skin_uses_the_largest_mesh_free_tree(shared_models, validator):
+    rigged = next(p for p in shared_models if p.stem == "RiggedSimple")
+    document = _doc(rigged.read_bytes())
+    for node in document.json["nodes"]:
+        node.pop("skin", None)
+    document.json.pop("skins")
+    out = skin_files(("plain.glb", gltf.pack_glb(document)), FAST)
+    validator(out.data)
+    doc = _doc(out.data).json
+    assert [doc["nodes"][n]["name"] for n in doc["skins"][0]["joints"]] == ["Bone", "Bone.001"]
+    with pytest.raises(InvalidAsset, match="skeleton_root"):
+        skin_files(("plain.glb", gltf.pack_glb(document)), FAST.model_copy(update={"skeleton_root": "nope"}))
+
+
+def test_gltf_with_external_bin(shared_models, validator):
+    fox = next(p for p in shared_models if p.stem == "Fox")
+    document = _doc(fox.read_bytes())
+    document.json["buffers"][0]["uri"] = "fox.bin"
+    text = json.dumps(document.json).encode()
+    out = skin_files(("fox.gltf", text), FAST, resources={"fox.bin": bytes(document.blob)})
+    validator(out.data)
+    with pytest.raises(InvalidAsset, match=r"fox\.bin"):
+        skin_files(("fox.gltf", text), FAST)
+
+
+def test_skeleton_schema_file_is_current():
+    assert json.loads(formats.skeleton_json.SCHEMA_PATH.read_text()) == formats.skeleton_json.schema()
+
+
+@pytest.mark.parametrize(
+    ("name", "data", "message"),
+    [
+        ("empty.glb", b"", "empty"),
+        ("notes.txt", b"hello there", "not a format"),
+        ("cut.glb", b"glTF\x02\x00\x00\x00\xff\xff\x00\x00", "truncated"),
+        ("bad.gltf", b'{"asset": {"version": "1.0"}}', "2.0"),
+        ("points.obj", b"v 0 0 0\nv 1 0 0\n", "no triangles"),
+    ],
+)
+def test_bad_inputs_are_clear_errors(name, data, message):
+    skeleton = ("s.json", json.dumps(synthetic.skeleton_json(synthetic.two_legged_figure()[1])).encode())
+    with pytest.raises((InvalidAsset, UnsupportedFormat), match=message):
+        skin_files((name, data), FAST, skeleton=skeleton if name.endswith(".obj") else None)
+
+
+def test_accessor_past_its_data_is_rejected(shared_models):
+    data = bytearray(next(p for p in shared_models if p.stem == "SimpleSkin").read_bytes())
+    length = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20 : 20 + length])
+    doc["accessors"][1]["count"] = 10_000
+    text = json.dumps(doc).encode()
+    text += b" " * (-len(text) % 4)
+    binary = data[20 + length :]
+    glb = b"glTF" + struct.pack("<II", 2, 12 + 8 + len(text) + len(binary)) + struct.pack("<II", len(text), 0x4E4F534A)
+    with pytest.raises(InvalidAsset, match="past the end"):
+        skin_files(("big.glb", glb + text + binary), FAST)
+
+
+def test_smd_cannot_hold_more_than_128_bones():
+    tube = synthetic.capsule((0, 0, 0), (0, 0, 20), 0.5)
+    joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.1 * i)) for i in range(150)]
+    skeleton = json.dumps(synthetic.skeleton_json(synthetic.skeleton(joints))).encode()
+    with pytest.raises(UnsupportedFormat, match="smd"):
+        skin_files(("tube.obj", tube.export(file_type="obj").encode()), FAST, "smd", skeleton=("s.json", skeleton))

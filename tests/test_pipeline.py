@@ -1,0 +1,154 @@
+"""The engine on synthetic hard cases."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from bench.models import densify
+from tests import synthetic
+from worker import pipeline
+from worker.errors import InvalidAsset
+from worker.params import SkinParams
+
+PARAMS = SkinParams(resolution=64)
+
+
+def _dense(asset, result) -> list[np.ndarray]:
+    return [densify(w, len(asset.skeleton)) for w in result.weights]
+
+
+def _check_clean(result, asset, max_influences):
+    for part, w in zip(asset.parts, result.weights, strict=True):
+        assert w.weights.shape[0] == len(part.vertices)
+        assert np.isfinite(w.weights).all() and (w.weights >= 0).all()
+        assert np.allclose(w.weights.sum(axis=1), 1)
+        assert ((w.weights > 0).sum(axis=1) <= max_influences).all()
+
+
+def test_feet_that_nearly_touch_stay_apart():
+    meshes, skel = synthetic.two_legged_figure(gap=0.1)
+    asset = synthetic.as_asset(meshes, skel)
+    result = pipeline.skin(asset, SkinParams(resolution=96))
+    _check_clean(result, asset, 4)
+    left = _dense(asset, result)[2]
+    right_bones = [skel.names.index(n) for n in ("upleg.R", "leg.R", "foot.R")]
+    foot = meshes[2].vertices[:, 2] < 0.5
+    assert left[foot][:, right_bones].max() == 0
+    assert np.isin(left[foot].argmax(axis=1), [skel.names.index(n) for n in ("leg.L", "foot.L")]).all()
+
+
+def test_head_bone_owns_the_head_despite_a_long_spine():
+    meshes, skel = synthetic.two_legged_figure()
+    asset = synthetic.as_asset(meshes, skel)
+    head = _dense(asset, pipeline.skin(asset, PARAMS))[1]
+    assert (head.argmax(axis=1) == skel.names.index("head")).mean() > 0.8
+
+
+def test_end_site_takes_no_weight():
+    meshes, skel = synthetic.two_legged_figure()
+    asset = synthetic.as_asset(meshes, skel)
+    dense = np.concatenate(_dense(asset, pipeline.skin(asset, PARAMS)))
+    assert dense[:, skel.names.index("head_end")].max() == 0
+
+
+def test_floating_island_gets_weights_and_is_counted():
+    meshes, skel = synthetic.two_legged_figure()
+    eyeball = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    eyeball.apply_translation((0.0, 0.6, 1.9))
+    asset = synthetic.as_asset([*meshes, eyeball], skel)
+    result = pipeline.skin(asset, PARAMS)
+    _check_clean(result, asset, 4)
+    assert result.report["island_vertices"] == len(eyeball.vertices)
+    assert (_dense(asset, result)[-1].argmax(axis=1) == skel.names.index("head")).all()
+
+
+def test_loose_eyeball_inside_the_head_binds_to_the_head():
+    meshes, skel = synthetic.two_legged_figure()
+    eyeball = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    eyeball.apply_translation((0.0, 0.08, 1.9))
+    asset = synthetic.as_asset([*meshes, eyeball], skel)
+    result = pipeline.skin(asset, PARAMS)
+    assert result.report["island_vertices"] == 0
+    assert (_dense(asset, result)[-1].argmax(axis=1) == skel.names.index("head")).all()
+
+
+def test_mesh_with_a_hole_and_a_duplicate_inner_shell():
+    meshes, skel = synthetic.two_legged_figure()
+    torso = meshes[0]
+    holed = trimesh.Trimesh(torso.vertices, torso.faces[torso.triangles_center[:, 1] < 0.2], process=False)
+    holed.remove_unreferenced_vertices()
+    inner = torso.copy()
+    inner.apply_scale(0.9)
+    inner.apply_translation(torso.centroid * 0.1)
+    asset = synthetic.as_asset([holed, inner, *meshes[1:]], skel)
+    result = pipeline.skin(asset, PARAMS)
+    _check_clean(result, asset, 4)
+    assert result.report["island_vertices"] == 0
+    torso_weights = _dense(asset, result)[0]
+    assert (torso_weights.argmax(axis=1) == skel.names.index("spine")).mean() > 0.4
+
+
+@pytest.mark.parametrize("scale", [0.001, 1000.0])
+def test_same_weights_at_any_scale(scale):
+    meshes, skel = synthetic.two_legged_figure()
+    base = _dense(synthetic.as_asset(meshes, skel), pipeline.skin(synthetic.as_asset(meshes, skel), PARAMS))
+    scaled_meshes, scaled_skel = synthetic.two_legged_figure(scale=scale)
+    asset = synthetic.as_asset(scaled_meshes, scaled_skel)
+    scaled = _dense(asset, pipeline.skin(asset, PARAMS))
+    for a, b in zip(base, scaled, strict=True):
+        assert np.abs(a - b).max() < 1e-3
+
+
+def test_bone_sticking_out_of_the_mesh_is_clipped_and_one_outside_is_attached():
+    meshes, skel = synthetic.two_legged_figure()
+    joints = [(n, int(p), tuple(h)) for n, p, h in zip(skel.names, skel.parents, skel.heads, strict=True)]
+    joints[3] = ("head_end", 2, (0.0, 0.0, 2.6))  # the head bone now pokes out of the skull
+    joints.append(("prop", 0, (0.0, 1.5, 1.0)))
+    deform = [*list(skel.deform), True]
+    skel2 = synthetic.skeleton(joints, deform)
+    asset = synthetic.as_asset(meshes, skel2)
+    result = pipeline.skin(asset, PARAMS)
+    _check_clean(result, asset, 4)
+    assert any("prop" in w for w in result.report["warnings"])
+    head = _dense(asset, result)[1]
+    assert (head.argmax(axis=1) == skel2.names.index("head")).mean() > 0.8
+
+
+def test_two_hundred_joints():
+    tube = synthetic.capsule((0, 0, 0), (0, 0, 20), 0.5)
+    joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.1 * i)) for i in range(201)]
+    asset = synthetic.as_asset([tube], synthetic.skeleton(joints))
+    result = pipeline.skin(asset, SkinParams(resolution=256, max_influences=8))
+    _check_clean(result, asset, 8)
+    dense = _dense(asset, result)[0]
+    height = tube.vertices[:, 2]
+    middle = (height > 1) & (height < 19)
+    expected = np.clip(np.floor(height[middle] / 0.1), 0, 200)
+    assert np.abs(dense[middle].argmax(axis=1) - expected).mean() < 2
+
+
+def test_exclude_bones_and_per_bone_sharpness():
+    meshes, skel = synthetic.two_legged_figure()
+    asset = synthetic.as_asset(meshes, skel)
+    params = SkinParams(resolution=64, exclude_bones=["spine"], bone_sharpness={"head": 6.0, "nope": 2.0})
+    result = pipeline.skin(asset, params)
+    assert np.concatenate(_dense(asset, result))[:, skel.names.index("spine")].max() == 0
+    assert any("nope" in w for w in result.report["warnings"])
+
+
+def test_everything_excluded_is_a_clear_error():
+    meshes, skel = synthetic.two_legged_figure()
+    with pytest.raises(InvalidAsset, match="no deforming bone"):
+        pipeline.skin(synthetic.as_asset(meshes, skel), SkinParams(exclude_bones=list(skel.names)))
+
+
+def test_report_has_times_memory_and_counts():
+    meshes, skel = synthetic.two_legged_figure()
+    progress = []
+    result = pipeline.skin(synthetic.as_asset(meshes, skel), PARAMS, lambda s, f: progress.append((s, f)))
+    report = result.report
+    assert set(report["stages"]) == set(pipeline.STAGES)
+    assert all(s["seconds"] >= 0 and s["peak_mib"] >= 0 for s in report["stages"].values())
+    assert report["solid_voxels"] > 0 and report["resolution"] == 64
+    assert progress[-1] == ("weights", 1.0)
+    assert [f for _, f in progress] == sorted(f for _, f in progress)

@@ -1,0 +1,1 @@
+"""The geometry side of Heatskin: readers, the skinning pipeline and writers."""

@@ -1,0 +1,188 @@
+"""The heat solve: steady-state diffusion through the solid, one field per bone.
+
+Each bone's field is harmonic in the solid (insulated at the outer surface), 1 on its own
+filament and 0 on every other bone's, so the fields of a body sum to 1 and a short head bone
+is not swamped by a long spine: the value at a point is the chance that a random walk from it
+reaches that bone first.
+
+A bone's heat is negligible beyond the bones around it, so each field is solved only on its
+neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it. All
+neighbourhoods go into one block-diagonal system, solved once with algebraic multigrid as the
+preconditioner of conjugate gradients.
+"""
+
+import numpy as np
+import pyamg
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+
+DIRECT_SOLVE_MAX_UNKNOWNS = 20_000
+"""Below this many unknowns a sparse direct solve is faster than building a multigrid."""
+MAX_CG_ITERATIONS = 200
+"""Cap on preconditioned CG iterations (multigrid usually needs under 20)."""
+
+
+def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+    """Number the solid voxels and connect face neighbours.
+
+    Parameters
+    ----------
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    index : (X, Y, Z) int64
+        Row of each solid voxel, -1 outside.
+    adjacency : (N, N) csr, symmetric, ones where two solid voxels share a face.
+    """
+    index = np.full(solid.shape, -1, dtype=np.int64)
+    index[solid] = np.arange(int(solid.sum()))
+    rows, cols = [], []
+    for axis in range(3):
+        lower = [slice(None)] * 3
+        upper = [slice(None)] * 3
+        lower[axis], upper[axis] = slice(0, -1), slice(1, None)
+        a, b = index[tuple(lower)], index[tuple(upper)]
+        both = (a >= 0) & (b >= 0)
+        rows.append(a[both])
+        cols.append(b[both])
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    n = len(index[solid])
+    adjacency = sp.coo_matrix(
+        (np.ones(2 * len(r), dtype=np.float64), (np.concatenate([r, c]), np.concatenate([c, r]))),
+        shape=(n, n),
+    ).tocsr()
+    return index, adjacency
+
+
+def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.ndarray) -> np.ndarray:
+    """Geodesic Voronoi partition of the voxels by the bone whose filament is nearest.
+
+    Parameters
+    ----------
+    adjacency : (N, N) csr
+    seed_rows : (S,) int64
+    seed_bone : (S,) int64
+
+    Returns
+    -------
+    (N,) int64: owning bone, -1 for voxels no filament reaches (islands).
+    """
+    _, _, sources = csgraph.dijkstra(
+        adjacency, indices=seed_rows, min_only=True, unweighted=True, return_predecessors=True
+    )
+    owner = np.full(adjacency.shape[0], -1, dtype=np.int64)
+    reached = sources >= 0
+    lookup = np.full(adjacency.shape[0], -1, dtype=np.int64)
+    lookup[seed_rows] = seed_bone
+    owner[reached] = lookup[sources[reached]]
+    return owner
+
+
+def neighbourhoods(adjacency: sp.csr_matrix, owner: np.ndarray, n_bones: int) -> np.ndarray:
+    """Which bones' fields each bone's neighbourhood must hold.
+
+    Returns
+    -------
+    (B, B) bool: ``near[i, j]`` when cell j is cell i or touches it.
+    """
+    coo = adjacency.tocoo()
+    a, b = owner[coo.row], owner[coo.col]
+    keep = (a >= 0) & (b >= 0)
+    near = np.eye(n_bones, dtype=bool)
+    near[a[keep], b[keep]] = True
+    return near
+
+
+def solve(matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float) -> np.ndarray:
+    """Solve the SPD system: direct when small, else CG preconditioned by smoothed aggregation.
+
+    Parameters
+    ----------
+    matrix : (U, U) csr, symmetric positive definite
+    rhs : (U,) float64
+    tolerance : float, relative residual
+
+    Returns
+    -------
+    (U,) float64
+    """
+    if matrix.shape[0] <= DIRECT_SOLVE_MAX_UNKNOWNS:
+        return sp.linalg.spsolve(matrix.tocsc(), rhs)
+    # Plain aggregation (no prolongation smoothing) takes twice the CG iterations of
+    # smoothed aggregation but a tenth of its setup: measured 0.6 s against 1.2 s on Soldier
+    # at resolution 128. A sparse LU on the small coarsest level beats the dense pseudo-inverse.
+    hierarchy = pyamg.smoothed_aggregation_solver(
+        matrix, symmetry="symmetric", smooth=None, max_coarse=500, coarse_solver="splu"
+    )
+    return hierarchy.solve(rhs, tol=tolerance, accel="cg", maxiter=MAX_CG_ITERATIONS)
+
+
+def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -> tuple[np.ndarray, sp.csr_matrix]:
+    """Steady heat of every bone at every solid voxel.
+
+    Parameters
+    ----------
+    solid : (X, Y, Z) bool
+    seeds : (X, Y, Z) int64
+        Bone of each filament voxel, -1 elsewhere; bones are 0..n_bones-1.
+    n_bones : int
+    tolerance : float
+        Relative residual of the linear solve.
+
+    Returns
+    -------
+    index : (X, Y, Z) int64
+        Row of each solid voxel in `fields`, -1 outside the solid.
+    fields : (N, n_bones) csr float64
+        Heat in [0, 1]; rows of voxels that no filament reaches are empty.
+    """
+    index, adjacency = voxel_graph(solid)
+    n = adjacency.shape[0]
+    bone_of = np.full(n, -1, dtype=np.int64)
+    seed_rows = index[seeds >= 0]
+    bone_of[seed_rows] = seeds[seeds >= 0]
+    owner = nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    near = neighbourhoods(adjacency, owner, n_bones)
+
+    # One unknown per (free voxel, bone whose neighbourhood holds it).
+    voxel, bone = np.nonzero(near[:, owner[owner >= 0]].T)
+    voxel = np.flatnonzero(owner >= 0)[voxel]
+    free = bone_of[voxel] < 0
+    voxel, bone = voxel[free], bone[free]
+    key = voxel * n_bones + bone
+    order = np.argsort(key)
+    voxel, bone, key = voxel[order], bone[order], key[order]
+
+    degree = np.diff(adjacency.indptr).astype(np.float64)
+    # Edge (v -> w) inside field `bone` of v: couples unknowns, or brings in w's fixed value.
+    per_unknown = degree[voxel].astype(np.int64)
+    src = np.repeat(np.arange(len(voxel)), per_unknown)
+    starts = adjacency.indptr[voxel]
+    offsets = np.arange(len(src)) - np.repeat(np.cumsum(per_unknown) - per_unknown, per_unknown)
+    w = adjacency.indices[np.repeat(starts, per_unknown) + offsets]
+    w_key = w * n_bones + bone[src]
+    pos = np.searchsorted(key, w_key).clip(0, len(key) - 1)
+    coupled = key[pos] == w_key
+    hot = bone_of[w] == bone[src]
+
+    matrix = sp.coo_matrix(
+        (
+            np.concatenate([degree[voxel], -np.ones(coupled.sum())]),
+            (
+                np.concatenate([np.arange(len(voxel)), src[coupled]]),
+                np.concatenate([np.arange(len(voxel)), pos[coupled]]),
+            ),
+        ),
+        shape=(len(voxel), len(voxel)),
+    ).tocsr()
+    rhs = np.bincount(src[hot], minlength=len(voxel)).astype(np.float64)
+    values = solve(matrix, rhs, tolerance) if len(voxel) else np.zeros(0)
+
+    fixed = seed_rows
+    rows = np.concatenate([voxel, fixed])
+    cols = np.concatenate([bone, bone_of[fixed]])
+    data = np.concatenate([np.clip(values, 0, 1), np.ones(len(fixed))])
+    fields = sp.csr_matrix((data, (rows, cols)), shape=(n, n_bones))
+    fields.eliminate_zeros()
+    return index, fields

@@ -1,0 +1,122 @@
+"""Readers and writers, one module per format; they work on bytes and arrays only.
+
+This module recognises inputs by their content, builds the Asset from a mesh file and an
+optional skeleton file, and writes results in the formats an asset can hold.
+"""
+
+import json
+from collections.abc import Mapping
+from pathlib import PurePath
+
+from worker.asset import Asset, PartWeights, Skeleton
+from worker.errors import InvalidAsset, UnsupportedFormat
+from worker.formats import bvh, gltf, mesh, skeleton_json, smd
+
+MESH_FORMATS = ("gltf", "smd", *mesh.MESH_TYPES)
+SKELETON_FORMATS = ("bvh", "smd", "skeleton_json")
+OUTPUT_FORMATS = ("glb", "smd", "json")
+
+
+def detect(filename: str, data: bytes) -> str:
+    """Name the format of a file from its content (the extension only breaks ties).
+
+    Returns one of "gltf", "smd", "bvh", "skeleton_json", "obj", "ply", "stl", "off".
+    """
+    if not data:
+        raise InvalidAsset(f"{filename or 'the file'} is empty")
+    suffix = PurePath(filename).suffix.lower().lstrip(".")
+    head = data[:4096]
+    text = head.decode("utf-8", errors="ignore").lstrip().lower()
+    if head[:4] == gltf.GLB_MAGIC:
+        return "gltf"
+    if text.startswith("{"):
+        return "gltf" if '"asset"' in text or suffix == "gltf" else "skeleton_json"
+    if text.startswith("hierarchy"):
+        return "bvh"
+    if text.startswith("version") and "nodes" in text:
+        return "smd"
+    if text.startswith("ply"):
+        return "ply"
+    if text.startswith(("off", "coff", "noff")) and suffix in ("off", ""):
+        return "off"
+    if suffix == "stl" and (text.startswith("solid") or len(data) >= 84):
+        return "stl"
+    if suffix == "obj" or any(line.startswith(("v ", "f ")) for line in text.splitlines()[:200]):
+        return "obj"
+    raise UnsupportedFormat(
+        f"{filename or 'the file'} is not a format Heatskin reads; meshes: .glb/.gltf, .obj, .ply, .stl, .off, .smd; "
+        "skeletons: .bvh, .smd, .json"
+    )
+
+
+def read_skeleton(filename: str, data: bytes) -> Skeleton:
+    """A skeleton file (BVH, SMD nodes + frame 0, or the JSON skeleton format)."""
+    kind = detect(filename, data)
+    if kind == "bvh":
+        return bvh.read(data)
+    if kind == "skeleton_json":
+        return skeleton_json.read(data)
+    if kind == "smd":
+        return smd.read_skeleton(data)
+    raise UnsupportedFormat(f"{filename} is a {kind} file, not a skeleton (.bvh, .smd or .json)")
+
+
+def read_asset(
+    filename: str,
+    data: bytes,
+    skeleton_file: tuple[str, bytes] | None = None,
+    resources: Mapping[str, bytes] | None = None,
+    skeleton_root: str | None = None,
+) -> Asset:
+    """The Asset of a mesh file plus an optional separate skeleton file."""
+    kind = detect(filename, data)
+    skeleton = read_skeleton(*skeleton_file) if skeleton_file else None
+    if kind == "smd":
+        if skeleton is not None:
+            raise InvalidAsset("an SMD carries its own skeleton; do not send a separate one")
+        return smd.read(data)
+    if kind in mesh.MESH_TYPES:
+        if skeleton is None:
+            raise InvalidAsset(f"a .{kind} mesh has no skeleton: send a .bvh, .smd or .json skeleton with it")
+        return gltf.read(mesh.to_glb(data, kind), skeleton=skeleton)
+    if kind != "gltf":
+        raise UnsupportedFormat(f"{filename} is a {kind} file, not a mesh")
+    return gltf.read(data, resources, skeleton=skeleton, skeleton_root=skeleton_root)
+
+
+def output_formats(asset: Asset) -> tuple[str, ...]:
+    """Formats this asset can be written in, its own kind first."""
+    smd_ok = len(asset.skeleton) <= smd.MAX_BONES
+    if asset.kind == "smd":
+        return ("smd", "json")
+    return ("glb", "json", "smd") if smd_ok else ("glb", "json")
+
+
+def to_json(asset: Asset, weights: list[PartWeights]) -> bytes:
+    """Per mesh part, per vertex: joint names and weights."""
+    names = asset.skeleton.names
+    parts = []
+    for part, pw in zip(asset.parts, weights, strict=True):
+        keep = pw.weights > 0
+        parts.append(
+            {
+                "name": part.name,
+                "joints": [[names[j] for j in row[m]] for row, m in zip(pw.joints, keep, strict=True)],
+                "weights": [[round(float(x), 6) for x in row[m]] for row, m in zip(pw.weights, keep, strict=True)],
+            }
+        )
+    return json.dumps({"joints": list(names), "parts": parts}).encode()
+
+
+def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
+    """The skinned asset in `fmt` ("glb", "smd" or "json")."""
+    if fmt not in output_formats(asset):
+        raise UnsupportedFormat(f"this asset cannot be written as {fmt}; it can be: {', '.join(output_formats(asset))}")
+    if fmt == "glb":
+        return gltf.write(asset, weights)
+    if fmt == "smd":
+        return smd.write(asset, weights)
+    return to_json(asset, weights)
+
+
+__all__ = ["OUTPUT_FORMATS", "detect", "output_formats", "read_asset", "read_skeleton", "write"]

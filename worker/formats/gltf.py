@@ -1,0 +1,630 @@
+"""glTF 2.0 (.glb, or .gltf with .bin files / data URIs): read a skinned or unskinned
+document, write it back with new JOINTS_0/WEIGHTS_0 and everything else untouched.
+
+The JSON is handled as a plain dict rather than through pygltflib's dataclasses: their round
+trip drops names on buffers and samplers and writes defaults the author left out, and the
+promise here is that only the weights change.
+"""
+
+import base64
+import json
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from worker.asset import Asset, MeshPart, PartWeights, Skeleton
+from worker.errors import InvalidAsset
+
+GLB_MAGIC = b"glTF"
+_CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
+_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
+_ARRAY_BUFFER = 34962
+
+
+@dataclass
+class Document:
+    """A glTF document with all its buffers merged into one binary blob (buffer 0)."""
+
+    json: dict[str, Any]
+    blob: bytearray
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Binding:
+    """Where the skeleton lives in the document, for the writer.
+
+    ``joint_nodes[j]`` is the node of skeleton joint j, or -1 when the writer must create it
+    (an external skeleton). ``created`` is True when the input had no skin.
+    """
+
+    joint_nodes: tuple[int, ...]
+    created: bool
+
+
+# --- container --------------------------------------------------------------------------
+
+
+def _decode_uri(uri: str, resources: Mapping[str, bytes]) -> bytes:
+    if uri.startswith("data:"):
+        try:
+            return base64.b64decode(uri.split(",", 1)[1])
+        except (IndexError, ValueError) as exc:
+            raise InvalidAsset(f"glTF buffer has a malformed data URI: {exc}") from exc
+    if uri not in resources:
+        raise InvalidAsset(f"glTF refers to an external file {uri!r} that was not provided")
+    return resources[uri]
+
+
+def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> Document:
+    """Parse .glb or .gltf bytes into a Document with a single merged buffer.
+
+    Parameters
+    ----------
+    data : bytes
+    resources : mapping of URI -> bytes for external .bin files and images of a .gltf.
+    """
+    resources = resources or {}
+    if data[:4] == GLB_MAGIC:
+        doc, chunks = _split_glb(data)
+    else:
+        try:
+            doc = json.loads(data)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise InvalidAsset(f"not a glTF file: neither GLB nor JSON ({exc})") from exc
+        chunks = None
+    if not isinstance(doc, dict) or not str(doc.get("asset", {}).get("version", "")).startswith("2"):
+        raise InvalidAsset("not a glTF 2.0 document: asset.version must be 2.x")
+    blobs = []
+    for i, buffer in enumerate(doc.get("buffers", [])):
+        if "uri" in buffer:
+            blobs.append(_decode_uri(buffer["uri"], resources))
+        elif i == 0 and chunks is not None:
+            blobs.append(chunks)
+        else:
+            raise InvalidAsset(f"glTF buffer {i} has no data")
+        if len(blobs[-1]) < buffer.get("byteLength", 0):
+            raise InvalidAsset(f"glTF buffer {i} claims {buffer['byteLength']} bytes but holds {len(blobs[-1])}")
+    merged, starts = bytearray(), []
+    for blob in blobs:
+        merged += b"\0" * (-len(merged) % 16)
+        starts.append(len(merged))
+        merged += blob
+    for view in doc.get("bufferViews", []):
+        buffer = view.get("buffer", 0)
+        if not 0 <= buffer < len(starts):
+            raise InvalidAsset(f"glTF bufferView points at buffer {buffer}, which does not exist")
+        view["byteOffset"] = view.get("byteOffset", 0) + starts[buffer]
+        view["buffer"] = 0
+    if doc.get("buffers"):
+        doc["buffers"] = [{k: v for k, v in doc["buffers"][0].items() if k != "uri"} | {"byteLength": len(merged)}]
+    document = Document(doc, merged)
+    for image in doc.get("images", []):
+        uri = image.get("uri")
+        if uri and not uri.startswith("data:") and uri in resources:
+            image.pop("uri")
+            image["bufferView"] = _append(document, resources[uri])
+            image.setdefault("mimeType", "image/png" if uri.lower().endswith(".png") else "image/jpeg")
+        elif uri and not uri.startswith("data:"):
+            document.warnings.append(f"image {uri!r} was not provided; the output still refers to it")
+    return document
+
+
+def _split_glb(data: bytes) -> tuple[dict[str, Any], bytes | None]:
+    if len(data) < 20:
+        raise InvalidAsset("GLB file is truncated: shorter than its header")
+    _, version, length = struct.unpack_from("<4sII", data)
+    if version != 2:
+        raise InvalidAsset(f"GLB version {version} is not supported (expected 2)")
+    if length > len(data):
+        raise InvalidAsset(f"GLB file is truncated: header says {length} bytes, got {len(data)}")
+    offset, doc, binary = 12, None, None
+    while offset + 8 <= length:
+        size, kind = struct.unpack_from("<II", data, offset)
+        body = data[offset + 8 : offset + 8 + size]
+        if len(body) < size:
+            raise InvalidAsset("GLB file is truncated inside a chunk")
+        if kind == _CHUNK_JSON and doc is None:
+            try:
+                doc = json.loads(body)
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise InvalidAsset(f"GLB JSON chunk is not valid JSON: {exc}") from exc
+        elif kind == _CHUNK_BIN and binary is None:
+            binary = bytes(body)
+        offset += 8 + size + (-size % 4)
+    if doc is None:
+        raise InvalidAsset("GLB file has no JSON chunk")
+    return doc, binary
+
+
+def pack_glb(document: Document) -> bytes:
+    """Serialize a Document as GLB bytes."""
+    text = json.dumps(document.json, separators=(",", ":"), ensure_ascii=False).encode()
+    text += b" " * (-len(text) % 4)
+    blob = bytes(document.blob) + b"\0" * (-len(document.blob) % 4)
+    chunks = struct.pack("<II", len(text), _CHUNK_JSON) + text
+    if blob:
+        chunks += struct.pack("<II", len(blob), _CHUNK_BIN) + blob
+    return struct.pack("<4sII", GLB_MAGIC, 2, 12 + len(chunks)) + chunks
+
+
+def _append(document: Document, payload: bytes, target: int | None = None) -> int:
+    """Append bytes as a new bufferView (4-byte aligned); returns its index."""
+    document.blob += b"\0" * (-len(document.blob) % 4)
+    view = {"buffer": 0, "byteOffset": len(document.blob), "byteLength": len(payload)}
+    if target is not None:
+        view["target"] = target
+    document.blob += payload
+    buffers = document.json.setdefault("buffers", [{}])
+    if not buffers:
+        buffers.append({})
+    buffers[0]["byteLength"] = len(document.blob)
+    views = document.json.setdefault("bufferViews", [])
+    views.append(view)
+    return len(views) - 1
+
+
+def add_accessor(document: Document, array: np.ndarray, kind: str, target: int | None = None) -> int:
+    """Store an array as a new accessor; returns its index."""
+    component = next(code for code, dtype in _COMPONENT.items() if dtype == array.dtype)
+    accessor: dict[str, Any] = {
+        "bufferView": _append(document, np.ascontiguousarray(array).tobytes(), target),
+        "componentType": component,
+        "count": int(array.shape[0]),
+        "type": kind,
+    }
+    accessors = document.json.setdefault("accessors", [])
+    accessors.append(accessor)
+    return len(accessors) - 1
+
+
+def read_accessor(document: Document, index: int) -> np.ndarray:
+    """Decode accessor `index` to an (count, width) array (float64 for normalized ints).
+
+    Raises InvalidAsset when the accessor reaches past its data.
+    """
+    accessors = document.json.get("accessors", [])
+    if not isinstance(index, int) or not 0 <= index < len(accessors):
+        raise InvalidAsset(f"glTF refers to accessor {index}, which does not exist")
+    acc = accessors[index]
+    try:
+        dtype = np.dtype(_COMPONENT[acc["componentType"]])
+        width, count = _WIDTH[acc["type"]], int(acc["count"])
+    except KeyError as exc:
+        raise InvalidAsset(f"glTF accessor {index} has an unknown component or element type") from exc
+    out = np.zeros((count, width), dtype=dtype)
+    if "bufferView" in acc:
+        views = document.json.get("bufferViews", [])
+        if not 0 <= acc["bufferView"] < len(views):
+            raise InvalidAsset(f"glTF accessor {index} points at a missing bufferView")
+        view = views[acc["bufferView"]]
+        stride = view.get("byteStride") or width * dtype.itemsize
+        start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
+        needed = stride * (count - 1) + width * dtype.itemsize if count else 0
+        end_of_view = view.get("byteOffset", 0) + view.get("byteLength", 0)
+        if start + needed > min(end_of_view, len(document.blob)):
+            raise InvalidAsset(
+                f"glTF accessor {index} needs {needed} bytes at offset {start}, past the end of its data"
+            )
+        if count:
+            raw = np.frombuffer(bytes(document.blob[start : start + needed]), dtype=np.uint8)
+            rows = np.lib.stride_tricks.as_strided(raw, shape=(count, width * dtype.itemsize), strides=(stride, 1))
+            out = np.ascontiguousarray(rows).view(dtype).reshape(count, width)
+    if "sparse" in acc:
+        sparse = acc["sparse"]
+        idx_doc = {
+            "bufferView": sparse["indices"]["bufferView"],
+            "byteOffset": sparse["indices"].get("byteOffset", 0),
+            "componentType": sparse["indices"]["componentType"],
+            "count": sparse["count"],
+            "type": "SCALAR",
+        }
+        val_doc = {
+            "bufferView": sparse["values"]["bufferView"],
+            "byteOffset": sparse["values"].get("byteOffset", 0),
+            "componentType": acc["componentType"],
+            "count": sparse["count"],
+            "type": acc["type"],
+        }
+        scratch = Document({**document.json, "accessors": [idx_doc, val_doc]}, document.blob)
+        where = read_accessor(scratch, 0).ravel().astype(np.int64)
+        if where.size and (where.min() < 0 or where.max() >= count):
+            raise InvalidAsset(f"glTF accessor {index} has sparse indices out of range")
+        out = out.copy()
+        out[where] = read_accessor(scratch, 1)
+    if acc.get("normalized") and dtype.kind in "iu":
+        return np.maximum(out / np.iinfo(dtype).max, -1.0)
+    return out
+
+
+# --- scene graph ------------------------------------------------------------------------
+
+
+def _local_matrix(node: dict[str, Any]) -> np.ndarray:
+    if "matrix" in node:
+        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    x, y, z, w = node.get("rotation", [0, 0, 0, 1])
+    rotation = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    matrix = np.eye(4)
+    matrix[:3, :3] = rotation * np.asarray(node.get("scale", [1, 1, 1]), dtype=np.float64)
+    matrix[:3, 3] = node.get("translation", [0, 0, 0])
+    return matrix
+
+
+def _hierarchy(doc: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) parent of each node (-1 for roots) and (N, 4, 4) world matrices."""
+    nodes = doc.get("nodes", [])
+    parent = np.full(len(nodes), -1, dtype=np.int64)
+    for i, node in enumerate(nodes):
+        for child in node.get("children", []):
+            if not 0 <= child < len(nodes) or parent[child] >= 0 or child == i:
+                raise InvalidAsset(f"glTF node {i} has an invalid child {child}")
+            parent[child] = i
+    world = np.zeros((len(nodes), 4, 4))
+    done = np.zeros(len(nodes), dtype=bool)
+
+    def resolve(i: int, depth: int = 0) -> np.ndarray:
+        if depth > len(nodes):
+            raise InvalidAsset("glTF node hierarchy has a cycle")
+        if not done[i]:
+            local = _local_matrix(nodes[i])
+            world[i] = local if parent[i] < 0 else resolve(int(parent[i]), depth + 1) @ local
+            done[i] = True
+        return world[i]
+
+    for i in range(len(nodes)):
+        resolve(i)
+    return parent, world
+
+
+def _transform(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
+    return points @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def _triangles(doc: Document, primitive: dict[str, Any], n_vertices: int) -> np.ndarray:
+    mode = primitive.get("mode", _TRIANGLES)
+    if "indices" in primitive:
+        indices = read_accessor(doc, primitive["indices"]).ravel().astype(np.int64)
+    else:
+        indices = np.arange(n_vertices)
+    if indices.size and (indices.min() < 0 or indices.max() >= n_vertices):
+        raise InvalidAsset("glTF primitive indices point past its vertices")
+    if mode == _TRIANGLES:
+        return indices[: len(indices) // 3 * 3].reshape(-1, 3)
+    if mode == _TRIANGLE_STRIP and len(indices) >= 3:
+        k = np.arange(len(indices) - 2)
+        tri = np.stack([indices[k], indices[k + 1], indices[k + 2]], axis=1)
+        tri[1::2, [0, 1]] = tri[1::2, [1, 0]]
+        return tri
+    if mode == _TRIANGLE_FAN and len(indices) >= 3:
+        k = np.arange(1, len(indices) - 1)
+        return np.stack([np.full(len(k), indices[0]), indices[k], indices[k + 1]], axis=1)
+    return np.zeros((0, 3), dtype=np.int64)
+
+
+# --- reading ----------------------------------------------------------------------------
+
+
+def _mesh_parts(
+    document: Document, mesh_node: int, to_model: np.ndarray, joint_mask: np.ndarray | None
+) -> list[MeshPart]:
+    node = document.json["nodes"][mesh_node]
+    meshes = document.json.get("meshes", [])
+    if not 0 <= node["mesh"] < len(meshes):
+        raise InvalidAsset(f"glTF node {mesh_node} refers to a missing mesh")
+    parts = []
+    for p, primitive in enumerate(meshes[node["mesh"]].get("primitives", [])):
+        attributes = primitive.get("attributes", {})
+        if "POSITION" not in attributes:
+            continue
+        positions = read_accessor(document, attributes["POSITION"]).astype(np.float64)
+        if positions.shape[1] != 3 or not np.isfinite(positions).all():
+            raise InvalidAsset(f"glTF mesh {node['mesh']} has invalid positions (not finite VEC3)")
+        normals = read_accessor(document, attributes["NORMAL"]).astype(np.float64) if "NORMAL" in attributes else None
+        uvs = (
+            read_accessor(document, attributes["TEXCOORD_0"]).astype(np.float64) if "TEXCOORD_0" in attributes else None
+        )
+        parts.append(
+            MeshPart(
+                vertices=_transform(positions, to_model),
+                faces=_triangles(document, primitive, len(positions)),
+                joint_mask=joint_mask,
+                normals=None if normals is None else normals @ np.linalg.inv(to_model[:3, :3]),
+                uvs=uvs,
+                source=(mesh_node, node["mesh"], p),
+                name=f"{meshes[node['mesh']].get('name', node['mesh'])}/{p}",
+            )
+        )
+    return parts
+
+
+def _skeleton_nodes(doc: dict[str, Any], parent: np.ndarray, joints: list[int]) -> list[int]:
+    """Joints plus their mesh-free child nodes (end sites), parents before children."""
+    nodes = doc["nodes"]
+    chosen = set(joints)
+    for j in joints:
+        for child in nodes[j].get("children", []):
+            if child not in chosen and "mesh" not in nodes[child]:
+                chosen.add(child)
+
+    def depth(i: int) -> int:
+        d = 0
+        while parent[i] >= 0:
+            i, d = int(parent[i]), d + 1
+        return d
+
+    return sorted(chosen, key=lambda i: (depth(i), i))
+
+
+def _skinned(document: Document, parent: np.ndarray, world: np.ndarray) -> Asset:
+    doc = document.json
+    nodes, skins = doc["nodes"], doc.get("skins", [])
+    mesh_nodes = [i for i, n in enumerate(nodes) if "mesh" in n and "skin" in n]
+    for i in mesh_nodes:
+        if not 0 <= nodes[i]["skin"] < len(skins):
+            raise InvalidAsset(f"glTF node {i} refers to a missing skin")
+    used = sorted({nodes[i]["skin"] for i in mesh_nodes})
+    inverse_bind: dict[int, np.ndarray] = {}
+    for s in used:
+        joints = skins[s].get("joints", [])
+        if not joints or any(not 0 <= j < len(nodes) for j in joints):
+            raise InvalidAsset(f"glTF skin {s} has no joints or refers to missing nodes")
+        if "inverseBindMatrices" in skins[s]:
+            ibm = read_accessor(document, skins[s]["inverseBindMatrices"])
+            if ibm.shape != (len(joints), 16):
+                raise InvalidAsset(f"glTF skin {s} has {len(ibm)} inverse bind matrices for {len(joints)} joints")
+            inverse_bind[s] = ibm.astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
+        else:
+            mesh_world = world[next(i for i in mesh_nodes if nodes[i]["skin"] == s)]
+            inverse_bind[s] = np.linalg.inv(world[joints]) @ mesh_world
+
+    # Model space is the first skin's mesh space; a skin sharing a joint with a placed one
+    # is brought into it through that joint's bind pose.
+    bind_of: dict[int, np.ndarray] = {}
+    to_model: dict[int, np.ndarray] = {}
+    pending = list(used)
+    while pending:
+        s = next((s for s in pending if any(j in bind_of for j in skins[s]["joints"])), pending[0])
+        pending.remove(s)
+        joints = skins[s]["joints"]
+        shared = next((k for k, j in enumerate(joints) if j in bind_of), None)
+        to_model[s] = np.eye(4) if shared is None else bind_of[joints[shared]] @ inverse_bind[s][shared]
+        for k, j in enumerate(joints):
+            bind_of.setdefault(j, to_model[s] @ np.linalg.inv(inverse_bind[s][k]))
+
+    skin_joints = list(bind_of)
+    order = _skeleton_nodes(doc, parent, skin_joints)
+    position = {node: k for k, node in enumerate(order)}
+    bind = np.zeros((len(order), 4, 4))
+    for k, node in enumerate(order):
+        if node in bind_of:
+            bind[k] = bind_of[node]
+        else:
+            bind[k] = bind[position[int(parent[node])]] @ _local_matrix(nodes[node])
+    skeleton = Skeleton(
+        names=tuple(nodes[n].get("name", f"node{n}") for n in order),
+        parents=np.array([position.get(int(parent[n]), -1) for n in order], dtype=np.int64),
+        bind=bind,
+        deform=np.array([n in bind_of for n in order]),
+    )
+    parts = []
+    for i in mesh_nodes:
+        s = nodes[i]["skin"]
+        mask = np.zeros(len(order), dtype=bool)
+        mask[[position[j] for j in skins[s]["joints"]]] = True
+        parts += _mesh_parts(document, i, to_model[s], mask)
+    return Asset(
+        tuple(parts), skeleton, "gltf", (document, Binding(tuple(order), created=False)), tuple(document.warnings)
+    )
+
+
+def _largest_free_tree(doc: dict[str, Any], parent: np.ndarray) -> int:
+    nodes = doc["nodes"]
+    has_mesh = np.array(["mesh" in n for n in nodes])
+    size = np.ones(len(nodes), dtype=np.int64)
+    tainted = has_mesh.copy()
+    for i in sorted(range(len(nodes)), key=lambda i: -_depth(parent, i)):
+        if parent[i] >= 0:
+            size[parent[i]] += size[i]
+            tainted[parent[i]] |= tainted[i]
+    candidates = [i for i in range(len(nodes)) if not tainted[i] and (parent[i] < 0 or tainted[parent[i]])]
+    if not candidates:
+        raise InvalidAsset("no skeleton found: the glTF has no skin and no node tree without meshes")
+    return max(candidates, key=lambda i: (size[i], -i))
+
+
+def _depth(parent: np.ndarray, i: int) -> int:
+    d = 0
+    while parent[i] >= 0:
+        i, d = int(parent[i]), d + 1
+    return d
+
+
+def _unskinned(
+    document: Document, parent: np.ndarray, world: np.ndarray, skeleton: Skeleton | None, root_name: str | None
+) -> Asset:
+    doc = document.json
+    nodes = doc.get("nodes", [])
+    if skeleton is None:
+        if root_name is not None:
+            matches = [i for i, n in enumerate(nodes) if n.get("name") == root_name]
+            if not matches:
+                raise InvalidAsset(f"skeleton_root {root_name!r} is not a node of this glTF")
+            root = matches[0]
+        else:
+            root = _largest_free_tree(doc, parent)
+        members = [root]
+        for i in range(len(nodes)):
+            j = i
+            while parent[j] >= 0 and j != root:
+                j = int(parent[j])
+            if j == root and i != root and "mesh" not in nodes[i]:
+                members.append(i)
+        order = sorted(members, key=lambda i: (_depth(parent, i), i))
+        position = {n: k for k, n in enumerate(order)}
+        skeleton = Skeleton(
+            names=tuple(nodes[n].get("name", f"node{n}") for n in order),
+            parents=np.array([position.get(int(parent[n]), -1) if n != root else -1 for n in order], dtype=np.int64),
+            bind=world[order],
+            deform=np.ones(len(order), dtype=bool),
+        )
+        joint_nodes = tuple(order)
+    else:
+        joint_nodes = tuple([-1] * len(skeleton))
+    chosen = set(joint_nodes)
+    seen_meshes: set[int] = set()
+    parts = []
+    for i, node in enumerate(nodes):
+        if "mesh" in node and i not in chosen:
+            if node["mesh"] in seen_meshes:
+                document.warnings.append(
+                    f"mesh {node['mesh']} is used by several nodes; only node {i}'s first use is skinned"
+                )
+                continue
+            seen_meshes.add(node["mesh"])
+            parts += _mesh_parts(document, i, world[i], None)
+    return Asset(
+        tuple(parts), skeleton, "gltf", (document, Binding(joint_nodes, created=True)), tuple(document.warnings)
+    )
+
+
+def read(
+    data: bytes,
+    resources: Mapping[str, bytes] | None = None,
+    skeleton: Skeleton | None = None,
+    skeleton_root: str | None = None,
+) -> Asset:
+    """Read a glTF into an Asset.
+
+    With a skin, the skin's joints are the skeleton and the bind pose comes from the inverse
+    bind matrices. Without one, the skeleton is `skeleton` (from a separate file), or the node
+    tree under `skeleton_root`, or the largest node tree that holds no mesh.
+    """
+    document = load_document(data, resources)
+    parent, world = _hierarchy(document.json)
+    has_skin = any("mesh" in n and "skin" in n for n in document.json.get("nodes", []))
+    if has_skin and skeleton is not None:
+        raise InvalidAsset("this glTF already has a skin; a separate skeleton file is only for unskinned meshes")
+    asset = (
+        _skinned(document, parent, world) if has_skin else _unskinned(document, parent, world, skeleton, skeleton_root)
+    )
+    if not asset.parts:
+        raise InvalidAsset("the glTF has no mesh with triangles to skin")
+    return asset
+
+
+# --- writing ----------------------------------------------------------------------------
+
+
+def _weight_accessors(document: Document, weights: PartWeights, slot_of: np.ndarray) -> dict[str, int]:
+    """JOINTS_n/WEIGHTS_n accessors for one primitive, joints renumbered into the skin."""
+    joints = slot_of[weights.joints]
+    w = weights.weights
+    width = 4 * int(np.ceil(w.shape[1] / 4))
+    joints = np.pad(np.where(w > 0, joints, 0), ((0, 0), (0, width - w.shape[1])))
+    w = np.pad(w, ((0, 0), (0, width - w.shape[1]))).astype(np.float32)
+    w[:, 0] += (1.0 - w.astype(np.float64).sum(axis=1)).astype(np.float32)
+    dtype = np.uint8 if joints.max(initial=0) < 256 else np.uint16
+    attributes = {}
+    for n in range(width // 4):
+        attributes[f"JOINTS_{n}"] = add_accessor(
+            document, joints[:, 4 * n : 4 * n + 4].astype(dtype), "VEC4", _ARRAY_BUFFER
+        )
+        attributes[f"WEIGHTS_{n}"] = add_accessor(
+            document, np.ascontiguousarray(w[:, 4 * n : 4 * n + 4]), "VEC4", _ARRAY_BUFFER
+        )
+    return attributes
+
+
+def _create_joint_nodes(document: Document, skeleton: Skeleton) -> list[int]:
+    """Add an external skeleton as nodes under a new scene root; returns the joint nodes."""
+    nodes = document.json.setdefault("nodes", [])
+    first = len(nodes)
+    for j, name in enumerate(skeleton.names):
+        parent = skeleton.parents[j]
+        local = skeleton.bind[j] if parent < 0 else np.linalg.inv(skeleton.bind[parent]) @ skeleton.bind[j]
+        nodes.append({"name": name, "matrix": [float(x) for x in local.T.ravel()]})
+    for j, parent in enumerate(skeleton.parents.tolist()):
+        if parent >= 0:
+            nodes[first + parent].setdefault("children", []).append(first + j)
+    scenes = document.json.setdefault("scenes", [{"nodes": []}])
+    scene = scenes[document.json.get("scene", 0)]
+    scene.setdefault("nodes", []).extend(first + int(j) for j in np.flatnonzero(skeleton.parents < 0))
+    document.json.setdefault("scene", 0)
+    return list(range(first, first + len(skeleton)))
+
+
+def _repack_strided_non_vertex_data(document: Document) -> None:
+    """Give inverse bind matrices and animation data tightly packed views.
+
+    The spec allows byteStride only on vertex attribute views; some exporters (blendergltf)
+    set it elsewhere, which the validator reports as an error. The values stay the same.
+    """
+    doc = document.json
+    used = [skin["inverseBindMatrices"] for skin in doc.get("skins", []) if "inverseBindMatrices" in skin]
+    for animation in doc.get("animations", []):
+        for sampler in animation.get("samplers", []):
+            used += [sampler["input"], sampler["output"]]
+    views = doc.get("bufferViews", [])
+    for index in sorted(set(used)):
+        accessor = doc["accessors"][index]
+        if "bufferView" in accessor and views[accessor["bufferView"]].get("byteStride"):
+            values = read_accessor(document, index)
+            packed = values.astype(_COMPONENT[accessor["componentType"]])
+            accessor["bufferView"] = _append(document, packed.tobytes())
+            accessor.pop("byteOffset", None)
+
+
+def write(asset: Asset, weights: list[PartWeights]) -> bytes:
+    """The input document as GLB, with new skin weights and, if it had none, a new skin."""
+    source, binding = asset.document
+    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob))
+    _repack_strided_non_vertex_data(document)
+    doc = document.json
+    nodes = doc["nodes"]
+    joint_nodes = list(binding.joint_nodes)
+    if binding.created and -1 in joint_nodes:
+        joint_nodes = _create_joint_nodes(document, asset.skeleton)
+    _, world = _hierarchy(doc)
+    skin_of_node: dict[int, int] = {}
+    if binding.created:
+        deforming = [j for j in range(len(asset.skeleton)) if asset.skeleton.deform[j]]
+        for mesh_node in sorted({part.source[0] for part in asset.parts}):
+            ibm = np.linalg.inv(asset.skeleton.bind[deforming]) @ world[mesh_node]
+            matrices = ibm.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)
+            doc.setdefault("skins", []).append(
+                {
+                    "joints": [joint_nodes[j] for j in deforming],
+                    "inverseBindMatrices": add_accessor(document, matrices, "MAT4"),
+                }
+            )
+            skin_of_node[mesh_node] = len(doc["skins"]) - 1
+            nodes[mesh_node]["skin"] = skin_of_node[mesh_node]
+    written: dict[tuple[int, int, int], dict[str, int]] = {}
+    for part, part_weights in zip(asset.parts, weights, strict=True):
+        mesh_node, mesh, p = part.source
+        skin = doc["skins"][nodes[mesh_node]["skin"]]
+        slot_of = np.zeros(len(asset.skeleton), dtype=np.int64)
+        for slot, node in enumerate(skin["joints"]):
+            if node in joint_nodes:
+                slot_of[joint_nodes.index(node)] = slot
+        primitive = doc["meshes"][mesh]["primitives"][p]
+        attributes = primitive["attributes"]
+        key = (nodes[mesh_node]["skin"], attributes["POSITION"], part_weights.weights.shape[1])
+        if key not in written:
+            written[key] = _weight_accessors(document, part_weights, slot_of)
+        for name in [a for a in attributes if a.startswith(("JOINTS_", "WEIGHTS_"))]:
+            del attributes[name]
+        attributes.update(written[key])
+    return pack_glb(document)

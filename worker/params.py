@@ -1,0 +1,59 @@
+"""SkinParams: the one definition of the skinning parameters.
+
+The CLI flags, the HTTP API schema, the upload page and the worker all read this model; the
+defaults live here and nowhere else.
+"""
+
+from pydantic import BaseModel, ConfigDict, Field
+
+MIN_RESOLUTION = 32
+"""Voxels along the longest axis, lower bound."""
+MAX_RESOLUTION = 512
+"""Voxels along the longest axis, upper bound."""
+
+
+class SkinParams(BaseModel):
+    """How to voxelize, diffuse and turn heat into weights."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    resolution: int = Field(
+        128,
+        ge=MIN_RESOLUTION,
+        le=MAX_RESOLUTION,
+        description="Voxels along the longest axis of the model. Higher resolves thin parts "
+        "and near-touching limbs better, at about 8x the time per doubling.",
+    )
+    sharpness: float = Field(
+        2.0,
+        gt=0,
+        le=16,
+        description="Power applied to each bone's heat before normalizing: 1 keeps the "
+        "diffusion's soft blend, higher values give harder joints.",
+    )
+    bone_sharpness: dict[str, float] = Field(
+        default_factory=dict,
+        description="Per-bone overrides of sharpness, by joint name (e.g. harder fingers).",
+    )
+    max_influences: int = Field(4, ge=1, le=8, description="Most bones that may move one vertex.")
+    min_weight: float = Field(
+        0.01,
+        ge=0,
+        lt=0.5,
+        description="Weights below this are dropped before renormalizing.",
+    )
+    exclude_bones: list[str] = Field(
+        default_factory=list,
+        description="Joint names that receive no weight (IK targets, helpers, roots).",
+    )
+    skeleton_root: str | None = Field(
+        None,
+        description="For a glTF with no skin: the node whose subtree is the skeleton. "
+        "Default: the largest node tree that holds no mesh.",
+    )
+    tolerance: float = Field(
+        1e-4,
+        gt=0,
+        le=1e-1,
+        description="Relative residual at which the heat solve stops.",
+    )

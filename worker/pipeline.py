@@ -1,0 +1,131 @@
+"""skin(asset, params, progress) -> weights: the algorithm, top to bottom.
+
+voxelize all parts into one solid -> rasterize bone filaments -> solve the heat of every bone
+-> sample it at the vertices -> sharpen, cap and normalize.
+"""
+
+import time
+import tracemalloc
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from worker import diffuse, filaments, voxelize, weights
+from worker.asset import Asset, PartWeights
+from worker.errors import InvalidAsset
+from worker.params import SkinParams
+
+Progress = Callable[[str, float], None]
+"""Called with (stage name, fraction of the whole job done in 0..1)."""
+
+STAGES = ("voxelize", "filaments", "diffuse", "weights")
+_STAGE_SHARE = {"voxelize": 0.1, "filaments": 0.05, "diffuse": 0.75, "weights": 0.1}
+
+
+@dataclass
+class SkinResult:
+    """Weights per mesh part, in the asset's part order, plus the report."""
+
+    weights: list[PartWeights]
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+def _no_progress(stage: str, fraction: float) -> None:
+    pass
+
+
+@dataclass
+class _Stages:
+    progress: Progress
+    report: dict[str, Any]
+    done: float = 0.0
+
+    @contextmanager
+    def run(self, name: str) -> Iterator[None]:
+        self.progress(name, self.done)
+        tracing = tracemalloc.is_tracing()
+        if not tracing:
+            tracemalloc.start()
+        tracemalloc.reset_peak()
+        start = time.perf_counter()
+        yield
+        _, peak = tracemalloc.get_traced_memory()
+        if not tracing:
+            tracemalloc.stop()
+        self.report["stages"][name] = {
+            "seconds": round(time.perf_counter() - start, 4),
+            "peak_mib": round(peak / 2**20, 1),
+        }
+        self.done += _STAGE_SHARE[name]
+        self.progress(name, min(self.done, 1.0))
+
+
+def skin(asset: Asset, params: SkinParams, progress: Progress | None = None) -> SkinResult:
+    """Compute skin weights for every part of `asset`.
+
+    Returns
+    -------
+    SkinResult whose weights[i] belongs to asset.parts[i]
+    """
+    skeleton = asset.skeleton
+    names = set(skeleton.names)
+    unknown = sorted((set(params.exclude_bones) | set(params.bone_sharpness)) - names)
+    report: dict[str, Any] = {"resolution": params.resolution, "stages": {}, "warnings": list(asset.warnings)}
+    if unknown:
+        report["warnings"].append(f"unknown bone names ignored: {', '.join(unknown)}")
+    sources = skeleton.deform & ~np.isin(np.array(skeleton.names), params.exclude_bones)
+    if not sources.any():
+        raise InvalidAsset("no deforming bone left: every joint is excluded or an end site")
+    stages = _Stages(progress or _no_progress, report)
+
+    vertices = np.concatenate([p.vertices for p in asset.parts])
+    offsets = np.cumsum([0] + [len(p.vertices) for p in asset.parts[:-1]])
+    faces = np.concatenate([p.faces + o for p, o in zip(asset.parts, offsets, strict=True)])
+    if not len(faces):
+        raise InvalidAsset("the mesh has no triangles")
+
+    with stages.run("voxelize"):
+        grid, solid = voxelize.voxelize(vertices, faces, params.resolution)
+    report["grid"] = list(grid.shape)
+    report["voxel_size"] = grid.voxel_size
+    report["solid_voxels"] = int(solid.sum())
+
+    with stages.run("filaments"):
+        segments, owner = filaments.bone_segments(skeleton, sources)
+        seeds, attached = filaments.seed_voxels(grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3), owner, solid)
+    report["seed_voxels"] = int((seeds >= 0).sum())
+    if len(attached):
+        report["warnings"].append(
+            "bones outside the mesh, bound to its nearest surface: " + ", ".join(skeleton.names[j] for j in attached)
+        )
+
+    with stages.run("diffuse"):
+        index, fields = diffuse.heat(solid, seeds, len(skeleton), params.tolerance)
+
+    with stages.run("weights"):
+        power = np.array([params.bone_sharpness.get(n, params.sharpness) for n in skeleton.names])
+        results, islands = [], 0
+        for part in asset.parts:
+            heat = (weights.sampling_matrix(grid, index, part.vertices) @ fields).toarray()
+            allowed = sources if part.joint_mask is None else sources & part.joint_mask
+            if not allowed.any():
+                raise InvalidAsset(f"mesh part {part.name!r} may bind to no deforming bone")
+            scores = weights.sharpen(heat, power) * allowed
+            cold = scores.sum(axis=1) <= 0
+            if cold.any():
+                mine = allowed[owner]
+                scores[cold] = weights.nearest_bone_fallback(
+                    part.vertices[cold], segments[mine], owner[mine], len(skeleton)
+                )
+                islands += int(cold.sum())
+            results.append(weights.select(scores, params.max_influences, params.min_weight))
+    report["island_vertices"] = islands
+    if islands:
+        report["warnings"].append(f"{islands} vertices lie on parts no heat reaches; bound to the nearest bone")
+    report["vertices"] = len(vertices)
+    report["triangles"] = len(faces)
+    report["joints"] = len(skeleton)
+    return SkinResult(results, report)
