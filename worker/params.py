@@ -4,6 +4,8 @@ The CLI flags, the HTTP API schema, the upload page and the worker all read this
 defaults live here and nowhere else.
 """
 
+from typing import Annotated
+
 from pydantic import BaseModel, ConfigDict, Field
 
 MIN_RESOLUTION = 32
@@ -25,13 +27,13 @@ class SkinParams(BaseModel):
         "and near-touching limbs better, at about 8x the time per doubling.",
     )
     sharpness: float = Field(
-        2.0,
+        4.0,
         gt=0,
         le=16,
         description="Power applied to each bone's heat before normalizing: 1 keeps the "
         "diffusion's soft blend, higher values give harder joints.",
     )
-    bone_sharpness: dict[str, float] = Field(
+    bone_sharpness: dict[str, Annotated[float, Field(gt=0, le=16)]] = Field(
         default_factory=dict,
         description="Per-bone overrides of sharpness, by joint name (e.g. harder fingers).",
     )
