@@ -144,40 +144,20 @@ def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -
     bone_of[seed_rows] = seeds[seeds >= 0]
     owner = nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
     near = neighbourhoods(adjacency, owner, n_bones)
+    # Solid neighbours outside a field's neighbourhood count in the degree: held at 0 there.
+    laplacian = (sp.diags(np.diff(adjacency.indptr).astype(np.float64)) - adjacency).tocsr()
 
-    # One unknown per (free voxel, bone whose neighbourhood holds it).
-    voxel, bone = np.nonzero(near[:, owner[owner >= 0]].T)
-    voxel = np.flatnonzero(owner >= 0)[voxel]
-    free = bone_of[voxel] < 0
-    voxel, bone = voxel[free], bone[free]
-    key = voxel * n_bones + bone
-    order = np.argsort(key)
-    voxel, bone, key = voxel[order], bone[order], key[order]
-
-    degree = np.diff(adjacency.indptr).astype(np.float64)
-    # Edge (v -> w) inside field `bone` of v: couples unknowns, or brings in w's fixed value.
-    per_unknown = degree[voxel].astype(np.int64)
-    src = np.repeat(np.arange(len(voxel)), per_unknown)
-    starts = adjacency.indptr[voxel]
-    offsets = np.arange(len(src)) - np.repeat(np.cumsum(per_unknown) - per_unknown, per_unknown)
-    w = adjacency.indices[np.repeat(starts, per_unknown) + offsets]
-    w_key = w * n_bones + bone[src]
-    pos = np.searchsorted(key, w_key).clip(0, len(key) - 1)
-    coupled = key[pos] == w_key
-    hot = bone_of[w] == bone[src]
-
-    matrix = sp.coo_matrix(
-        (
-            np.concatenate([degree[voxel], -np.ones(coupled.sum())]),
-            (
-                np.concatenate([np.arange(len(voxel)), src[coupled]]),
-                np.concatenate([np.arange(len(voxel)), pos[coupled]]),
-            ),
-        ),
-        shape=(len(voxel), len(voxel)),
-    ).tocsr()
-    rhs = np.bincount(src[hot], minlength=len(voxel)).astype(np.float64)
-    values = solve(matrix, rhs, tolerance) if len(voxel) else np.zeros(0)
+    blocks, rhs, unknown_voxel, unknown_bone = [], [], [], []
+    for bone in np.unique(bone_of[seed_rows]):
+        region = np.isin(owner, np.flatnonzero(near[bone]))
+        free = np.flatnonzero(region & (bone_of < 0))
+        hot = np.flatnonzero(bone_of == bone)
+        blocks.append(laplacian[free][:, free])
+        rhs.append(np.asarray(adjacency[free][:, hot].sum(axis=1)).ravel())
+        unknown_voxel.append(free)
+        unknown_bone.append(np.full(len(free), bone))
+    voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
+    values = solve(sp.block_diag(blocks, format="csr"), np.concatenate(rhs), tolerance) if len(voxel) else voxel
 
     fixed = seed_rows
     rows = np.concatenate([voxel, fixed])

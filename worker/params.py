@@ -27,7 +27,7 @@ class SkinParams(BaseModel):
         "and near-touching limbs better, at about 8x the time per doubling.",
     )
     sharpness: float = Field(
-        4.0,
+        6.0,
         gt=0,
         le=16,
         description="Power applied to each bone's heat before normalizing: 1 keeps the "
@@ -54,7 +54,7 @@ class SkinParams(BaseModel):
         "Default: the largest node tree that holds no mesh.",
     )
     tolerance: float = Field(
-        1e-4,
+        1e-3,
         gt=0,
         le=1e-1,
         description="Relative residual at which the heat solve stops.",
