@@ -7,7 +7,7 @@ import trimesh
 from bench.models import densify
 from tests import synthetic
 from worker import pipeline
-from worker.errors import InvalidAsset
+from worker.errors import InvalidAsset, LimitExceeded
 from worker.params import SkinParams
 
 PARAMS = SkinParams(resolution=64)
@@ -152,3 +152,10 @@ def test_report_has_times_memory_and_counts():
     assert report["solid_voxels"] > 0 and report["resolution"] == 64
     assert progress[-1] == ("weights", 1.0)
     assert [f for _, f in progress] == sorted(f for _, f in progress)
+
+
+def test_joint_count_over_the_limit_is_refused_before_any_work():
+    joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.01 * i)) for i in range(pipeline.MAX_JOINTS + 1)]
+    meshes, _ = synthetic.two_legged_figure()
+    with pytest.raises(LimitExceeded, match="joints"):
+        pipeline.skin(synthetic.as_asset(meshes, synthetic.skeleton(joints)), PARAMS)

@@ -37,8 +37,7 @@ def skin_files(
     fmt = fmt or formats.output_formats(asset)[0]
     if fmt not in formats.OUTPUT_FORMATS:
         raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {fmt!r}")
-    if fmt not in formats.output_formats(asset):
-        formats.write(asset, [], fmt)
+    formats.check_output(asset, fmt)
     capped = fmt == "smd" and params.max_influences > formats.smd.MAX_LINKS
     if capped:
         params = params.model_copy(update={"max_influences": formats.smd.MAX_LINKS})

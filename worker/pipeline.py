@@ -15,12 +15,14 @@ import numpy as np
 
 from worker import diffuse, filaments, voxelize, weights
 from worker.asset import Asset, PartWeights
-from worker.errors import InvalidAsset
+from worker.errors import InvalidAsset, LimitExceeded
 from worker.params import SkinParams
 
 Progress = Callable[[str, float], None]
 """Called with (stage name, fraction of the whole job done in 0..1)."""
 
+MAX_JOINTS = 1024
+"""Joints per skeleton; the heat system grows with every bone's neighbourhood."""
 STAGES = ("voxelize", "filaments", "diffuse", "weights")
 _STAGE_SHARE = {"voxelize": 0.1, "filaments": 0.05, "diffuse": 0.75, "weights": 0.1}
 
@@ -71,6 +73,8 @@ def skin(asset: Asset, params: SkinParams, progress: Progress | None = None) -> 
     SkinResult whose weights[i] belongs to asset.parts[i]
     """
     skeleton = asset.skeleton
+    if len(skeleton) > MAX_JOINTS:
+        raise LimitExceeded(f"the skeleton has {len(skeleton)} joints; at most {MAX_JOINTS} are supported")
     names = set(skeleton.names)
     unknown = sorted((set(params.exclude_bones) | set(params.bone_sharpness)) - names)
     report: dict[str, Any] = {"resolution": params.resolution, "stages": {}, "warnings": list(asset.warnings)}

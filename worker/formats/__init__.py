@@ -108,10 +108,15 @@ def to_json(asset: Asset, weights: list[PartWeights]) -> bytes:
     return json.dumps({"joints": list(names), "parts": parts}).encode()
 
 
-def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
-    """The skinned asset in `fmt` ("glb", "smd" or "json")."""
+def check_output(asset: Asset, fmt: str) -> None:
+    """Raise UnsupportedFormat unless `asset` can be written as `fmt`."""
     if fmt not in output_formats(asset):
         raise UnsupportedFormat(f"this asset cannot be written as {fmt}; it can be: {', '.join(output_formats(asset))}")
+
+
+def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
+    """The skinned asset in `fmt` ("glb", "smd" or "json")."""
+    check_output(asset, fmt)
     if fmt == "glb":
         return gltf.write(asset, weights)
     if fmt == "smd":
@@ -119,4 +124,4 @@ def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
     return to_json(asset, weights)
 
 
-__all__ = ["OUTPUT_FORMATS", "detect", "output_formats", "read_asset", "read_skeleton", "write"]
+__all__ = ["OUTPUT_FORMATS", "check_output", "detect", "output_formats", "read_asset", "read_skeleton", "write"]

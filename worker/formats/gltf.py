@@ -358,13 +358,7 @@ def _skeleton_nodes(doc: dict[str, Any], parent: np.ndarray, joints: list[int]) 
             if child not in chosen and "mesh" not in nodes[child]:
                 chosen.add(child)
 
-    def depth(i: int) -> int:
-        d = 0
-        while parent[i] >= 0:
-            i, d = int(parent[i]), d + 1
-        return d
-
-    return sorted(chosen, key=lambda i: (depth(i), i))
+    return sorted(chosen, key=lambda i: (_depth(parent, i), i))
 
 
 def _skinned(document: Document, parent: np.ndarray, world: np.ndarray) -> Asset:
@@ -597,7 +591,6 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
     if binding.created and -1 in joint_nodes:
         joint_nodes = _create_joint_nodes(document, asset.skeleton)
     _, world = _hierarchy(doc)
-    skin_of_node: dict[int, int] = {}
     if binding.created:
         deforming = [j for j in range(len(asset.skeleton)) if asset.skeleton.deform[j]]
         for mesh_node in sorted({part.source[0] for part in asset.parts}):
@@ -609,8 +602,7 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
                     "inverseBindMatrices": add_accessor(document, matrices, "MAT4"),
                 }
             )
-            skin_of_node[mesh_node] = len(doc["skins"]) - 1
-            nodes[mesh_node]["skin"] = skin_of_node[mesh_node]
+            nodes[mesh_node]["skin"] = len(doc["skins"]) - 1
     written: dict[tuple[int, int, int], dict[str, int]] = {}
     for part, part_weights in zip(asset.parts, weights, strict=True):
         mesh_node, mesh, p = part.source
