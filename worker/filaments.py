@@ -5,7 +5,7 @@ from scipy import ndimage
 
 from worker.asset import Skeleton
 
-LEAF_LENGTH_RATIO = 0.5
+LEAF_LENGTH_RATIO = 1.0
 """A true leaf's segment, as a fraction of its parent's segment length."""
 SAMPLES_PER_VOXEL = 4
 """Points per voxel length when rasterizing a segment."""
