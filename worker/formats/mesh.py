@@ -2,8 +2,6 @@
 
 import io
 
-import trimesh
-
 from worker.errors import InvalidAsset
 
 MESH_TYPES = ("obj", "ply", "stl", "off")
@@ -11,6 +9,8 @@ MESH_TYPES = ("obj", "ply", "stl", "off")
 
 def to_glb(data: bytes, file_type: str) -> bytes:
     """Load a mesh file, keeping vertex order, UVs and materials, and export it as GLB bytes."""
+    import trimesh  # a third of a second to import, and only plain meshes need it
+
     try:
         scene = trimesh.load(io.BytesIO(data), file_type=file_type, process=False, force="scene")
     except Exception as exc:  # trimesh raises many unrelated types for bad files
