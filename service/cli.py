@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -82,6 +83,70 @@ def cmd_schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+    from redis import Redis
+
+    from service import embedded
+    from service.app import create_app
+    from service.settings import Settings
+
+    settings = Settings()
+    redis_process = None
+    if settings.redis_url is None:
+        redis_process, url = embedded.start_redis(settings.data_dir / "redis")
+        settings = settings.model_copy(update={"redis_url": url})
+    count = args.workers if args.workers is not None else (os.cpu_count() or 1) if redis_process else 0
+    workers = embedded.start_workers(count, embedded.worker_env(settings))
+    try:
+        print(
+            f"heatskin: http://{args.host}:{args.port} with {count} worker(s), data in {settings.data_dir}",
+            file=sys.stderr,
+        )
+        uvicorn.run(
+            create_app(settings, Redis.from_url(settings.redis_url)),
+            host=args.host,
+            port=args.port,
+            log_level="warning",
+        )
+    finally:
+        embedded.stop(workers)
+        if redis_process is not None:
+            embedded.stop([redis_process])
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    from redis import Redis
+    from rq import Worker
+
+    from service import queue
+    from service.settings import Settings
+
+    settings = Settings()
+    redis = Redis.from_url(settings.redis_url or "redis://127.0.0.1:6379/0")
+    worker = Worker(queue.queues(redis), connection=redis, serializer=queue.JSONSerializer, job_monitoring_interval=5)
+    worker.work(burst=args.burst, logging_level="WARNING")
+    return 0
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from service import embedded, keys
+    from service.settings import Settings
+
+    with embedded.connection(Settings()) as redis:
+        if args.action == "add":
+            if not args.name:
+                raise HeatskinError("give the key a name: heatskin keys add NAME")
+            print(keys.add(redis, args.name))
+            print("keep it now: only its hash is stored", file=sys.stderr)
+        elif args.action == "list":
+            print("\n".join(keys.names(redis)))
+        elif not keys.revoke(redis, args.name):
+            raise HeatskinError(f"no key named {args.name!r}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="heatskin", description="Automatic skin weights by volumetric heat diffusion."
@@ -105,6 +170,23 @@ def build_parser() -> argparse.ArgumentParser:
     skin.add_argument("--exclude-bones", help="comma-separated: " + (fields["exclude_bones"].description or ""))
     skin.add_argument("--skeleton-root", help=fields["skeleton_root"].description)
     skin.set_defaults(run=cmd_skin)
+
+    serve = commands.add_parser(
+        "serve", help="run the HTTP service (with a private Redis and workers when no REDIS_URL)"
+    )
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--workers", type=int, help="worker processes (default: one per core when embedded, else 0)")
+    serve.set_defaults(run=cmd_serve)
+
+    worker = commands.add_parser("worker", help="run a worker on HEATSKIN_REDIS_URL's queues")
+    worker.add_argument("--burst", action="store_true", help="exit when the queues are empty")
+    worker.set_defaults(run=cmd_worker)
+
+    keys_cmd = commands.add_parser("keys", help="manage API keys")
+    keys_cmd.add_argument("action", choices=("add", "list", "revoke"))
+    keys_cmd.add_argument("name", nargs="?", default="")
+    keys_cmd.set_defaults(run=cmd_keys)
 
     schema = commands.add_parser("schema", help="print a JSON Schema: the skeleton format or the parameters")
     schema.add_argument("what", choices=("skeleton", "params"))

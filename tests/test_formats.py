@@ -59,7 +59,7 @@ def test_shared_model_round_trip_keeps_everything_but_the_weights(path, validato
 def test_smd_round_trip_caps_links_at_three(shared_models):
     cesium = next(p for p in shared_models if p.stem == "CesiumMan")
     first = skin_files((cesium.name, cesium.read_bytes()), FAST, "smd")
-    assert any("max_influences forced to 3" in w for w in first.report["warnings"])
+    assert any("capped at 3" in w for w in first.report["warnings"])
     asset = smd.read(first.data)
     assert len(asset.skeleton) == 19
     again = skin_files(("cesium.smd", first.data), FAST)

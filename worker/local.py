@@ -9,6 +9,8 @@ from worker.errors import UnsupportedFormat
 from worker.params import SkinParams
 from worker.pipeline import Progress
 
+SMD_CAP_WARNING = "influences capped at 3 in the SMD: studiomdl takes at most 3 links per vertex"
+
 
 @dataclass
 class Outcome:
@@ -38,15 +40,12 @@ def skin_files(
     if fmt not in formats.OUTPUT_FORMATS:
         raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {fmt!r}")
     formats.check_output(asset, fmt)
-    capped = fmt == "smd" and params.max_influences > formats.smd.MAX_LINKS
-    if capped:
-        params = params.model_copy(update={"max_influences": formats.smd.MAX_LINKS})
     result = pipeline.skin(asset, params, progress)
     written = time.perf_counter()
     data = formats.write(asset, result.weights, fmt)
     report = result.report
-    if capped:
-        report["warnings"].append("max_influences forced to 3: SMD holds at most 3 links per vertex")
+    if fmt == "smd" and params.max_influences > formats.smd.MAX_LINKS:
+        report["warnings"].append(SMD_CAP_WARNING)
     report["stages"] = {"load": {"seconds": round(loaded - start, 4)}, **report["stages"]}
     report["stages"]["write"] = {"seconds": round(time.perf_counter() - written, 4)}
     report["engine_seconds"] = round(time.perf_counter() - start, 4)

@@ -49,6 +49,21 @@ def detect(filename: str, data: bytes) -> str:
     )
 
 
+def check_upload(filename: str, data: bytes, role: str) -> str:
+    """Cheap checks an upload must pass before it is queued: a known format for its role, and
+    for glTF a readable container whose accessors all stay inside their data. Returns the kind.
+    """
+    kind = detect(filename, data)
+    allowed = MESH_FORMATS if role == "mesh" else SKELETON_FORMATS
+    if kind not in allowed:
+        raise UnsupportedFormat(f"{filename} looks like a {kind} file, which is not a {role} Heatskin reads")
+    if kind == "gltf":
+        document = gltf.load_document(data)
+        for index in range(len(document.json.get("accessors", []))):
+            gltf.read_accessor(document, index)
+    return kind
+
+
 def read_skeleton(filename: str, data: bytes) -> Skeleton:
     """A skeleton file (BVH, SMD nodes + frame 0, or the JSON skeleton format)."""
     kind = detect(filename, data)
@@ -108,6 +123,14 @@ def to_json(asset: Asset, weights: list[PartWeights]) -> bytes:
     return json.dumps({"joints": list(names), "parts": parts}).encode()
 
 
+def cap_influences(weights: PartWeights, most: int) -> PartWeights:
+    """Keep the `most` strongest influences of each vertex (columns are sorted) and renormalize."""
+    if weights.weights.shape[1] <= most:
+        return weights
+    kept = weights.weights[:, :most]
+    return PartWeights(weights.joints[:, :most], kept / kept.sum(axis=1, keepdims=True))
+
+
 def check_output(asset: Asset, fmt: str) -> None:
     """Raise UnsupportedFormat unless `asset` can be written as `fmt`."""
     if fmt not in output_formats(asset):
@@ -120,7 +143,7 @@ def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
     if fmt == "glb":
         return gltf.write(asset, weights)
     if fmt == "smd":
-        return smd.write(asset, weights)
+        return smd.write(asset, [cap_influences(w, smd.MAX_LINKS) for w in weights])
     return to_json(asset, weights)
 
 

@@ -1,0 +1,84 @@
+"""create_app(settings): the FastAPI application, built from its arguments."""
+
+import asyncio
+import contextlib
+import logging
+from collections.abc import AsyncIterator
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from redis import Redis
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service import queue
+from service.errors import RateLimited
+from service.limits import BodySizeLimit, too_large_error
+from service.routes import batches, health, jobs
+from service.settings import Settings
+from service.storage import LocalStore
+from worker.errors import HeatskinError
+
+log = logging.getLogger("heatskin")
+
+
+def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+async def _janitor(app: FastAPI) -> None:
+    """Retry or fail jobs of dead workers, and remove expired uploads and results."""
+    settings: Settings = app.state.settings
+    while True:
+        try:
+            await asyncio.to_thread(queue.sweep_dead_workers, app.state.redis)
+            for prefix in ("results", "uploads"):
+                await asyncio.to_thread(app.state.store.remove_older_than, prefix, settings.result_ttl_s)
+        except Exception:  # the sweep must outlive a passing Redis or disk error
+            log.exception("cleanup sweep failed")
+        await asyncio.sleep(settings.cleanup_interval_s)
+
+
+def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
+    """The HTTP API over `redis` (default: settings.redis_url) and the blob store in the data dir."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        task = asyncio.create_task(_janitor(app))
+        yield
+        task.cancel()
+
+    app = FastAPI(
+        title="Heatskin",
+        version="0.1.0",
+        lifespan=lifespan,
+        description="Automatic skin weights by volumetric heat diffusion.",
+    )
+    app.state.settings = settings
+    app.state.redis = redis or Redis.from_url(settings.redis_url or "redis://127.0.0.1:6379/0")
+    app.state.store = LocalStore(settings.data_dir / "blobs")
+    for router in (jobs.router, batches.router, health.router):
+        app.include_router(router)
+
+    @app.exception_handler(HeatskinError)
+    async def heatskin_error(request: Request, exc: HeatskinError) -> JSONResponse:
+        headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, RateLimited) else None
+        status = exc.http_status if 400 <= exc.http_status < 500 else 422
+        return error_response(status, exc.code, exc.message, headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        return error_response(422, "invalid_request", f"{where}: {first['msg']}")
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        return error_response(exc.status_code, "http_error", str(exc.detail))
+
+    async def too_large(scope, receive, send) -> None:
+        error = too_large_error(scope["heatskin.too_large"])
+        await error_response(413, error.code, error.message)(scope, receive, send)
+
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes, on_too_large=too_large)
+    return app

@@ -1,0 +1,135 @@
+"""/v1/batches: many assets with shared parameters, for studios (an API key is required)."""
+
+import io
+import json
+import time
+import uuid
+import zipfile
+from collections import Counter
+from pathlib import PurePath
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response
+from starlette.datastructures import UploadFile
+
+from service import queue
+from service.deps import KeyedClientDep, RedisDep, SettingsDep, StoreDep
+from service.errors import BadRequest, NotFound
+from service.limits import check_rate
+from service.storage import result_key
+from service.submit import create_job, parse_params
+from worker import formats
+from worker.errors import HeatskinError
+
+router = APIRouter(prefix="/v1/batches", tags=["batches"])
+BATCH_KEY = "heatskin:batch:{}"
+MAX_ZIP_ENTRIES = 1000
+
+
+def _pair_inputs(files: list[tuple[str, bytes]]) -> list[tuple[tuple[str, bytes], tuple[str, bytes] | None]]:
+    """Meshes, each with the skeleton file of the same stem if there is one."""
+    kinds = {name: formats.detect(name, data) for name, data in files}
+    skeletons = {PurePath(n).stem: (n, d) for n, d in files if kinds[n] in ("bvh", "skeleton_json")}
+    meshes = [(n, d) for n, d in files if kinds[n] not in ("bvh", "skeleton_json")]
+    if not meshes:
+        raise BadRequest("the batch holds no mesh files")
+    return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes]
+
+
+def _unzip(data: bytes) -> list[tuple[str, bytes]]:
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except zipfile.BadZipFile as exc:
+        raise BadRequest(f"the .zip cannot be read: {exc}") from exc
+    entries = [i for i in archive.infolist() if not i.is_dir() and not PurePath(i.filename).name.startswith(".")]
+    if len(entries) > MAX_ZIP_ENTRIES:
+        raise BadRequest(f"the .zip holds {len(entries)} files; at most {MAX_ZIP_ENTRIES}")
+    return [(PurePath(i.filename).name, archive.read(i)) for i in entries]
+
+
+@router.post("", status_code=202, summary="Submit many meshes (multipart 'mesh' parts, or one .zip)")
+async def submit(
+    request: Request, redis: RedisDep, store: StoreDep, settings: SettingsDep, client: KeyedClientDep
+) -> JSONResponse:
+    check_rate(redis, client, settings.rate_limit_per_minute)
+    form = await request.form(max_part_size=settings.max_upload_bytes)
+    uploads = [f for key in ("mesh", "skeleton") for f in form.getlist(key) if isinstance(f, UploadFile)]
+    files = [(PurePath(f.filename or "upload").name, await f.read()) for f in uploads]
+    if len(files) == 1 and files[0][0].lower().endswith(".zip"):
+        files = _unzip(files[0][1])
+    if not files:
+        raise BadRequest("send 'mesh' file parts, or one .zip of assets")
+    params_field = form.get("params")
+    params = parse_params(params_field if isinstance(params_field, str) else None)
+    batch_id = uuid.uuid4().hex
+    entries = []
+    for mesh, skeleton in _pair_inputs(files):
+        try:
+            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id)
+            entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
+        except HeatskinError as exc:
+            entries.append({"input": mesh[0], "job_id": None, "error": {"code": exc.code, "message": exc.message}})
+    redis.set(BATCH_KEY.format(batch_id), json.dumps({"id": batch_id, "created_at": time.time(), "entries": entries}))
+    body = {
+        "id": batch_id,
+        "jobs": entries,
+        "links": {"self": f"/v1/batches/{batch_id}", "result": f"/v1/batches/{batch_id}/result"},
+    }
+    return JSONResponse(body, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
+
+
+def _batch(redis: RedisDep, batch_id: str) -> dict:
+    raw = redis.get(BATCH_KEY.format(batch_id))
+    if raw is None:
+        raise NotFound(f"no batch with id {batch_id!r}")
+    return json.loads(raw)
+
+
+def _statuses(redis: RedisDep, batch: dict) -> list[dict]:
+    out = []
+    for entry in batch["entries"]:
+        record = queue.load_record(redis, entry["job_id"]) if entry["job_id"] else None
+        view = queue.view(redis, record) if record else None
+        out.append(
+            entry
+            | {
+                "status": view.status if view else "failed",
+                "error": (view.error.model_dump() if view and view.error else entry["error"]),
+                "formats": view.formats if view else [],
+            }
+        )
+    return out
+
+
+@router.get("/{batch_id}", summary="Counts by status and each job's status")
+def get_batch(batch_id: str, redis: RedisDep, client: KeyedClientDep) -> dict:
+    jobs = _statuses(redis, _batch(redis, batch_id))
+    return {"id": batch_id, "counts": dict(Counter(j["status"] for j in jobs)), "jobs": jobs}
+
+
+@router.get("/{batch_id}/result", summary="A zip of every succeeded result plus manifest.json")
+def batch_result(batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep) -> Response:
+    jobs = _statuses(redis, _batch(redis, batch_id))
+    buffer = io.BytesIO()
+    manifest = []
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        for job in jobs:
+            output = None
+            if job["status"] == "succeeded" and store.exists(result_key(job["job_id"], job["formats"][0])):
+                output = f"{PurePath(job['input']).stem}.skinned.{job['formats'][0]}"
+                archive.writestr(output, store.get(result_key(job["job_id"], job["formats"][0])))
+            manifest.append(
+                {
+                    "input": job["input"],
+                    "job_id": job["job_id"],
+                    "status": job["status"],
+                    "error": job["error"],
+                    "output": output,
+                }
+            )
+        archive.writestr("manifest.json", json.dumps(manifest, indent=2))
+    return Response(
+        buffer.getvalue(),
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="batch-{batch_id}.zip"'},
+    )

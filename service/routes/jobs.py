@@ -1,0 +1,136 @@
+"""/v1/jobs: submit, look up, follow, download, cancel."""
+
+import asyncio
+import time
+from pathlib import PurePath
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request
+from fastapi.responses import JSONResponse, Response, StreamingResponse
+from starlette.datastructures import UploadFile
+
+from service import queue
+from service.deps import ClientDep, RedisDep, SettingsDep, StoreDep
+from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
+from service.limits import check_rate
+from service.storage import result_key
+from service.submit import create_job, describe, idempotent, parse_params
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+EVENT_POLL_S = 0.5
+MEDIA_TYPES = {"glb": "model/gltf-binary", "smd": "text/plain", "json": "application/json"}
+
+
+def _record(redis: RedisDep, job_id: str) -> dict:
+    record = queue.load_record(redis, job_id)
+    if record is None:
+        raise NotFound(f"no job with id {job_id!r}")
+    return record
+
+
+def _accepted(record: dict) -> JSONResponse:
+    return JSONResponse(describe(record), status_code=202, headers={"Location": f"/v1/jobs/{record['id']}"})
+
+
+@router.post("", status_code=202, summary="Skin an uploaded mesh (multipart, or a raw body with ?filename=)")
+async def submit(
+    request: Request,
+    redis: RedisDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    client: ClientDep,
+    idempotency_key: Annotated[str | None, Header()] = None,
+    filename: Annotated[str | None, Query(description="name of a raw-body upload, e.g. knight.glb")] = None,
+    params_query: Annotated[str | None, Query(alias="params", description="SkinParams as JSON (raw uploads)")] = None,
+) -> JSONResponse:
+    check_rate(redis, client, settings.rate_limit_per_minute)
+    existing = idempotent(redis, client, idempotency_key)
+    if existing and (record := queue.load_record(redis, existing)):
+        return _accepted(record)
+    content_type = request.headers.get("content-type", "")
+    if content_type.startswith("multipart/form-data"):
+        form = await request.form(max_part_size=settings.max_upload_bytes)
+        mesh, skeleton = form.get("mesh"), form.get("skeleton")
+        unknown = set(form.keys()) - {"mesh", "skeleton", "params"}
+        if unknown:
+            raise BadRequest(f"unknown form fields: {', '.join(sorted(unknown))} (expected mesh, skeleton, params)")
+        if not isinstance(mesh, UploadFile):
+            raise BadRequest("the form has no 'mesh' file")
+        mesh_file = (PurePath(mesh.filename or "upload").name, await mesh.read())
+        skeleton_file = (
+            (PurePath(skeleton.filename or "skeleton").name, await skeleton.read())
+            if isinstance(skeleton, UploadFile)
+            else None
+        )
+        params = parse_params(form.get("params") if isinstance(form.get("params"), str) else None)
+    else:
+        if not filename:
+            raise BadRequest("send multipart/form-data with a 'mesh' file, or a raw body with ?filename=NAME")
+        mesh_file, skeleton_file = (PurePath(filename).name, await request.body()), None
+        params = parse_params(params_query)
+    record = await asyncio.to_thread(create_job, redis, store, settings, mesh_file, skeleton_file, params)
+    idempotent(redis, client, idempotency_key, record["id"])
+    return _accepted(record)
+
+
+@router.get("/{job_id}", response_model=queue.JobView, summary="Status, progress and report of a job")
+def get_job(job_id: str, redis: RedisDep) -> queue.JobView:
+    return queue.view(redis, _record(redis, job_id))
+
+
+@router.get("/{job_id}/events", summary="Server-Sent Events with status and progress until the job ends")
+async def events(job_id: str, redis: RedisDep) -> StreamingResponse:
+    record = _record(redis, job_id)
+
+    async def stream():
+        last = None
+        while True:
+            view = queue.view(redis, queue.load_record(redis, job_id) or record)
+            payload = view.model_dump_json(include={"id", "status", "progress", "stage", "queue_position", "error"})
+            if payload != last:
+                yield f"event: status\ndata: {payload}\n\n"
+                last = payload
+            if view.status in ("succeeded", "failed", "canceled"):
+                return
+            await asyncio.sleep(EVENT_POLL_S)
+
+    return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
+
+
+@router.get("/{job_id}/result", summary="Download the skinned asset")
+def result(
+    job_id: str,
+    redis: RedisDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    format: Annotated[str | None, Query(pattern="^(glb|smd|json)$")] = None,
+) -> Response:
+    record = _record(redis, job_id)
+    view = queue.view(redis, record)
+    if view.error and view.error.code == "expired":
+        raise Gone(view.error.message)
+    if view.status == "failed":
+        raise Conflict(f"the job failed, there is no result: {view.error.message if view.error else 'unknown error'}")
+    if view.status != "succeeded":
+        raise Conflict(f"the job is {view.status}; the result is ready when it has succeeded")
+    fmt = format or (view.formats[0] if view.formats else "glb")
+    if fmt not in view.formats:
+        raise Unprocessable(f"this asset cannot be written as {fmt}; it can be: {', '.join(view.formats)}")
+    finished = view.finished_at or record["created_at"]
+    if time.time() > finished + settings.result_ttl_s or not store.exists(result_key(job_id, fmt)):
+        raise Gone("the result has expired and was removed; submit the file again")
+    stem = PurePath(record["inputs"]["mesh"]).stem
+    return Response(
+        store.get(result_key(job_id, fmt)),
+        media_type=MEDIA_TYPES[fmt],
+        headers={"Content-Disposition": f'attachment; filename="{stem}.skinned.{fmt}"'},
+    )
+
+
+@router.delete("/{job_id}", response_model=queue.JobView, summary="Cancel a queued or running job")
+def delete(job_id: str, redis: RedisDep) -> queue.JobView:
+    record = _record(redis, job_id)
+    if queue.view(redis, record).status in ("succeeded", "failed", "canceled"):
+        return queue.view(redis, record)
+    queue.cancel(redis, record)
+    return queue.view(redis, _record(redis, job_id))

@@ -1,0 +1,50 @@
+"""Settings: one typed class read from HEATSKIN_* environment variables."""
+
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from worker.params import MAX_RESOLUTION
+
+
+class Settings(BaseSettings):
+    """Every operational knob, with its unit in the name. Built explicitly: no global instance."""
+
+    model_config = SettingsConfigDict(env_prefix="HEATSKIN_", extra="ignore")
+
+    redis_url: str | None = Field(None, description="Redis to use; none starts a private one (embedded mode).")
+    data_dir: Path = Field(Path("heatskin-data"), description="Uploads, results and the embedded Redis live here.")
+    max_upload_mb: int = Field(64, ge=1, le=2048, description="Largest request body accepted, in MiB.")
+    result_ttl_hours: float = Field(24, gt=0, le=24 * 90, description="How long results are kept.")
+    require_api_key: bool = Field(False, description="Single jobs need an X-API-Key too (batches always do).")
+    api_key_hashes: list[str] = Field(default_factory=list, description="SHA-256 hex digests of accepted keys.")
+    rate_limit_per_minute: int = Field(60, ge=1, description="Job submissions per key (or IP) per minute.")
+    max_vertices: int = Field(2_000_000, ge=1, description="Vertices per job, checked before voxelizing.")
+    max_triangles: int = Field(4_000_000, ge=1, description="Triangles per job.")
+    max_joints: int = Field(1024, ge=1, description="Joints per skeleton.")
+    max_resolution: int = Field(
+        MAX_RESOLUTION, ge=32, le=MAX_RESOLUTION, description="Highest resolution a job may ask."
+    )
+    job_timeout_s: int = Field(600, ge=10, description="Job time limit at resolution 128; scales with resolution^3.")
+    cleanup_interval_s: float = Field(10, gt=0, description="How often expired results and dead jobs are swept.")
+
+    @field_validator("api_key_hashes")
+    @classmethod
+    def _hex_digests(cls, value: list[str]) -> list[str]:
+        for digest in value:
+            if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest.lower()):
+                raise ValueError("api_key_hashes must be SHA-256 hex digests (64 hex characters), not keys")
+        return [d.lower() for d in value]
+
+    @property
+    def max_upload_bytes(self) -> int:
+        return self.max_upload_mb * 2**20
+
+    @property
+    def result_ttl_s(self) -> int:
+        return int(self.result_ttl_hours * 3600)
+
+    def timeout_for(self, resolution: int) -> int:
+        """Job timeout in seconds for a resolution."""
+        return int(self.job_timeout_s * max(1.0, (resolution / 128) ** 3))

@@ -1,0 +1,113 @@
+"""Accepting an upload: check it, store it, answer from the content cache, or queue it."""
+
+import hashlib
+import time
+from typing import Any
+
+from pydantic import ValidationError
+from redis import Redis
+
+from service import queue
+from service.errors import Unprocessable
+from service.settings import Settings
+from service.storage import BlobStore, upload_key
+from worker import formats
+from worker.params import SkinParams
+
+CACHE_KEY = "heatskin:cache:{}"
+IDEMPOTENCY_KEY = "heatskin:idempotency:{}:{}"
+IDEMPOTENCY_TTL_S = 24 * 3600
+
+
+def parse_params(text: str | None) -> SkinParams:
+    """SkinParams from a JSON object; a 422 names the first bad field."""
+    try:
+        return SkinParams.model_validate_json(text or "{}")
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "params"
+        raise Unprocessable(f"params.{where}: {first['msg']}") from exc
+
+
+def content_hash(mesh: tuple[str, bytes], skeleton: tuple[str, bytes] | None, params: SkinParams) -> str:
+    digest = hashlib.sha256()
+    for part in (mesh, skeleton):
+        if part is not None:
+            digest.update(part[1])
+            digest.update(b"\0")
+    digest.update(params.model_dump_json().encode())
+    return digest.hexdigest()
+
+
+def create_job(
+    redis: Redis,
+    store: BlobStore,
+    settings: Settings,
+    mesh: tuple[str, bytes],
+    skeleton: tuple[str, bytes] | None,
+    params: SkinParams,
+    batch_id: str | None = None,
+) -> dict[str, Any]:
+    """Store and queue one skinning job (or copy a cached result); returns its record."""
+    formats.check_upload(*mesh, role="mesh")
+    if skeleton is not None:
+        formats.check_upload(*skeleton, role="skeleton")
+    if params.resolution > settings.max_resolution:
+        raise Unprocessable(
+            f"params.resolution: at most {settings.max_resolution} on this service, got {params.resolution}"
+        )
+    record: dict[str, Any] = {
+        "id": queue.new_id(),
+        "created_at": time.time(),
+        "inputs": {"mesh": mesh[0]} | ({"skeleton": skeleton[0]} if skeleton else {}),
+        "params": params.model_dump(),
+        "batch_id": batch_id,
+        "content_hash": content_hash(mesh, skeleton, params),
+    }
+    cached_id = redis.get(CACHE_KEY.format(record["content_hash"]))
+    cached = queue.load_record(redis, cached_id.decode()) if cached_id else None
+    if cached is not None:
+        view = queue.view(redis, cached)
+        if view.status == "succeeded" and all(store.exists(f"results/{cached['id']}/result.{f}") for f in view.formats):
+            store.copy_prefix(f"results/{cached['id']}", f"results/{record['id']}")
+            record |= {
+                "status": "succeeded",
+                "finished_at": time.time(),
+                "report": view.report,
+                "formats": view.formats,
+                "cached_from": cached["id"],
+            }
+            queue.save_record(redis, record)
+            return record
+    store.put(upload_key(record["id"], "mesh"), mesh[1])
+    if skeleton is not None:
+        store.put(upload_key(record["id"], "skeleton"), skeleton[1])
+    queue.save_record(redis, record)
+    queue.enqueue(redis, settings, record, batch=batch_id is not None)
+    redis.set(CACHE_KEY.format(record["content_hash"]), record["id"], ex=settings.result_ttl_s)
+    return record
+
+
+def idempotent(redis: Redis, client: str, key: str | None, job_id: str | None = None) -> str | None:
+    """With `job_id`: remember it for (client, key). Without: the job already made for them, if any."""
+    if key is None:
+        return None
+    name = IDEMPOTENCY_KEY.format(client, hashlib.sha256(key.encode()).hexdigest())
+    if job_id is None:
+        found = redis.get(name)
+        return found.decode() if found else None
+    redis.set(name, job_id, ex=IDEMPOTENCY_TTL_S, nx=True)
+    return None
+
+
+def describe(record: dict[str, Any]) -> dict[str, Any]:
+    """The 202 body for a new job."""
+    return {
+        "id": record["id"],
+        "status": record.get("status", "queued"),
+        "links": {
+            "self": f"/v1/jobs/{record['id']}",
+            "events": f"/v1/jobs/{record['id']}/events",
+            "result": f"/v1/jobs/{record['id']}/result",
+        },
+    }

@@ -1,0 +1,65 @@
+"""RQ entry point: fetch the inputs, check the caps, run the pipeline, store every result format.
+
+Progress and the outcome travel in the RQ job's meta: ``stage``, ``progress`` (0..1),
+``report``, ``error`` ({code, message}) and ``formats`` (what was written). A bad asset is a
+finished job with an error, not an exception, so RQ does not retry what cannot succeed.
+"""
+
+from pathlib import Path
+from typing import Any
+
+from rq import get_current_job
+
+from service.storage import LocalStore, result_key, upload_key
+from worker import formats, pipeline
+from worker.asset import Asset
+from worker.errors import HeatskinError, LimitExceeded
+from worker.local import SMD_CAP_WARNING
+from worker.params import SkinParams
+
+
+def check_limits(asset: Asset, params: SkinParams, limits: dict[str, int]) -> None:
+    """Refuse assets over the service's caps before anything large is allocated."""
+    vertices = sum(len(p.vertices) for p in asset.parts)
+    triangles = sum(len(p.faces) for p in asset.parts)
+    for name, value in (("vertices", vertices), ("triangles", triangles), ("joints", len(asset.skeleton))):
+        if value > limits[f"max_{name}"]:
+            raise LimitExceeded(f"the asset has {value} {name}; this service accepts at most {limits[f'max_{name}']}")
+    if params.resolution > limits["max_resolution"]:
+        raise LimitExceeded(
+            f"resolution {params.resolution} is over this service's limit of {limits['max_resolution']}"
+        )
+
+
+def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str, Any], limits: dict[str, int]) -> str:
+    """Skin the uploaded files of `job_id`; returns "succeeded" or "failed" (details in meta)."""
+    job = get_current_job()
+    store = LocalStore(Path(data_dir))
+
+    def progress(stage: str, fraction: float) -> None:
+        if job is not None:
+            job.meta.update(stage=stage, progress=round(fraction, 3))
+            job.save_meta()
+
+    try:
+        skin_params = SkinParams.model_validate(params)
+        skeleton = (inputs["skeleton"], store.get(upload_key(job_id, "skeleton"))) if "skeleton" in inputs else None
+        progress("load", 0.0)
+        asset = formats.read_asset(
+            inputs["mesh"], store.get(upload_key(job_id, "mesh")), skeleton, skeleton_root=skin_params.skeleton_root
+        )
+        check_limits(asset, skin_params, limits)
+        result = pipeline.skin(asset, skin_params, progress)
+        written = []
+        for fmt in formats.output_formats(asset):
+            store.put(result_key(job_id, fmt), formats.write(asset, result.weights, fmt))
+            written.append(fmt)
+        if "smd" in written and skin_params.max_influences > formats.smd.MAX_LINKS:
+            result.report["warnings"].append(SMD_CAP_WARNING)
+        outcome: dict[str, Any] = {"report": result.report, "formats": written, "error": None}
+    except HeatskinError as exc:
+        outcome = {"error": {"code": exc.code, "message": exc.message}, "report": None, "formats": []}
+    if job is not None:
+        job.meta.update(outcome, stage="done", progress=1.0)
+        job.save_meta()
+    return "failed" if outcome["error"] else "succeeded"
