@@ -283,13 +283,33 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
         embedded.stop([process])
 
 
-def test_health_and_metrics(client, worker):
+def test_caps_fail_the_job_in_the_worker_with_a_clear_message(redis_url, tmp_path, shared_models):
+    Redis.from_url(redis_url).flushall()
+    capped = Settings(redis_url=redis_url, data_dir=tmp_path, max_vertices=100)
+    process = start_worker(capped)
+    try:
+        with TestClient(create_app(capped)) as client:
+            job = client.post(
+                "/v1/jobs", files={"mesh": ("c.glb", model(shared_models, "CesiumMan").read_bytes())}
+            ).json()
+            failed = wait(client, job["id"])
+            assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
+            assert "3273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
+    finally:
+        embedded.stop([process])
+
+
+def test_health_and_metrics(client, worker, shared_models):
+    job = client.post("/v1/jobs", files={"mesh": ("s.glb", model(shared_models, "SimpleSkin").read_bytes())}).json()
+    wait(client, job["id"])
     deadline = time.monotonic() + 20
     while client.get("/healthz").json()["workers"] < 1 and time.monotonic() < deadline:
         time.sleep(0.2)
     assert client.get("/healthz").json() == {"status": "ok", "redis": True, "workers": 1}
     text = client.get("/metrics").text
     assert 'heatskin_queue_depth{queue="heatskin"}' in text and "heatskin_workers 1" in text
+    assert 'heatskin_stage_seconds_count{stage="diffuse"} 1' in text
+    assert 'heatskin_jobs{queue="heatskin",state="finished"} 1' in text
     assert client.get("/openapi.json").json()["paths"]["/v1/jobs"]
 
 

@@ -17,6 +17,10 @@ from worker.errors import HeatskinError, LimitExceeded
 from worker.local import SMD_CAP_WARNING
 from worker.params import SkinParams
 
+STAGE_SECONDS_KEY = "heatskin:metrics:stage_seconds"
+"""Redis hash: stage name -> total seconds spent in it by succeeded jobs."""
+STAGE_COUNT_KEY = "heatskin:metrics:stage_count"
+
 
 def check_limits(asset: Asset, params: SkinParams, limits: dict[str, int]) -> None:
     """Refuse assets over the service's caps before anything large is allocated."""
@@ -62,4 +66,7 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
     if job is not None:
         job.meta.update(outcome, stage="done", progress=1.0)
         job.save_meta()
+        for stage, timing in (outcome["report"] or {}).get("stages", {}).items():
+            job.connection.hincrbyfloat(STAGE_SECONDS_KEY, stage, timing["seconds"])
+            job.connection.hincrby(STAGE_COUNT_KEY, stage, 1)
     return "failed" if outcome["error"] else "succeeded"

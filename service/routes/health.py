@@ -7,10 +7,9 @@ from rq.registry import CanceledJobRegistry, FailedJobRegistry, FinishedJobRegis
 
 from service import queue
 from service.deps import RedisDep
+from worker.jobs import STAGE_COUNT_KEY, STAGE_SECONDS_KEY
 
 router = APIRouter(tags=["health"])
-STAGE_SECONDS_KEY = "heatskin:metrics:stage_seconds"
-STAGE_COUNT_KEY = "heatskin:metrics:stage_count"
 
 
 @router.get("/healthz", summary="API up, Redis reachable, live workers")
