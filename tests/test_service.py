@@ -392,3 +392,49 @@ def test_serve_embedded_survives_a_restart_and_stops_cleanly_on_ctrl_c(tmp_path,
     finally:
         server.send_signal(signal.SIGINT)
         server.wait(timeout=40)
+
+
+def test_keys_command_adds_lists_and_revokes(settings):
+    env = embedded.worker_env(settings)
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "service.cli", "keys", *args], env=env, capture_output=True, text=True
+        )
+
+    added = run("add", "modder")
+    key = added.stdout.strip()
+    assert added.returncode == 0 and key.startswith("hsk_")
+    redis = Redis.from_url(settings.redis_url)
+    assert keys.identify(redis, key, []) == "modder"
+    assert run("list").stdout.split() == ["modder"]
+    assert run("revoke", "modder").returncode == 0
+    assert keys.identify(redis, key, []) is None
+    missing = run("revoke", "modder")
+    assert missing.returncode == 2 and "no key named" in missing.stderr
+
+
+def test_result_in_a_format_the_asset_cannot_take_is_422(client, worker, shared_models):
+    smd_text = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "skin",
+            str(model(shared_models, "SimpleSkin")),
+            "--format",
+            "smd",
+            "-o",
+            "/dev/stdout",
+            "-q",
+            "--resolution",
+            "32",
+        ],
+        capture_output=True,
+        check=True,
+    ).stdout
+    job = client.post("/v1/jobs", files={"mesh": ("simple.smd", smd_text)}).json()
+    assert wait(client, job["id"])["status"] == "succeeded"
+    answer = client.get(f"/v1/jobs/{job['id']}/result?format=glb")
+    assert answer.status_code == 422 and "smd, json" in answer.json()["error"]["message"]
+    assert client.get(f"/v1/jobs/{job['id']}/result").headers["content-disposition"].endswith('simple.skinned.smd"')
