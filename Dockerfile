@@ -1,12 +1,18 @@
 # Heatskin: one image for the API (`heatskin serve`) and the workers (`heatskin worker`).
-FROM python:3.11-slim
+FROM node:20-slim AS web
+WORKDIR /web
+COPY package.json package-lock.json ./
+RUN npm ci --no-audit --no-fund --ignore-scripts
 
+FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
-    HEATSKIN_DATA_DIR=/data
+    HEATSKIN_DATA_DIR=/data \
+    HEATSKIN_WEB_VENDOR_DIR=/app/node_modules/three
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY worker ./worker
 COPY service ./service
+COPY --from=web /web/node_modules/three ./node_modules/three
 RUN pip install --no-cache-dir . \
     && useradd --create-home --uid 10001 heatskin \
     && mkdir -p /data && chown heatskin /data

@@ -8,13 +8,14 @@ from collections.abc import AsyncIterator
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
 from redis import Redis
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import queue
 from service.errors import RateLimited
 from service.limits import BodySizeLimit, too_large_error
-from service.routes import batches, health, jobs
+from service.routes import batches, health, jobs, page
 from service.settings import Settings
 from service.storage import LocalStore
 from worker.errors import HeatskinError
@@ -57,8 +58,15 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.redis = redis or Redis.from_url(settings.redis_url or "redis://127.0.0.1:6379/0")
     app.state.store = LocalStore(settings.data_dir / "blobs")
-    for router in (jobs.router, batches.router, health.router):
+    for router in (jobs.router, batches.router, health.router, page.router):
         app.include_router(router)
+    app.mount("/static", StaticFiles(directory=page.WEB_DIR), name="static")
+    if settings.web_vendor_dir.is_dir():
+        app.mount("/vendor/three", StaticFiles(directory=settings.web_vendor_dir), name="three")
+    else:
+        log.warning(
+            "three.js not found at %s: the page's 3D preview will not load (run npm install)", settings.web_vendor_dir
+        )
 
     @app.exception_handler(HeatskinError)
     async def heatskin_error(request: Request, exc: HeatskinError) -> JSONResponse:

@@ -7,6 +7,8 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from worker.params import MAX_RESOLUTION
 
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+
 
 class Settings(BaseSettings):
     """Every operational knob, with its unit in the name. Built explicitly: no global instance."""
@@ -27,6 +29,9 @@ class Settings(BaseSettings):
         MAX_RESOLUTION, ge=32, le=MAX_RESOLUTION, description="Highest resolution a job may ask."
     )
     job_timeout_s: int = Field(600, ge=10, description="Job time limit at resolution 128; scales with resolution^3.")
+    web_vendor_dir: Path = Field(
+        PROJECT_ROOT / "node_modules" / "three", description="three.js from npm, served to the page (no CDN)."
+    )
     cleanup_interval_s: float = Field(10, gt=0, description="How often expired results and dead jobs are swept.")
 
     @field_validator("api_key_hashes")

@@ -30,6 +30,9 @@ def test_compose_services_use_real_commands_and_settings():
 
 def test_dockerfile_runs_as_non_root_with_a_healthcheck():
     text = (ROOT / "Dockerfile").read_text()
+    assert (
+        "HEATSKIN_WEB_VENDOR_DIR=/app/node_modules/three" in text and "node_modules/three ./node_modules/three" in text
+    )
     assert "FROM python:3.11-slim" in text and "USER heatskin" in text and "HEALTHCHECK" in text and "/healthz" in text
     command = text.split("CMD [", 2)[-1].split("]")[0]
     _command_parses([part.strip().strip('"') for part in command.split(",")])

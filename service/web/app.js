@@ -1,0 +1,272 @@
+// The upload page: files, parameters, progress, preview, downloads. Uses only the public API.
+import { Viewer } from '/static/viewer.js';
+
+const MESH_EXT = ['glb', 'gltf', 'obj', 'ply', 'stl', 'off', 'smd'];
+const SKELETON_EXT = ['bvh', 'smd', 'json'];
+const MAIN_PARAMS = ['resolution', 'sharpness', 'max_influences', 'min_weight', 'exclude_bones'];
+const RECENT_KEY = 'heatskin.recent';
+const TERMINAL = ['succeeded', 'failed', 'canceled'];
+
+const $ = (id) => document.getElementById(id);
+const state = { mesh: null, skeleton: null, schema: null, job: null, source: null, poll: null };
+const viewer = new Viewer($('viewer'));
+window.heatskin = { viewer, state };
+
+const ext = (name) => name.split('.').pop().toLowerCase();
+const size = (n) => (n > 1e6 ? `${(n / 1e6).toFixed(1)} MB` : `${Math.ceil(n / 1e3)} kB`);
+
+function showError(message) {
+  $('error').textContent = message;
+  $('error').hidden = !message;
+}
+
+async function apiError(response) {
+  try { return (await response.json()).error.message; } catch { return `the server answered ${response.status}`; }
+}
+
+// --- files --------------------------------------------------------------------------------
+
+function understood() {
+  const parts = [];
+  if (state.mesh) parts.push(`Mesh: ${state.mesh.name} (${size(state.mesh.size)})`);
+  if (state.skeleton) parts.push(`Skeleton: ${state.skeleton.name} (${size(state.skeleton.size)})`);
+  const needsSkeleton = state.mesh && ['obj', 'ply', 'stl', 'off'].includes(ext(state.mesh.name)) && !state.skeleton;
+  if (!state.mesh) parts.push('Still needed: a mesh.');
+  else if (needsSkeleton) parts.push(`Still needed: a skeleton (.bvh, .smd or .json) for this .${ext(state.mesh.name)} mesh.`);
+  else parts.push('Ready.');
+  $('understood').textContent = parts.join(' · ');
+  $('skin').disabled = !state.mesh || needsSkeleton;
+}
+
+function take(files) {
+  showError('');
+  for (const file of files) {
+    const e = ext(file.name);
+    // An .smd is a mesh unless a non-SMD mesh is already chosen, then it is that mesh's skeleton.
+    const smdSkeleton = e === 'smd' && state.mesh && ext(state.mesh.name) !== 'smd';
+    if (e === 'json' || e === 'bvh' || smdSkeleton) state.skeleton = file;
+    else if (MESH_EXT.includes(e)) state.mesh = file;
+    else showError(`${file.name}: .${e} files are not supported. Meshes: ${MESH_EXT.join(', ')}; skeletons: ${SKELETON_EXT.join(', ')}.`);
+  }
+  understood();
+}
+
+const drop = $('drop');
+drop.addEventListener('dragover', (e) => { e.preventDefault(); drop.classList.add('over'); });
+drop.addEventListener('dragleave', () => drop.classList.remove('over'));
+drop.addEventListener('drop', (e) => { e.preventDefault(); drop.classList.remove('over'); take(e.dataTransfer.files); });
+drop.addEventListener('click', () => $('mesh-input').click());
+drop.addEventListener('keydown', (e) => { if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); $('mesh-input').click(); } });
+$('mesh-input').addEventListener('change', (e) => take(e.target.files));
+$('skeleton-input').addEventListener('change', (e) => { if (e.target.files[0]) { state.skeleton = e.target.files[0]; understood(); } });
+
+// --- parameters, from the service's own schema --------------------------------------------
+
+function field(name, spec) {
+  const label = document.createElement('label');
+  label.textContent = name.replaceAll('_', ' ');
+  let input;
+  const type = spec.type || (spec.anyOf || []).map((t) => t.type).find((t) => t !== 'null');
+  if (type === 'integer' || type === 'number') {
+    input = document.createElement('input');
+    input.type = 'number';
+    input.step = type === 'integer' ? '1' : 'any';
+    for (const [k, attr] of [['minimum', 'min'], ['maximum', 'max']]) if (spec[k] !== undefined) input[attr] = spec[k];
+  } else {
+    input = document.createElement(type === 'object' ? 'textarea' : 'input');
+    if (input.tagName === 'INPUT') input.type = 'text';
+  }
+  input.name = name;
+  input.dataset.kind = type;
+  const value = spec.default;
+  input.value = Array.isArray(value) ? value.join(', ') : value && typeof value === 'object' ? JSON.stringify(value) : value ?? '';
+  if (type === 'object') input.placeholder = '{"Head": 4}';
+  if (type === 'array') input.placeholder = 'bone names, comma separated';
+  label.append(input);
+  const help = document.createElement('span');
+  help.className = 'field-help';
+  help.textContent = spec.description || '';
+  label.append(help);
+  return label;
+}
+
+async function buildParams() {
+  const response = await fetch('/v1/params');
+  state.schema = await response.json();
+  for (const [name, spec] of Object.entries(state.schema.properties)) {
+    (MAIN_PARAMS.includes(name) ? $('params') : $('advanced-fields')).append(field(name, spec));
+  }
+}
+
+function readParams() {
+  const params = {};
+  for (const input of document.querySelectorAll('#params [name], #advanced-fields [name]')) {
+    const raw = input.value.trim();
+    const spec = state.schema.properties[input.name];
+    const kind = input.dataset.kind;
+    if (raw === '') continue;
+    let value = raw;
+    if (kind === 'integer' || kind === 'number') value = Number(raw);
+    else if (kind === 'array') value = raw.split(',').map((s) => s.trim()).filter(Boolean);
+    else if (kind === 'object') value = JSON.parse(raw);
+    if (JSON.stringify(value) !== JSON.stringify(spec.default)) params[input.name] = value;
+  }
+  return params;
+}
+
+// --- jobs ---------------------------------------------------------------------------------
+
+function recent() { try { return JSON.parse(localStorage.getItem(RECENT_KEY)) || []; } catch { return []; } }
+
+function remember(job) {
+  const list = recent().filter((j) => j.id !== job.id);
+  list.unshift(job);
+  localStorage.setItem(RECENT_KEY, JSON.stringify(list.slice(0, 10)));
+  renderRecent();
+}
+
+function renderRecent() {
+  const ul = $('recent');
+  ul.replaceChildren();
+  for (const job of recent()) {
+    const li = document.createElement('li');
+    li.textContent = `${job.name} · ${job.status || 'queued'}`;
+    const open = document.createElement('button');
+    open.className = 'secondary';
+    open.textContent = 'Open';
+    open.setAttribute('aria-label', `Open job ${job.name}`);
+    open.addEventListener('click', () => follow(job.id, job.name));
+    li.append(open);
+    ul.append(li);
+  }
+}
+
+async function submit() {
+  showError('');
+  let params;
+  try { params = readParams(); } catch (e) { showError(`Advanced parameters: ${e.message}`); return; }
+  const body = new FormData();
+  body.append('mesh', state.mesh, state.mesh.name);
+  if (state.skeleton) body.append('skeleton', state.skeleton, state.skeleton.name);
+  body.append('params', JSON.stringify(params));
+  $('skin').disabled = true;
+  const response = await fetch('/v1/jobs', { method: 'POST', body });
+  $('skin').disabled = false;
+  if (!response.ok) { showError(await apiError(response)); return; }
+  const job = await response.json();
+  remember({ id: job.id, name: state.mesh.name, status: job.status });
+  follow(job.id, state.mesh.name);
+}
+
+function stopFollowing() {
+  if (state.source) state.source.close();
+  if (state.poll) clearInterval(state.poll);
+  state.source = state.poll = null;
+}
+
+function showProgress(update) {
+  $('progress-box').hidden = false;
+  $('progress').value = update.progress || 0;
+  const where = update.status === 'queued' && update.queue_position != null ? ` (position ${update.queue_position + 1} in queue)` : '';
+  const stage = update.stage && update.status === 'running' ? `: ${update.stage}` : '';
+  $('progress-text').textContent = `${update.status}${stage}${where} · ${Math.round(100 * (update.progress || 0))}%`;
+  $('cancel').hidden = TERMINAL.includes(update.status);
+}
+
+async function finished(id, name) {
+  stopFollowing();
+  const job = await (await fetch(`/v1/jobs/${id}`)).json();
+  showProgress(job);
+  remember({ id, name, status: job.status });
+  if (job.status === 'failed') { showError(job.error ? job.error.message : 'The job failed.'); return; }
+  if (job.status !== 'succeeded') return;
+  $('report').textContent = JSON.stringify(job.report, null, 2);
+  const downloads = $('downloads');
+  downloads.replaceChildren();
+  for (const fmt of job.formats) {
+    const a = document.createElement('a');
+    a.href = `/v1/jobs/${id}/result?format=${fmt}`;
+    a.download = '';
+    a.textContent = `Download ${fmt.toUpperCase()}`;
+    a.className = 'button-link';
+    const button = document.createElement('button');
+    button.type = 'button';
+    button.append(a.textContent);
+    button.addEventListener('click', () => a.click());
+    downloads.append(button);
+  }
+  if (!job.formats.includes('glb')) { $('viewer-empty').textContent = 'This format has no 3D preview; download the result.'; return; }
+  const result = await fetch(`/v1/jobs/${id}/result?format=glb`);
+  const loaded = await viewer.load(await result.arrayBuffer());
+  $('viewer-empty').hidden = true;
+  renderBones(loaded.bones);
+  const select = $('animation');
+  select.replaceChildren(new Option('None', ''), ...loaded.animations.map((a) => new Option(a, a)));
+  document.body.dataset.state = 'viewing';
+}
+
+function follow(id, name) {
+  stopFollowing();
+  state.job = id;
+  document.body.dataset.state = 'following';
+  $('viewer-empty').hidden = false;
+  const update = (data) => {
+    if (state.job !== id) return;
+    showProgress(data);
+    if (TERMINAL.includes(data.status)) finished(id, name);
+  };
+  const poll = () => fetch(`/v1/jobs/${id}`).then((r) => (r.ok ? r.json() : Promise.reject(r))).then(update)
+    .catch(async (r) => { stopFollowing(); showError(r.json ? await apiError(r) : String(r)); });
+  if (window.EventSource) {
+    state.source = new EventSource(`/v1/jobs/${id}/events`);
+    state.source.addEventListener('status', (e) => update(JSON.parse(e.data)));
+    state.source.onerror = () => { if (state.source) state.source.close(); state.source = null; if (!state.poll) state.poll = setInterval(poll, 1000); };
+  } else {
+    state.poll = setInterval(poll, 1000);
+  }
+  poll();
+}
+
+$('skin').addEventListener('click', submit);
+$('cancel').addEventListener('click', async () => {
+  if (!state.job) return;
+  const response = await fetch(`/v1/jobs/${state.job}`, { method: 'DELETE' });
+  if (!response.ok) showError(await apiError(response));
+});
+
+// --- viewer controls ----------------------------------------------------------------------
+
+function renderBones(names) {
+  const ul = $('bones');
+  ul.replaceChildren();
+  const filter = $('bone-search').value.toLowerCase();
+  for (const name of names.filter((n) => n.toLowerCase().includes(filter))) {
+    const li = document.createElement('li');
+    li.textContent = name;
+    li.setAttribute('role', 'option');
+    li.tabIndex = 0;
+    li.setAttribute('aria-selected', String(name === viewer.selected));
+    const choose = () => { viewer.select(name); $('bend').value = 0; renderBones(viewer.boneNames); };
+    li.addEventListener('click', choose);
+    li.addEventListener('keydown', (e) => { if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); choose(); } });
+    ul.append(li);
+  }
+}
+
+$('bone-search').addEventListener('input', () => renderBones(viewer.boneNames));
+$('view-mode').addEventListener('change', (e) => viewer.setMode(e.target.value));
+$('bend').addEventListener('input', (e) => viewer.bend(Number(e.target.value)));
+$('animation').addEventListener('change', (e) => viewer.play(e.target.value));
+let pressed = null;
+$('viewer').addEventListener('pointerdown', (e) => { pressed = [e.clientX, e.clientY]; });
+$('viewer').addEventListener('pointerup', (e) => {
+  if (!pressed || Math.hypot(e.clientX - pressed[0], e.clientY - pressed[1]) > 4) return;
+  const name = viewer.pick(e.clientX, e.clientY);
+  if (name) { viewer.select(name); renderBones(viewer.boneNames); }
+});
+
+await buildParams();
+understood();
+renderRecent();
+const unfinished = recent().find((j) => !TERMINAL.includes(j.status));
+if (unfinished) follow(unfinished.id, unfinished.name);
