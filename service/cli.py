@@ -6,6 +6,7 @@ import os
 import sys
 from pathlib import Path
 
+import httpx
 from pydantic import ValidationError
 
 from worker.errors import HeatskinError
@@ -147,6 +148,45 @@ def cmd_keys(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_param_flags(parser: argparse.ArgumentParser) -> None:
+    fields = SkinParams.model_fields
+    parser.add_argument("--resolution", type=int, help=fields["resolution"].description)
+    parser.add_argument("--sharpness", type=float, help=fields["sharpness"].description)
+    parser.add_argument("--max-influences", type=int, help=fields["max_influences"].description)
+    parser.add_argument("--min-weight", type=float, help=fields["min_weight"].description)
+    parser.add_argument("--exclude-bones", help="comma-separated: " + (fields["exclude_bones"].description or ""))
+    parser.add_argument("--skeleton-root", help=fields["skeleton_root"].description)
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from heatskin.client import Client, JobFailed
+
+    client = Client(args.server, args.api_key)
+    params = _params(args).model_dump(exclude_defaults=True)
+    bar = ProgressBar(args.quiet)
+
+    def show(update: dict) -> None:
+        if "counts" in update:
+            bar("batch " + " ".join(f"{k}={v}" for k, v in sorted(update["counts"].items())), 0.5)
+        elif update["status"] == "queued":
+            bar(f"queued #{(update.get('queue_position') or 0) + 1}", 0.0)
+        else:
+            bar(update.get("stage") or update["status"], float(update.get("progress") or 0))
+
+    try:
+        if args.batch:
+            written = client.skin_folder(args.input, args.output, params, show)
+        else:
+            written = client.skin(args.input, args.skeleton, args.output, params, args.format, show)
+    except JobFailed as exc:
+        raise HeatskinError(str(exc)) from exc
+    except httpx.HTTPError as exc:
+        raise HeatskinError(f"cannot reach {client.server}: {exc}") from exc
+    if not args.quiet:
+        print(f"\nwrote {written}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="heatskin", description="Automatic skin weights by volumetric heat diffusion."
@@ -162,14 +202,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     skin.add_argument("--report", help="write the JSON report here")
     skin.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    fields = SkinParams.model_fields
-    skin.add_argument("--resolution", type=int, help=fields["resolution"].description)
-    skin.add_argument("--sharpness", type=float, help=fields["sharpness"].description)
-    skin.add_argument("--max-influences", type=int, help=fields["max_influences"].description)
-    skin.add_argument("--min-weight", type=float, help=fields["min_weight"].description)
-    skin.add_argument("--exclude-bones", help="comma-separated: " + (fields["exclude_bones"].description or ""))
-    skin.add_argument("--skeleton-root", help=fields["skeleton_root"].description)
+    _add_param_flags(skin)
     skin.set_defaults(run=cmd_skin)
+
+    submit = commands.add_parser("submit", help="skin a file (or a folder with --batch) on a Heatskin server")
+    submit.add_argument("input", help="mesh file, or a folder with --batch")
+    submit.add_argument("--skeleton", help="skeleton file for a mesh without one")
+    submit.add_argument("--server", help="server URL (default: $HEATSKIN_SERVER or http://127.0.0.1:8000)")
+    submit.add_argument("--api-key", help="API key (default: $HEATSKIN_API_KEY)")
+    submit.add_argument("-o", "--output", help="output file or folder (default: next to the input)")
+    submit.add_argument("--format", choices=OUTPUT_FORMATS, help="result format (default: the input's kind)")
+    submit.add_argument("--batch", action="store_true", help="send every file of the folder through the batch API")
+    submit.add_argument("-q", "--quiet", action="store_true")
+    _add_param_flags(submit)
+    submit.set_defaults(run=cmd_submit)
 
     serve = commands.add_parser(
         "serve", help="run the HTTP service (with a private Redis and workers when no REDIS_URL)"

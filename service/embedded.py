@@ -42,6 +42,7 @@ def redis_binary() -> str:
 
 def start_redis(directory: Path) -> tuple[subprocess.Popen, str]:
     """Start a private Redis in `directory`; returns the process and its URL."""
+    directory = directory.resolve()  # redis-server changes into --dir before opening its files
     directory.mkdir(parents=True, exist_ok=True)
     socket = directory / "redis.sock"
     process = subprocess.Popen(

@@ -1,8 +1,15 @@
+import contextlib
 import json
+import os
 import shutil
+import signal
 import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import pytest
 
 from bench.models import MODELS_DIR, model_paths
@@ -39,3 +46,28 @@ def shared_models() -> list[Path]:
     if not paths:
         pytest.fail(f"no models found in {MODELS_DIR}")
     return paths
+
+
+@contextlib.contextmanager
+def serving(data_dir: Path, port: int, workers: int = 1, env: dict[str, str] | None = None) -> Iterator[str]:
+    """`heatskin serve` on its embedded defaults in `data_dir`; yields its URL once a worker is up."""
+    clean = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")}
+    clean |= {"HEATSKIN_DATA_DIR": str(data_dir)} | (env or {})
+    command = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", str(workers)]
+    process = subprocess.Popen(command, env=clean)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                if httpx.get(f"{base}/healthz").json()["workers"] >= workers:
+                    break
+            except (httpx.HTTPError, KeyError, ValueError):
+                pass
+            if time.monotonic() > deadline or process.poll() is not None:
+                raise AssertionError("heatskin serve did not become healthy")
+            time.sleep(0.2)
+        yield base
+    finally:
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=40) == 0

@@ -1,21 +1,14 @@
 """The upload page in a real Chromium against the running service (embedded Redis and worker)."""
 
-import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
-import httpx
 import pytest
 from playwright.sync_api import Page, expect, sync_playwright
 
-from tests.conftest import OUTPUT_DIR
+from tests.conftest import OUTPUT_DIR, serving
 
 PORT = 18877
-BASE = f"http://127.0.0.1:{PORT}"
 CHROMIUM_ARGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -30,21 +23,8 @@ CHROMIUM_ARGS = [
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    env = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")}
-    env["HEATSKIN_DATA_DIR"] = str(tmp_path_factory.mktemp("page-data"))
-    process = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(PORT), "--workers", "1"], env=env
-    )
-    deadline = time.monotonic() + 30
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{BASE}/healthz").json()["workers"] >= 1:
-                break
-        except (httpx.HTTPError, KeyError, ValueError):
-            time.sleep(0.2)
-    yield BASE
-    process.send_signal(signal.SIGINT)
-    process.wait(timeout=40)
+    with serving(tmp_path_factory.mktemp("page-data"), PORT) as base:
+        yield base
 
 
 @pytest.fixture(scope="module")

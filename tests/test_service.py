@@ -18,6 +18,7 @@ from service import embedded, keys
 from service.app import create_app
 from service.settings import Settings
 from tests import synthetic
+from tests.conftest import serving
 
 TERMINAL = ("succeeded", "failed", "canceled")
 
@@ -346,52 +347,29 @@ def test_embedded_redis_comes_from_the_wheel_when_none_is_installed(monkeypatch,
     assert (tmp_path / "r" / "appendonlydir").exists() or (tmp_path / "r" / "appendonly.aof").exists()
 
 
-def _serve(data_dir: Path, port: int) -> subprocess.Popen:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")} | {"HEATSKIN_DATA_DIR": str(data_dir)}
-    return subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "1"], env=env
-    )
-
-
-def _until_healthy(base: str, timeout_s: float = 30) -> None:
-    import httpx
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(f"{base}/healthz").json()["workers"] >= 1:
-                return
-        except (httpx.HTTPError, ValueError, KeyError):
-            pass
-        time.sleep(0.2)
-    raise AssertionError("heatskin serve did not become healthy")
-
-
 def test_serve_embedded_survives_a_restart_and_stops_cleanly_on_ctrl_c(tmp_path, shared_models):
     import httpx
 
-    port, base = 18765, "http://127.0.0.1:18765"
-    server = _serve(tmp_path, port)
-    try:
-        _until_healthy(base)
+    with serving(tmp_path, 18765) as base:
         job = httpx.post(
             f"{base}/v1/jobs", files={"mesh": ("r.glb", model(shared_models, "RiggedSimple").read_bytes())}
         ).json()
         deadline = time.monotonic() + 60
         while httpx.get(f"{base}/v1/jobs/{job['id']}").json()["status"] != "succeeded" and time.monotonic() < deadline:
             time.sleep(0.2)
-    finally:
-        server.send_signal(signal.SIGINT)
-        assert server.wait(timeout=40) == 0
     assert not (tmp_path / "redis" / "redis.sock").exists()
-    server = _serve(tmp_path, port)
-    try:
-        _until_healthy(base)
+    with serving(tmp_path, 18765) as base:
         assert httpx.get(f"{base}/v1/jobs/{job['id']}").json()["status"] == "succeeded"
         assert httpx.get(f"{base}/v1/jobs/{job['id']}/result").status_code == 200
+
+
+def test_embedded_redis_takes_a_relative_data_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    process, url = embedded.start_redis(Path("relative") / "redis")
+    try:
+        assert Redis.from_url(url).ping()
     finally:
-        server.send_signal(signal.SIGINT)
-        server.wait(timeout=40)
+        embedded.stop([process])
 
 
 def test_keys_command_adds_lists_and_revokes(settings):

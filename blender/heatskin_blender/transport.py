@@ -1,0 +1,66 @@
+"""HTTP to a Heatskin server with the standard library only (Blender ships no httpx)."""
+
+import json
+import urllib.error
+import urllib.parse
+import urllib.request
+import uuid
+
+TIMEOUT_S = 30
+
+
+class ServerError(Exception):
+    """The server said no, or could not be reached; the message is for the user."""
+
+
+def _request(method: str, url: str, api_key: str, body: bytes | None = None, content_type: str | None = None) -> bytes:
+    headers = {"X-API-Key": api_key} if api_key else {}
+    if content_type:
+        headers["Content-Type"] = content_type
+    request = urllib.request.Request(url, data=body, method=method, headers=headers)
+    try:
+        with urllib.request.urlopen(request, timeout=TIMEOUT_S) as response:
+            return response.read()
+    except urllib.error.HTTPError as exc:
+        try:
+            message = json.loads(exc.read())["error"]["message"]
+        except (ValueError, KeyError, TypeError):
+            message = exc.reason
+        raise ServerError(f"Heatskin server: {message}") from exc
+    except (urllib.error.URLError, OSError) as exc:
+        raise ServerError(f"cannot reach the Heatskin server at {url.split('/v1')[0]}: {exc}") from exc
+
+
+def is_local(server: str) -> bool:
+    return urllib.parse.urlparse(server).hostname in ("127.0.0.1", "localhost", "::1")
+
+
+def submit(server: str, api_key: str, files: dict[str, tuple[str, bytes]], params: dict) -> str:
+    """POST /v1/jobs as multipart; returns the job id."""
+    boundary = uuid.uuid4().hex
+    parts = []
+    for field, (name, data) in files.items():
+        parts.append(
+            f'--{boundary}\r\nContent-Disposition: form-data; name="{field}"; filename="{name}"\r\n'
+            "Content-Type: application/octet-stream\r\n\r\n".encode()
+            + data
+            + b"\r\n"
+        )
+    parts.append(
+        f'--{boundary}\r\nContent-Disposition: form-data; name="params"\r\n\r\n{json.dumps(params)}\r\n'.encode()
+    )
+    body = b"".join(parts) + f"--{boundary}--\r\n".encode()
+    answer = _request("POST", f"{server}/v1/jobs", api_key, body, f"multipart/form-data; boundary={boundary}")
+    return json.loads(answer)["id"]
+
+
+def status(server: str, api_key: str, job_id: str) -> dict:
+    return json.loads(_request("GET", f"{server}/v1/jobs/{job_id}", api_key))
+
+
+def result_json(server: str, api_key: str, job_id: str) -> dict:
+    return json.loads(_request("GET", f"{server}/v1/jobs/{job_id}/result?format=json", api_key))
+
+
+def cancel(server: str, api_key: str, job_id: str) -> None:
+    _request("DELETE", f"{server}/v1/jobs/{job_id}", api_key)
