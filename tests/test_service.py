@@ -1,5 +1,6 @@
 """The service end to end: real Redis, real worker processes, real uploads."""
 
+import contextlib
 import io
 import json
 import os
@@ -8,6 +9,7 @@ import subprocess
 import sys
 import time
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -55,6 +57,20 @@ def worker(settings):
 def client(settings):
     with TestClient(create_app(settings)) as test_client:
         yield test_client
+
+
+@contextlib.contextmanager
+def service(redis_url: str, data_dir: Path, with_worker: bool = True, **overrides) -> Iterator[TestClient]:
+    """The app (and a worker process) on a flushed Redis with some settings changed."""
+    Redis.from_url(redis_url).flushall()
+    settings = Settings(redis_url=redis_url, data_dir=data_dir, cleanup_interval_s=0.5, **overrides)
+    process = start_worker(settings) if with_worker else None
+    try:
+        with TestClient(create_app(settings)) as client:
+            yield client
+    finally:
+        if process is not None:
+            embedded.stop([process])
 
 
 def wait(client: TestClient, job_id: str, timeout_s: float = 120) -> dict:
@@ -171,9 +187,7 @@ def test_corrupt_accessor_and_bad_params_and_unknown_ids(client, shared_models):
 
 
 def test_oversize_upload_is_413_counted_while_streaming(redis_url, tmp_path):
-    Redis.from_url(redis_url).flushall()
-    small = Settings(redis_url=redis_url, data_dir=tmp_path, max_upload_mb=1)
-    with TestClient(create_app(small)) as client:
+    with service(redis_url, tmp_path, with_worker=False, max_upload_mb=1) as client:
         body = iter([b"x" * 600_000, b"x" * 600_000])
         answer = client.post(
             "/v1/jobs?filename=a.glb", content=body, headers={"Content-Type": "application/octet-stream"}
@@ -190,15 +204,21 @@ def test_result_before_done_then_cancel(client, shared_models):
     assert client.get(f"/v1/jobs/{job['id']}").json()["status"] == "canceled"
 
 
-def test_cancel_a_running_job(client, worker, shared_models):
+def start_soldier(client: TestClient, shared_models, resolution: int) -> dict:
+    """A job that runs for some seconds, waited for until a worker has started it."""
     job = client.post(
         "/v1/jobs",
         files={"mesh": ("s.glb", model(shared_models, "Soldier").read_bytes())},
-        data={"params": json.dumps({"resolution": 256})},
+        data={"params": json.dumps({"resolution": resolution})},
     ).json()
     deadline = time.monotonic() + 60
     while client.get(f"/v1/jobs/{job['id']}").json()["status"] != "running" and time.monotonic() < deadline:
         time.sleep(0.1)
+    return job
+
+
+def test_cancel_a_running_job(client, worker, shared_models):
+    job = start_soldier(client, shared_models, 256)
     assert client.delete(f"/v1/jobs/{job['id']}").json()["status"] == "canceled"
     time.sleep(1)
     assert client.get(f"/v1/jobs/{job['id']}").json()["status"] == "canceled"
@@ -220,84 +240,61 @@ def test_idempotency_key_and_content_cache(client, worker, shared_models):
 
 
 def test_expired_results_answer_410(redis_url, tmp_path, shared_models):
-    Redis.from_url(redis_url).flushall()
-    short = Settings(redis_url=redis_url, data_dir=tmp_path, result_ttl_hours=1 / 3600, cleanup_interval_s=0.5)
-    process = start_worker(short)
-    try:
-        with TestClient(create_app(short)) as client:
-            job = client.post(
-                "/v1/jobs", files={"mesh": ("r.glb", model(shared_models, "SimpleSkin").read_bytes())}
-            ).json()
-            assert wait(client, job["id"])["status"] == "succeeded"
-            time.sleep(2.5)
-            answer = client.get(f"/v1/jobs/{job['id']}/result")
-            assert answer.status_code == 410 and "expired" in answer.json()["error"]["message"]
-    finally:
-        embedded.stop([process])
+    with service(redis_url, tmp_path, result_ttl_hours=1 / 3600) as client:
+        job = client.post("/v1/jobs", files={"mesh": ("r.glb", model(shared_models, "SimpleSkin").read_bytes())}).json()
+        assert wait(client, job["id"])["status"] == "succeeded"
+        time.sleep(2.5)
+        answer = client.get(f"/v1/jobs/{job['id']}/result")
+        assert answer.status_code == 410 and "expired" in answer.json()["error"]["message"]
 
 
 def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, validator):
-    redis = Redis.from_url(redis_url)
-    redis.flushall()
-    strict = Settings(redis_url=redis_url, data_dir=tmp_path, require_api_key=True, rate_limit_per_minute=3)
-    key = keys.add(redis, "studio")
-    assert keys.digest(key).encode() in redis.hvals(keys.KEYS_HASH) and key.encode() not in redis.hvals(keys.KEYS_HASH)
-    process = start_worker(strict)
-    try:
-        with TestClient(create_app(strict)) as client:
-            mesh = {"mesh": ("s.glb", model(shared_models, "SimpleSkin").read_bytes())}
-            assert client.post("/v1/jobs", files=mesh).status_code == 401
-            assert client.post("/v1/jobs", files=mesh, headers={"X-API-Key": "wrong"}).status_code == 401
-            archive = io.BytesIO()
-            with zipfile.ZipFile(archive, "w") as z:
-                z.writestr("simple.glb", model(shared_models, "SimpleSkin").read_bytes())
-                z.writestr("rigged.glb", model(shared_models, "RiggedSimple").read_bytes())
-                z.writestr("broken.glb", b"glTF\x02\x00\x00\x00")
-            assert client.post("/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}).status_code == 401
-            batch = client.post(
-                "/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}, headers={"X-API-Key": key}
-            )
-            assert batch.status_code == 202, batch.text
-            batch_id = batch.json()["id"]
-            deadline = time.monotonic() + 120
-            while time.monotonic() < deadline:
-                counts = client.get(f"/v1/batches/{batch_id}", headers={"X-API-Key": key}).json()["counts"]
-                if counts.get("succeeded") == 2:
-                    break
-                time.sleep(0.3)
-            assert counts == {"succeeded": 2, "failed": 1}
-            result = client.get(f"/v1/batches/{batch_id}/result", headers={"X-API-Key": key})
-            with zipfile.ZipFile(io.BytesIO(result.content)) as z:
-                manifest = json.loads(z.read("manifest.json"))
-                assert sorted(m["output"] for m in manifest if m["output"]) == [
-                    "rigged.skinned.glb",
-                    "simple.skinned.glb",
-                ]
-                assert next(m for m in manifest if m["input"] == "broken.glb")["error"]["message"]
-                validator(z.read("rigged.skinned.glb"))
-            # A minute boundary may reset the window once, so send enough to pass the limit twice.
-            answers = [client.post("/v1/jobs", files=mesh, headers={"X-API-Key": key}) for _ in range(7)]
-            limited = [a for a in answers if a.status_code == 429]
-            assert limited and int(limited[0].headers["Retry-After"]) > 0
-            assert "at most 3 a minute" in limited[0].json()["error"]["message"]
-    finally:
-        embedded.stop([process])
+    with service(redis_url, tmp_path, require_api_key=True, rate_limit_per_minute=3) as client:
+        redis = client.app.state.redis
+        key = keys.add(redis, "studio")
+        assert keys.digest(key).encode() in redis.hvals(keys.KEYS_HASH)
+        assert key.encode() not in redis.hvals(keys.KEYS_HASH)
+        mesh = {"mesh": ("s.glb", model(shared_models, "SimpleSkin").read_bytes())}
+        assert client.post("/v1/jobs", files=mesh).status_code == 401
+        assert client.post("/v1/jobs", files=mesh, headers={"X-API-Key": "wrong"}).status_code == 401
+        archive = io.BytesIO()
+        with zipfile.ZipFile(archive, "w") as z:
+            z.writestr("simple.glb", model(shared_models, "SimpleSkin").read_bytes())
+            z.writestr("rigged.glb", model(shared_models, "RiggedSimple").read_bytes())
+            z.writestr("broken.glb", b"glTF\x02\x00\x00\x00")
+        assert client.post("/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}).status_code == 401
+        batch = client.post("/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}, headers={"X-API-Key": key})
+        assert batch.status_code == 202, batch.text
+        batch_id = batch.json()["id"]
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            counts = client.get(f"/v1/batches/{batch_id}", headers={"X-API-Key": key}).json()["counts"]
+            if counts.get("succeeded") == 2:
+                break
+            time.sleep(0.3)
+        assert counts == {"succeeded": 2, "failed": 1}
+        result = client.get(f"/v1/batches/{batch_id}/result", headers={"X-API-Key": key})
+        with zipfile.ZipFile(io.BytesIO(result.content)) as z:
+            manifest = json.loads(z.read("manifest.json"))
+            assert sorted(m["output"] for m in manifest if m["output"]) == [
+                "rigged.skinned.glb",
+                "simple.skinned.glb",
+            ]
+            assert next(m for m in manifest if m["input"] == "broken.glb")["error"]["message"]
+            validator(z.read("rigged.skinned.glb"))
+        # A minute boundary may reset the window once, so send enough to pass the limit twice.
+        answers = [client.post("/v1/jobs", files=mesh, headers={"X-API-Key": key}) for _ in range(7)]
+        limited = [a for a in answers if a.status_code == 429]
+        assert limited and int(limited[0].headers["Retry-After"]) > 0
+        assert "at most 3 a minute" in limited[0].json()["error"]["message"]
 
 
 def test_caps_fail_the_job_in_the_worker_with_a_clear_message(redis_url, tmp_path, shared_models):
-    Redis.from_url(redis_url).flushall()
-    capped = Settings(redis_url=redis_url, data_dir=tmp_path, max_vertices=100)
-    process = start_worker(capped)
-    try:
-        with TestClient(create_app(capped)) as client:
-            job = client.post(
-                "/v1/jobs", files={"mesh": ("c.glb", model(shared_models, "CesiumMan").read_bytes())}
-            ).json()
-            failed = wait(client, job["id"])
-            assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
-            assert "3273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
-    finally:
-        embedded.stop([process])
+    with service(redis_url, tmp_path, max_vertices=100) as client:
+        job = client.post("/v1/jobs", files={"mesh": ("c.glb", model(shared_models, "CesiumMan").read_bytes())}).json()
+        failed = wait(client, job["id"])
+        assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
+        assert "3273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
 
 
 def test_health_and_metrics(client, worker, shared_models):
@@ -316,14 +313,7 @@ def test_health_and_metrics(client, worker, shared_models):
 
 def test_worker_killed_mid_job_is_retried_within_bounded_time(client, settings, shared_models):
     victim = start_worker(settings)
-    job = client.post(
-        "/v1/jobs",
-        files={"mesh": ("s.glb", model(shared_models, "Soldier").read_bytes())},
-        data={"params": json.dumps({"resolution": 192})},
-    ).json()
-    deadline = time.monotonic() + 60
-    while client.get(f"/v1/jobs/{job['id']}").json()["status"] != "running" and time.monotonic() < deadline:
-        time.sleep(0.1)
+    job = start_soldier(client, shared_models, 192)
     os.killpg(victim.pid, signal.SIGKILL)
     victim.wait()
     rescuer = start_worker(settings)
