@@ -55,4 +55,6 @@ def _keyed_client(key_name: Annotated[str | None, Depends(_key_name)]) -> str:
 
 
 ClientDep = Annotated[str, Depends(_client)]
+AUTHENTICATED = Depends(_client)
+"""For routes that only need the caller checked: `dependencies=[AUTHENTICATED]`."""
 KeyedClientDep = Annotated[str, Depends(_keyed_client)]

@@ -256,6 +256,7 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
         assert key.encode() not in redis.hvals(keys.KEYS_HASH)
         mesh = {"mesh": ("s.glb", model(shared_models, "SimpleSkin").read_bytes())}
         assert client.post("/v1/jobs", files=mesh).status_code == 401
+        assert client.get("/v1/jobs/anything").status_code == 401
         assert client.post("/v1/jobs", files=mesh, headers={"X-API-Key": "wrong"}).status_code == 401
         archive = io.BytesIO()
         with zipfile.ZipFile(archive, "w") as z:

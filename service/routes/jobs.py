@@ -10,13 +10,13 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.datastructures import UploadFile
 
 from service import queue
-from service.deps import ClientDep, RedisDep, SettingsDep, StoreDep
+from service.deps import AUTHENTICATED, ClientDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.limits import check_rate
 from service.storage import result_key
 from service.submit import create_job, describe, idempotent, parse_params
 
-router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
 MEDIA_TYPES = {"glb": "model/gltf-binary", "smd": "text/plain", "json": "application/json"}
 
