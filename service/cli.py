@@ -55,14 +55,13 @@ def _params(args: argparse.Namespace) -> SkinParams:
 def cmd_skin(args: argparse.Namespace) -> int:
     params = _params(args)
     mesh_path = Path(args.input)
-    fmt = args.format or (Path(args.output).suffix.lstrip(".").lower() if args.output else None)
-    if fmt == "gltf":
-        fmt = "glb"
+    suffix = Path(args.output).suffix.lstrip(".").lower() if args.output else ""
+    fmt = args.format or {"gltf": "glb"}.get(suffix, suffix) or None
     skeleton = (Path(args.skeleton).name, Path(args.skeleton).read_bytes()) if args.skeleton else None
     outcome = skin_files(
         (mesh_path.name, mesh_path.read_bytes()),
         params,
-        fmt if fmt in OUTPUT_FORMATS or args.format else None,
+        fmt,
         skeleton,
         _resources(mesh_path),
         ProgressBar(args.quiet),

@@ -44,11 +44,12 @@ def test_quiet_mesh_and_skeleton_to_json(tmp_path):
         (["skin", __file__, "-o", "x.glb"], "not a format"),
         (["skin", "MODEL", "--resolution", "1024", "-o", "x.glb"], "resolution"),
         (["skin", "MODEL", "--max-influences", "9", "-o", "x.glb"], "max_influences"),
+        (["skin", "MODEL", "-o", "x.fbx"], "output format must be one of glb, smd, json"),
     ],
 )
 def test_bad_input_exits_nonzero_with_one_line(args, message, shared_models, tmp_path):
     model = next(p for p in shared_models if p.stem == "SimpleSkin")
-    run = _run(*[str(model) if a == "MODEL" else (str(tmp_path / a) if a == "x.glb" else a) for a in args])
+    run = _run(*[str(model) if a == "MODEL" else (str(tmp_path / a) if a in ("x.glb", "x.fbx") else a) for a in args])
     assert run.returncode == 2
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and lines[0].startswith("heatskin: error:")

@@ -1,4 +1,4 @@
-"""Skin files on this machine: read, run the pipeline, write. Used by `heatskin skin` and the worker."""
+"""Skin files on this machine: read, run the pipeline, write. Used by `heatskin skin` and the benchmarks."""
 
 import time
 from dataclasses import dataclass
