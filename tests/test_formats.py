@@ -183,3 +183,13 @@ def test_smd_cannot_hold_more_than_128_bones():
     skeleton = json.dumps(synthetic.skeleton_json(synthetic.skeleton(joints))).encode()
     with pytest.raises(UnsupportedFormat, match="smd"):
         skin_files(("tube.obj", tube.export(file_type="obj").encode()), FAST, "smd", skeleton=("s.json", skeleton))
+
+
+def test_gltf_with_no_skin_and_no_free_node_tree_says_no_skeleton(shared_models):
+    document = _doc(next(p for p in shared_models if p.stem == "SimpleSkin").read_bytes())
+    document.json["nodes"] = [{"mesh": 0}]
+    document.json["scenes"] = [{"nodes": [0]}]
+    document.json.pop("skins")
+    document.json.pop("animations", None)
+    with pytest.raises(InvalidAsset, match="no skeleton found"):
+        skin_files(("bare.glb", gltf.pack_glb(document)), FAST)

@@ -100,7 +100,8 @@ def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
 
     page.fill("#bone-search", "arm")
     assert all("arm" in t for t in page.locator("#bones li").all_inner_texts())
-    expect(page.locator("#report")).to_contain_text("diffuse")
+    expect(page.locator("#stages")).to_contain_text("diffuse")
+    expect(page.locator("#report-summary")).to_contain_text("3273 vertices")
     expect(page.locator("#downloads button")).to_have_count(3)
     with page.expect_download() as download:
         page.get_by_role("button", name="Download GLB").click()

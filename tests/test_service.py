@@ -312,6 +312,14 @@ def test_health_and_metrics(client, worker, shared_models):
     assert client.get("/openapi.json").json()["paths"]["/v1/jobs"]
 
 
+def test_sigterm_is_a_warm_shutdown(client, settings, shared_models):
+    worker = start_worker(settings)
+    job = start_soldier(client, shared_models, 160)
+    worker.send_signal(signal.SIGTERM)
+    assert worker.wait(timeout=120) == 0
+    assert client.get(f"/v1/jobs/{job['id']}").json()["status"] == "succeeded"
+
+
 def test_worker_killed_mid_job_is_retried_within_bounded_time(client, settings, shared_models):
     victim = start_worker(settings)
     job = start_soldier(client, shared_models, 192)

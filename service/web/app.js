@@ -180,7 +180,7 @@ async function finished(id, name) {
   remember({ id, name, status: job.status });
   if (job.status === 'failed') { showError(job.error ? job.error.message : 'The job failed.'); return; }
   if (job.status !== 'succeeded') return;
-  $('report').textContent = JSON.stringify(job.report, null, 2);
+  showReport(job.report);
   const downloads = $('downloads');
   downloads.replaceChildren();
   for (const fmt of job.formats) {
@@ -203,6 +203,24 @@ async function finished(id, name) {
   const select = $('animation');
   select.replaceChildren(new Option('None', ''), ...loaded.animations.map((a) => new Option(a, a)));
   document.body.dataset.state = 'viewing';
+}
+
+function showReport(report) {
+  $('report-box').hidden = false;
+  $('report').textContent = JSON.stringify(report, null, 2);
+  const rows = Object.entries(report.stages).map(([stage, t]) => {
+    const tr = document.createElement('tr');
+    for (const value of [stage, t.seconds.toFixed(3), t.peak_mib ?? '']) {
+      const td = document.createElement('td');
+      td.textContent = value;
+      tr.append(td);
+    }
+    return tr;
+  });
+  $('stages').tBodies[0].replaceChildren(...rows);
+  $('warnings').replaceChildren(...report.warnings.map((w) => Object.assign(document.createElement('li'), { textContent: w })));
+  $('report-summary').textContent = `${report.vertices} vertices, ${report.joints} joints · resolution ${report.resolution}, `
+    + `${report.solid_voxels} solid voxels · ${report.island_vertices} island vertices bound to the nearest bone`;
 }
 
 function follow(id, name) {
