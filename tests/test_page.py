@@ -140,6 +140,16 @@ def test_a_reload_finds_the_running_job_again(page, shared_models):
     expect(page.locator("#recent li").first).to_contain_text("succeeded")
 
 
+def test_cancel_a_running_job(page, shared_models):
+    page.set_input_files("#mesh-input", str(next(p for p in shared_models if p.stem == "Soldier")))
+    page.fill("input[name=resolution]", "256")
+    page.click("#skin")
+    expect(page.locator("#progress-text")).to_contain_text("running", timeout=60_000)
+    page.click("#cancel")
+    expect(page.locator("#progress-text")).to_contain_text("canceled", timeout=30_000)
+    expect(page.locator("#cancel")).to_be_hidden()
+
+
 def test_phone_width_and_labelled_controls(browser, server):
     context = browser.new_context(viewport={"width": 390, "height": 844})
     page = context.new_page()
