@@ -193,3 +193,16 @@ def test_gltf_with_no_skin_and_no_free_node_tree_says_no_skeleton(shared_models)
     document.json.pop("animations", None)
     with pytest.raises(InvalidAsset, match="no skeleton found"):
         skin_files(("bare.glb", gltf.pack_glb(document)), FAST)
+
+
+def test_more_than_four_influences_write_joints_1_and_stay_valid(shared_models, validator):
+    cesium = next(p for p in shared_models if p.stem == "CesiumMan")
+    out = skin_files(
+        (cesium.name, cesium.read_bytes()), FAST.model_copy(update={"max_influences": 8, "sharpness": 1.0})
+    )
+    validator(out.data)
+    document = _doc(out.data)
+    attributes = document.json["meshes"][0]["primitives"][0]["attributes"]
+    assert {"JOINTS_0", "WEIGHTS_0", "JOINTS_1", "WEIGHTS_1"} <= set(attributes)
+    weights = np.hstack([gltf.read_accessor(document, attributes[f"WEIGHTS_{n}"]) for n in (0, 1)])
+    assert np.allclose(weights.sum(axis=1), 1, atol=1e-6) and ((weights > 0).sum(axis=1) > 4).any()

@@ -309,7 +309,8 @@ def test_health_and_metrics(client, worker, shared_models):
     assert 'heatskin_queue_depth{queue="heatskin"}' in text and "heatskin_workers 1" in text
     assert 'heatskin_stage_seconds_count{stage="diffuse"} 1' in text
     assert 'heatskin_jobs{queue="heatskin",state="finished"} 1' in text
-    assert client.get("/openapi.json").json()["paths"]["/v1/jobs"]
+    upload = client.get("/openapi.json").json()["paths"]["/v1/jobs"]["post"]["requestBody"]["content"]
+    assert upload["multipart/form-data"]["schema"]["required"] == ["mesh"] and "application/octet-stream" in upload
 
 
 def test_sigterm_is_a_warm_shutdown(client, settings, shared_models):

@@ -47,7 +47,31 @@ def _unzip(data: bytes) -> list[tuple[str, bytes]]:
     return [(PurePath(i.filename).name, archive.read(i)) for i in entries]
 
 
-@router.post("", status_code=202, summary="Submit many meshes (multipart 'mesh' parts, or one .zip)")
+BATCH_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "mesh": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "mesh files (skeleton files matched by stem), or one .zip",
+                        },
+                        "params": {"type": "string", "description": "SkinParams shared by every job, as JSON"},
+                    },
+                }
+            }
+        },
+    }
+}
+
+
+@router.post(
+    "", status_code=202, summary="Submit many meshes (multipart 'mesh' parts, or one .zip)", openapi_extra=BATCH_BODY
+)
 async def submit(
     request: Request, redis: RedisDep, store: StoreDep, settings: SettingsDep, client: KeyedClientDep
 ) -> JSONResponse:

@@ -32,7 +32,37 @@ def _accepted(record: dict) -> JSONResponse:
     return JSONResponse(describe(record), status_code=202, headers={"Location": f"/v1/jobs/{record['id']}"})
 
 
-@router.post("", status_code=202, summary="Skin an uploaded mesh (multipart, or a raw body with ?filename=)")
+UPLOAD_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["mesh"],
+                    "properties": {
+                        "mesh": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": ".glb .gltf .obj .ply .stl .off .smd",
+                        },
+                        "skeleton": {"type": "string", "format": "binary", "description": ".bvh .smd .json"},
+                        "params": {"type": "string", "description": "SkinParams as a JSON object (see /v1/params)"},
+                    },
+                }
+            },
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
+        },
+    }
+}
+
+
+@router.post(
+    "",
+    status_code=202,
+    summary="Skin an uploaded mesh (multipart, or a raw body with ?filename=)",
+    openapi_extra=UPLOAD_BODY,
+)
 async def submit(
     request: Request,
     redis: RedisDep,
