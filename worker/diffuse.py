@@ -31,11 +31,11 @@ def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
 
     Returns
     -------
-    index : (X, Y, Z) int64
+    index : (X, Y, Z) int32
         Row of each solid voxel, -1 outside.
     adjacency : (N, N) csr, symmetric, ones where two solid voxels share a face.
     """
-    index = np.full(solid.shape, -1, dtype=np.int64)
+    index = np.full(solid.shape, -1, dtype=np.int32)  # int32: a 512^3 grid would take 1 GiB in int64
     index[solid] = np.arange(int(solid.sum()))
     rows, cols = [], []
     for axis in range(3):
@@ -124,7 +124,7 @@ def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -
     Parameters
     ----------
     solid : (X, Y, Z) bool
-    seeds : (X, Y, Z) int64
+    seeds : (X, Y, Z) int32
         Bone of each filament voxel, -1 elsewhere; bones are 0..n_bones-1.
     n_bones : int
     tolerance : float
@@ -132,7 +132,7 @@ def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -
 
     Returns
     -------
-    index : (X, Y, Z) int64
+    index : (X, Y, Z) int32
         Row of each solid voxel in `fields`, -1 outside the solid.
     fields : (N, n_bones) csr float64
         Heat in [0, 1]; rows of voxels that no filament reaches are empty.

@@ -68,7 +68,7 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
 
     Returns
     -------
-    seeds : (X, Y, Z) int64
+    seeds : (X, Y, Z) int32
         Owning joint of each seed voxel, -1 elsewhere.
     attached : (A,) int64
         Joints that lay wholly outside the solid and were attached to its surface.
@@ -102,6 +102,6 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
     flat = np.ravel_multi_index(cells.T, solid.shape)
     order = np.lexsort((distance, flat))
     first = np.unique(flat[order], return_index=True)[1]
-    seeds = np.full(solid.shape, -1, dtype=np.int64)
+    seeds = np.full(solid.shape, -1, dtype=np.int32)
     seeds.ravel()[flat[order][first]] = owner[seg[order][first]]
     return seeds, np.asarray(attached, dtype=np.int64)

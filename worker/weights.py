@@ -16,7 +16,7 @@ def sampling_matrix(grid: Grid, index: np.ndarray, vertices: np.ndarray) -> sp.c
     Parameters
     ----------
     grid : Grid
-    index : (X, Y, Z) int64, row of each solid voxel, -1 outside
+    index : (X, Y, Z) int32, row of each solid voxel, -1 outside
     vertices : (V, 3) float64, model units
 
     Returns
