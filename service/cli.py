@@ -6,7 +6,6 @@ import os
 import sys
 from pathlib import Path
 
-import httpx
 from pydantic import ValidationError
 
 from worker.errors import HeatskinError
@@ -158,6 +157,8 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
+    import httpx  # only the client commands need it; `heatskin skin` starts faster without
+
     from heatskin.client import Client, JobFailed
 
     client = Client(args.server, args.api_key)
