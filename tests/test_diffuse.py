@@ -45,3 +45,9 @@ def test_multigrid_matches_a_direct_solve():
     expected = spla.spsolve(laplacian.tocsc(), rhs)
     got = diffuse.solve(laplacian.tocsr(), rhs, 1e-8)
     assert np.allclose(got, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+
+
+def test_block_diagonal_matches_scipy():
+    rng = np.random.default_rng(1)
+    blocks = [sp.random(n, n, density=0.3, random_state=rng, format="csr") for n in (3, 1, 5)]
+    assert (diffuse.block_diagonal(blocks) != sp.block_diag(blocks, format="csr")).nnz == 0

@@ -94,6 +94,17 @@ def neighbourhoods(adjacency: sp.csr_matrix, owner: np.ndarray, n_bones: int) ->
     return near
 
 
+def block_diagonal(blocks: list[sp.csr_matrix]) -> sp.csr_matrix:
+    """Stack square CSR blocks on the diagonal without scipy's detour through COO (1.4 s at 256^3)."""
+    sizes = np.array([b.shape[0] for b in blocks])
+    starts = np.concatenate([[0], np.cumsum(sizes)])
+    nnz = np.concatenate([[0], np.cumsum([b.nnz for b in blocks])])
+    indptr = np.concatenate([[0]] + [b.indptr[1:] + nnz[i] for i, b in enumerate(blocks)])
+    indices = np.concatenate([b.indices + starts[i] for i, b in enumerate(blocks)])
+    data = np.concatenate([b.data for b in blocks])
+    return sp.csr_matrix((data, indices, indptr), shape=(starts[-1], starts[-1]))
+
+
 def solve(matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float) -> np.ndarray:
     """Solve the SPD system: direct when small, else CG preconditioned by smoothed aggregation.
 
@@ -157,7 +168,7 @@ def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -
         unknown_voxel.append(free)
         unknown_bone.append(np.full(len(free), bone))
     voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
-    values = solve(sp.block_diag(blocks, format="csr"), np.concatenate(rhs), tolerance) if len(voxel) else voxel
+    values = solve(block_diagonal(blocks), np.concatenate(rhs), tolerance) if len(voxel) else voxel
 
     fixed = seed_rows
     rows = np.concatenate([voxel, fixed])
