@@ -18,7 +18,7 @@ from service.limits import BodySizeLimit, too_large_error
 from service.routes import batches, health, jobs, page
 from service.settings import Settings
 from service.storage import LocalStore
-from worker.errors import HeatskinError
+from worker.errors import HeatskinError, first_error
 
 log = logging.getLogger("heatskin")
 
@@ -76,9 +76,7 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        return error_response(422, "invalid_request", f"{where}: {first['msg']}")
+        return error_response(422, "invalid_request", first_error(exc))
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:

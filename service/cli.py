@@ -8,7 +8,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-from worker.errors import HeatskinError
+from worker.errors import HeatskinError, first_error
 from worker.formats import OUTPUT_FORMATS, skeleton_json
 from worker.local import skin_files
 from worker.params import SkinParams
@@ -247,8 +247,7 @@ def main(argv: list[str] | None = None) -> int:
     except HeatskinError as exc:
         print(f"heatskin: error: {exc.message}", file=sys.stderr)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        print(f"heatskin: error: {'.'.join(map(str, first['loc']))}: {first['msg']}", file=sys.stderr)
+        print(f"heatskin: error: {first_error(exc)}", file=sys.stderr)
     except OSError as exc:
         print(f"heatskin: error: {exc.strerror}: {exc.filename}", file=sys.stderr)
     return 2

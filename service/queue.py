@@ -56,6 +56,12 @@ class JobView(BaseModel):
     links: dict[str, str]
 
 
+def links(job_id: str) -> dict[str, str]:
+    """Where a client finds a job, follows it and downloads its result."""
+    base = f"/v1/jobs/{job_id}"
+    return {"self": base, "events": f"{base}/events", "result": f"{base}/result"}
+
+
 def new_id() -> str:
     return uuid.uuid4().hex
 
@@ -120,11 +126,7 @@ def view(redis: Redis, record: dict[str, Any]) -> JobView:
         "error": record.get("error"),
         "report": record.get("report"),
         "formats": record.get("formats", []),
-        "links": {
-            "self": f"/v1/jobs/{job_id}",
-            "events": f"/v1/jobs/{job_id}/events",
-            "result": f"/v1/jobs/{job_id}/result",
-        },
+        "links": links(job_id),
     }
     job = None if record.get("status") else _fetch(redis, job_id)
     if job is None and not record.get("status"):

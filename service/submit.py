@@ -12,6 +12,7 @@ from service.errors import Unprocessable
 from service.settings import Settings
 from service.storage import BlobStore, upload_key
 from worker import formats
+from worker.errors import first_error
 from worker.params import SkinParams
 
 CACHE_KEY = "heatskin:cache:{}"
@@ -24,9 +25,7 @@ def parse_params(text: str | None) -> SkinParams:
     try:
         return SkinParams.model_validate_json(text or "{}")
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "params"
-        raise Unprocessable(f"params.{where}: {first['msg']}") from exc
+        raise Unprocessable(first_error(exc, root="params")) from exc
 
 
 def content_hash(mesh: tuple[str, bytes], skeleton: tuple[str, bytes] | None, params: SkinParams) -> str:
@@ -105,9 +104,5 @@ def describe(record: dict[str, Any]) -> dict[str, Any]:
     return {
         "id": record["id"],
         "status": record.get("status", "queued"),
-        "links": {
-            "self": f"/v1/jobs/{record['id']}",
-            "events": f"/v1/jobs/{record['id']}/events",
-            "result": f"/v1/jobs/{record['id']}/result",
-        },
+        "links": queue.links(record["id"]),
     }

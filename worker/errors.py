@@ -4,6 +4,15 @@ The service maps them to HTTP responses in one place, the CLI prints the message
 failed job stores both.
 """
 
+from typing import Any
+
+
+def first_error(exc: Any, root: str = "") -> str:
+    """ "root.field.path: what is wrong" for the first problem of a pydantic ValidationError."""
+    first = exc.errors()[0]
+    where = ".".join(str(p) for p in (root, *first["loc"]) if p != "")
+    return f"{where}: {first['msg']}"
+
 
 class HeatskinError(Exception):
     """Base class: ``code`` is stable for clients, ``message`` is for people."""

@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from worker.asset import Skeleton
-from worker.errors import InvalidAsset
+from worker.errors import InvalidAsset, first_error
 
 SCHEMA_PATH = Path(__file__).with_name("skeleton.schema.json")
 
@@ -50,9 +50,7 @@ def read(data: bytes) -> Skeleton:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InvalidAsset(f"skeleton JSON is not valid JSON: {exc}") from exc
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"])
-        raise InvalidAsset(f"skeleton JSON is invalid at {where}: {first['msg']}") from exc
+        raise InvalidAsset(f"skeleton JSON is invalid at {first_error(exc)}") from exc
     by_name = {j.name: j for j in spec.joints}
     if len(by_name) != len(spec.joints):
         raise InvalidAsset("skeleton JSON has two joints with the same name")
