@@ -40,6 +40,11 @@ def validator(tmp_path: Path):
     return check
 
 
+def shared_model(paths: list[Path], stem: str) -> Path:
+    """The shared model called `stem` (e.g. "CesiumMan")."""
+    return next(p for p in paths if p.stem == stem)
+
+
 @pytest.fixture(scope="session")
 def shared_models() -> list[Path]:
     paths = model_paths()

@@ -4,6 +4,7 @@ import numpy as np
 import trimesh
 
 from worker.asset import Asset, MeshPart, Skeleton
+from worker.formats import gltf
 
 
 def skeleton(joints: list[tuple[str, int, tuple[float, float, float]]], deform: list[bool] | None = None) -> Skeleton:
@@ -83,3 +84,10 @@ def skeleton_json(skel: Skeleton) -> dict:
             for j, name in enumerate(skel.names)
         ]
     }
+
+
+def glb_with_overlong_accessor(data: bytes) -> bytes:
+    """The GLB with its accessor 1 claiming far more elements than its buffer holds."""
+    document = gltf.load_document(data)
+    document.json["accessors"][1]["count"] = 10_000
+    return gltf.pack_glb(document)

@@ -5,6 +5,7 @@ import sys
 import pytest
 
 from tests import synthetic
+from tests.conftest import shared_model
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
@@ -12,7 +13,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_skin_writes_output_and_report(tmp_path, shared_models, validator):
-    model = next(p for p in shared_models if p.stem == "RiggedSimple")
+    model = shared_model(shared_models, "RiggedSimple")
     out, report = tmp_path / "out.glb", tmp_path / "report.json"
     run = _run("skin", str(model), "-o", str(out), "--resolution", "48", "--report", str(report))
     assert run.returncode == 0, run.stderr
@@ -48,7 +49,7 @@ def test_quiet_mesh_and_skeleton_to_json(tmp_path):
     ],
 )
 def test_bad_input_exits_nonzero_with_one_line(args, message, shared_models, tmp_path):
-    model = next(p for p in shared_models if p.stem == "SimpleSkin")
+    model = shared_model(shared_models, "SimpleSkin")
     run = _run(*[str(model) if a == "MODEL" else (str(tmp_path / a) if a in ("x.glb", "x.fbx") else a) for a in args])
     assert run.returncode == 2
     lines = run.stderr.strip().splitlines()

@@ -11,7 +11,7 @@ import pytest
 
 from heatskin import Client
 from tests import synthetic
-from tests.conftest import ROOT, serving
+from tests.conftest import ROOT, serving, shared_model
 
 BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
 
@@ -35,7 +35,7 @@ def _submit(*args: str, env: dict[str, str] | None = None) -> subprocess.Complet
 
 def test_submit_writes_the_result_next_to_the_input(server, shared_models, tmp_path, validator):
     source = tmp_path / "Fox.glb"
-    shutil.copy(next(p for p in shared_models if p.stem == "Fox"), source)
+    shutil.copy(shared_model(shared_models, "Fox"), source)
     run = _submit(str(source), "--server", server, "--resolution", "64")
     assert run.returncode == 0, run.stderr
     assert "100.0%" in run.stderr and "wrote" in run.stderr
@@ -56,7 +56,7 @@ def test_submit_batch_sends_a_folder(server, data_dir, shared_models, tmp_path, 
     folder = tmp_path / "assets"
     folder.mkdir()
     for stem in ("SimpleSkin", "RiggedSimple"):
-        shutil.copy(next(p for p in shared_models if p.stem == stem), folder / f"{stem}.glb")
+        shutil.copy(shared_model(shared_models, stem), folder / f"{stem}.glb")
     # `heatskin keys add` finds the running server's embedded Redis through the data dir.
     added = subprocess.run(
         [sys.executable, "-m", "service.cli", "keys", "add", "studio"],
@@ -77,7 +77,7 @@ def test_submit_batch_sends_a_folder(server, data_dir, shared_models, tmp_path, 
 
 def test_client_in_three_lines(server, shared_models, tmp_path):
     source = tmp_path / "Simple.glb"
-    shutil.copy(next(p for p in shared_models if p.stem == "SimpleSkin"), source)
+    shutil.copy(shared_model(shared_models, "SimpleSkin"), source)
     seen = []
     path = Client(server).skin(source, params={"resolution": 48}, progress=seen.append)
     assert path == tmp_path / "Simple.skinned.glb" and path.stat().st_size > 0

@@ -1,7 +1,6 @@
 """Readers and writers: round trips of the shared models and the other input kinds."""
 
 import json
-import struct
 
 import numpy as np
 import pytest
@@ -9,6 +8,7 @@ import trimesh
 
 from bench.models import model_paths
 from tests import synthetic
+from tests.conftest import shared_model
 from worker import formats
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import gltf, smd
@@ -57,7 +57,7 @@ def test_shared_model_round_trip_keeps_everything_but_the_weights(path, validato
 
 
 def test_smd_round_trip_caps_links_at_three(shared_models):
-    cesium = next(p for p in shared_models if p.stem == "CesiumMan")
+    cesium = shared_model(shared_models, "CesiumMan")
     first = skin_files((cesium.name, cesium.read_bytes()), FAST, "smd")
     assert any("capped at 3" in w for w in first.report["warnings"])
     asset = smd.read(first.data)
@@ -120,7 +120,7 @@ def test_bvh_skeleton_with_ply_mesh(validator):
 
 
 def test_gltf_without_skin_uses_the_largest_mesh_free_tree(shared_models, validator):
-    rigged = next(p for p in shared_models if p.stem == "RiggedSimple")
+    rigged = shared_model(shared_models, "RiggedSimple")
     document = _doc(rigged.read_bytes())
     for node in document.json["nodes"]:
         node.pop("skin", None)
@@ -134,7 +134,7 @@ def test_gltf_without_skin_uses_the_largest_mesh_free_tree(shared_models, valida
 
 
 def test_gltf_with_external_bin(shared_models, validator):
-    fox = next(p for p in shared_models if p.stem == "Fox")
+    fox = shared_model(shared_models, "Fox")
     document = _doc(fox.read_bytes())
     document.json["buffers"][0]["uri"] = "fox.bin"
     text = json.dumps(document.json).encode()
@@ -165,16 +165,9 @@ def test_bad_inputs_are_clear_errors(name, data, message):
 
 
 def test_accessor_past_its_data_is_rejected(shared_models):
-    data = bytearray(next(p for p in shared_models if p.stem == "SimpleSkin").read_bytes())
-    length = struct.unpack_from("<I", data, 12)[0]
-    doc = json.loads(data[20 : 20 + length])
-    doc["accessors"][1]["count"] = 10_000
-    text = json.dumps(doc).encode()
-    text += b" " * (-len(text) % 4)
-    binary = data[20 + length :]
-    glb = b"glTF" + struct.pack("<II", 2, 12 + 8 + len(text) + len(binary)) + struct.pack("<II", len(text), 0x4E4F534A)
+    glb = synthetic.glb_with_overlong_accessor(shared_model(shared_models, "SimpleSkin").read_bytes())
     with pytest.raises(InvalidAsset, match="past the end"):
-        skin_files(("big.glb", glb + text + binary), FAST)
+        skin_files(("big.glb", glb), FAST)
 
 
 def test_smd_cannot_hold_more_than_128_bones():
@@ -186,7 +179,7 @@ def test_smd_cannot_hold_more_than_128_bones():
 
 
 def test_gltf_with_no_skin_and_no_free_node_tree_says_no_skeleton(shared_models):
-    document = _doc(next(p for p in shared_models if p.stem == "SimpleSkin").read_bytes())
+    document = _doc(shared_model(shared_models, "SimpleSkin").read_bytes())
     document.json["nodes"] = [{"mesh": 0}]
     document.json["scenes"] = [{"nodes": [0]}]
     document.json.pop("skins")
@@ -196,7 +189,7 @@ def test_gltf_with_no_skin_and_no_free_node_tree_says_no_skeleton(shared_models)
 
 
 def test_more_than_four_influences_write_joints_1_and_stay_valid(shared_models, validator):
-    cesium = next(p for p in shared_models if p.stem == "CesiumMan")
+    cesium = shared_model(shared_models, "CesiumMan")
     out = skin_files(
         (cesium.name, cesium.read_bytes()), FAST.model_copy(update={"max_influences": 8, "sharpness": 1.0})
     )

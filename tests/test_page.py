@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import Page, expect, sync_playwright
 
-from tests.conftest import OUTPUT_DIR, serving
+from tests.conftest import OUTPUT_DIR, serving, shared_model
 
 PORT = 18877
 CHROMIUM_ARGS = [
@@ -61,7 +61,7 @@ def pixels(page: Page) -> dict:
 
 def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     shot(page, "empty")
-    page.set_input_files("#mesh-input", str(next(p for p in shared_models if p.stem == "CesiumMan")))
+    page.set_input_files("#mesh-input", str(shared_model(shared_models, "CesiumMan")))
     expect(page.locator("#understood")).to_contain_text("CesiumMan.glb")
     expect(page.locator("#understood")).to_contain_text("Ready")
     expect(page.locator("input[name=resolution]")).to_have_value("128")
@@ -128,7 +128,7 @@ def test_bad_files_show_the_reason(page, tmp_path):
 
 
 def test_a_reload_finds_the_running_job_again(page, shared_models):
-    page.set_input_files("#mesh-input", str(next(p for p in shared_models if p.stem == "Soldier")))
+    page.set_input_files("#mesh-input", str(shared_model(shared_models, "Soldier")))
     page.fill("input[name=resolution]", "200")
     page.click("#skin")
     expect(page.locator("#progress-text")).to_contain_text("%")
@@ -141,7 +141,7 @@ def test_a_reload_finds_the_running_job_again(page, shared_models):
 
 
 def test_cancel_a_running_job(page, shared_models):
-    page.set_input_files("#mesh-input", str(next(p for p in shared_models if p.stem == "Soldier")))
+    page.set_input_files("#mesh-input", str(shared_model(shared_models, "Soldier")))
     page.fill("input[name=resolution]", "256")
     page.click("#skin")
     expect(page.locator("#progress-text")).to_contain_text("running", timeout=60_000)

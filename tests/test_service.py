@@ -20,7 +20,7 @@ from service import embedded, keys
 from service.app import create_app
 from service.settings import Settings
 from tests import synthetic
-from tests.conftest import serving
+from tests.conftest import serving, shared_model
 
 TERMINAL = ("succeeded", "failed", "canceled")
 
@@ -83,10 +83,6 @@ def wait(client: TestClient, job_id: str, timeout_s: float = 120) -> dict:
     raise AssertionError(f"job {job_id} did not finish in {timeout_s} s: {body}")
 
 
-def model(shared_models, stem: str) -> Path:
-    return next(p for p in shared_models if p.stem == stem)
-
-
 def test_every_shared_model_as_multipart_and_raw_body(client, worker, shared_models, validator):
     for path in shared_models:
         multipart = client.post(
@@ -112,7 +108,9 @@ def test_every_shared_model_as_multipart_and_raw_body(client, worker, shared_mod
 
 
 def test_events_stream_until_the_job_ends(client, worker, shared_models):
-    job = client.post("/v1/jobs", files={"mesh": ("c.glb", model(shared_models, "CesiumMan").read_bytes())}).json()
+    job = client.post(
+        "/v1/jobs", files={"mesh": ("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())}
+    ).json()
     with client.stream("GET", f"/v1/jobs/{job['id']}/events") as stream:
         events = [json.loads(line[5:]) for line in stream.iter_lines() if line.startswith("data:")]
     assert events[-1]["status"] == "succeeded"
@@ -134,25 +132,6 @@ def test_mesh_with_skeleton_file_and_a_job_that_fails_with_a_reason(client, work
     assert client.get(f"/v1/jobs/{lonely.json()['id']}/result").status_code == 409
 
 
-def _glb_with_long_accessor(shared_models) -> bytes:
-    data = bytearray(model(shared_models, "SimpleSkin").read_bytes())
-    length = int.from_bytes(data[12:16], "little")
-    doc = json.loads(data[20 : 20 + length])
-    doc["accessors"][1]["count"] = 10_000
-    text = json.dumps(doc).encode()
-    text += b" " * (-len(text) % 4)
-    rest = data[20 + length :]
-    return (
-        b"glTF"
-        + (2).to_bytes(4, "little")
-        + (20 + len(text) + len(rest)).to_bytes(4, "little")
-        + len(text).to_bytes(4, "little")
-        + b"JSON"
-        + text
-        + rest
-    )
-
-
 @pytest.mark.parametrize(
     ("files", "status", "message"),
     [
@@ -171,9 +150,17 @@ def test_bad_uploads_are_4xx_with_a_message(client, files, status, message):
 
 
 def test_corrupt_accessor_and_bad_params_and_unknown_ids(client, shared_models):
-    answer = client.post("/v1/jobs", files={"mesh": ("big.glb", _glb_with_long_accessor(shared_models))})
+    answer = client.post(
+        "/v1/jobs",
+        files={
+            "mesh": (
+                "big.glb",
+                synthetic.glb_with_overlong_accessor(shared_model(shared_models, "SimpleSkin").read_bytes()),
+            )
+        },
+    )
     assert answer.status_code == 422 and "past the end" in answer.json()["error"]["message"]
-    mesh = {"mesh": ("s.glb", model(shared_models, "SimpleSkin").read_bytes())}
+    mesh = {"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
     for params, field in (
         ({"resolution": 9999}, "resolution"),
         ({"colour": 1}, "colour"),
@@ -196,7 +183,9 @@ def test_oversize_upload_is_413_counted_while_streaming(redis_url, tmp_path):
 
 
 def test_result_before_done_then_cancel(client, shared_models):
-    job = client.post("/v1/jobs", files={"mesh": ("c.glb", model(shared_models, "CesiumMan").read_bytes())}).json()
+    job = client.post(
+        "/v1/jobs", files={"mesh": ("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())}
+    ).json()
     early = client.get(f"/v1/jobs/{job['id']}/result")
     assert early.status_code == 409 and "queued" in early.json()["error"]["message"]
     assert client.get(f"/v1/jobs/{job['id']}").json()["queue_position"] == 0
@@ -208,7 +197,7 @@ def start_soldier(client: TestClient, shared_models, resolution: int) -> dict:
     """A job that runs for some seconds, waited for until a worker has started it."""
     job = client.post(
         "/v1/jobs",
-        files={"mesh": ("s.glb", model(shared_models, "Soldier").read_bytes())},
+        files={"mesh": ("s.glb", shared_model(shared_models, "Soldier").read_bytes())},
         data={"params": json.dumps({"resolution": resolution})},
     ).json()
     deadline = time.monotonic() + 60
@@ -225,7 +214,7 @@ def test_cancel_a_running_job(client, worker, shared_models):
 
 
 def test_idempotency_key_and_content_cache(client, worker, shared_models):
-    data = model(shared_models, "RiggedSimple").read_bytes()
+    data = shared_model(shared_models, "RiggedSimple").read_bytes()
     first = client.post("/v1/jobs", files={"mesh": ("r.glb", data)}, headers={"Idempotency-Key": "abc"}).json()
     again = client.post("/v1/jobs", files={"mesh": ("r.glb", data)}, headers={"Idempotency-Key": "abc"}).json()
     assert again["id"] == first["id"]
@@ -241,7 +230,9 @@ def test_idempotency_key_and_content_cache(client, worker, shared_models):
 
 def test_expired_results_answer_410(redis_url, tmp_path, shared_models):
     with service(redis_url, tmp_path, result_ttl_hours=1 / 3600) as client:
-        job = client.post("/v1/jobs", files={"mesh": ("r.glb", model(shared_models, "SimpleSkin").read_bytes())}).json()
+        job = client.post(
+            "/v1/jobs", files={"mesh": ("r.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
+        ).json()
         assert wait(client, job["id"])["status"] == "succeeded"
         time.sleep(2.5)
         answer = client.get(f"/v1/jobs/{job['id']}/result")
@@ -254,14 +245,14 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
         key = keys.add(redis, "studio")
         assert keys.digest(key).encode() in redis.hvals(keys.KEYS_HASH)
         assert key.encode() not in redis.hvals(keys.KEYS_HASH)
-        mesh = {"mesh": ("s.glb", model(shared_models, "SimpleSkin").read_bytes())}
+        mesh = {"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
         assert client.post("/v1/jobs", files=mesh).status_code == 401
         assert client.get("/v1/jobs/anything").status_code == 401
         assert client.post("/v1/jobs", files=mesh, headers={"X-API-Key": "wrong"}).status_code == 401
         archive = io.BytesIO()
         with zipfile.ZipFile(archive, "w") as z:
-            z.writestr("simple.glb", model(shared_models, "SimpleSkin").read_bytes())
-            z.writestr("rigged.glb", model(shared_models, "RiggedSimple").read_bytes())
+            z.writestr("simple.glb", shared_model(shared_models, "SimpleSkin").read_bytes())
+            z.writestr("rigged.glb", shared_model(shared_models, "RiggedSimple").read_bytes())
             z.writestr("broken.glb", b"glTF\x02\x00\x00\x00")
         assert client.post("/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}).status_code == 401
         batch = client.post("/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}, headers={"X-API-Key": key})
@@ -292,14 +283,18 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
 
 def test_caps_fail_the_job_in_the_worker_with_a_clear_message(redis_url, tmp_path, shared_models):
     with service(redis_url, tmp_path, max_vertices=100) as client:
-        job = client.post("/v1/jobs", files={"mesh": ("c.glb", model(shared_models, "CesiumMan").read_bytes())}).json()
+        job = client.post(
+            "/v1/jobs", files={"mesh": ("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())}
+        ).json()
         failed = wait(client, job["id"])
         assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
         assert "3273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
 
 
 def test_health_and_metrics(client, worker, shared_models):
-    job = client.post("/v1/jobs", files={"mesh": ("s.glb", model(shared_models, "SimpleSkin").read_bytes())}).json()
+    job = client.post(
+        "/v1/jobs", files={"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
+    ).json()
     wait(client, job["id"])
     deadline = time.monotonic() + 20
     while client.get("/healthz").json()["workers"] < 1 and time.monotonic() < deadline:
@@ -352,7 +347,7 @@ def test_serve_embedded_survives_a_restart_and_stops_cleanly_on_ctrl_c(tmp_path,
 
     with serving(tmp_path, 18765) as base:
         job = httpx.post(
-            f"{base}/v1/jobs", files={"mesh": ("r.glb", model(shared_models, "RiggedSimple").read_bytes())}
+            f"{base}/v1/jobs", files={"mesh": ("r.glb", shared_model(shared_models, "RiggedSimple").read_bytes())}
         ).json()
         deadline = time.monotonic() + 60
         while httpx.get(f"{base}/v1/jobs/{job['id']}").json()["status"] != "succeeded" and time.monotonic() < deadline:
@@ -399,7 +394,7 @@ def test_result_in_a_format_the_asset_cannot_take_is_422(client, worker, shared_
             "-m",
             "service.cli",
             "skin",
-            str(model(shared_models, "SimpleSkin")),
+            str(shared_model(shared_models, "SimpleSkin")),
             "--format",
             "smd",
             "-o",
