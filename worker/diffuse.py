@@ -20,6 +20,9 @@ DIRECT_SOLVE_MAX_UNKNOWNS = 20_000
 """Below this many unknowns a sparse direct solve is faster than building a multigrid."""
 MAX_CG_ITERATIONS = 200
 """Cap on preconditioned CG iterations (multigrid usually needs under 20)."""
+SOLVE_DTYPE = np.float32
+"""The solve is memory-bound and its tolerance far above float32 precision: single precision
+took 25% less time at 256^3 with the same residual."""
 
 
 def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
@@ -96,11 +99,11 @@ def neighbourhoods(adjacency: sp.csr_matrix, owner: np.ndarray, n_bones: int) ->
 
 def block_diagonal(blocks: list[sp.csr_matrix]) -> sp.csr_matrix:
     """Stack square CSR blocks on the diagonal without scipy's detour through COO (1.4 s at 256^3)."""
-    sizes = np.array([b.shape[0] for b in blocks])
-    starts = np.concatenate([[0], np.cumsum(sizes)])
-    nnz = np.concatenate([[0], np.cumsum([b.nnz for b in blocks])])
-    indptr = np.concatenate([[0]] + [b.indptr[1:] + nnz[i] for i, b in enumerate(blocks)])
-    indices = np.concatenate([b.indices + starts[i] for i, b in enumerate(blocks)])
+    starts = np.cumsum([0] + [b.shape[0] for b in blocks])
+    nnz = np.cumsum([0] + [b.nnz for b in blocks])
+    index_dtype = np.int32 if nnz[-1] < 2**31 else np.int64  # int64 indices would double the largest arrays
+    indptr = np.concatenate([[0]] + [(b.indptr[1:] + nnz[i]).astype(index_dtype) for i, b in enumerate(blocks)])
+    indices = np.concatenate([b.indices.astype(index_dtype) + index_dtype(starts[i]) for i, b in enumerate(blocks)])
     data = np.concatenate([b.data for b in blocks])
     return sp.csr_matrix((data, indices, indptr), shape=(starts[-1], starts[-1]))
 
@@ -111,21 +114,39 @@ def solve(matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float) -> np.ndarra
     Parameters
     ----------
     matrix : (U, U) csr, symmetric positive definite
-    rhs : (U,) float64
+    rhs : (U,) float
     tolerance : float, relative residual
 
     Returns
     -------
-    (U,) float64
+    (U,), the dtype of rhs
     """
     if matrix.shape[0] <= DIRECT_SOLVE_MAX_UNKNOWNS:
         return sp.linalg.spsolve(matrix.tocsc(), rhs)
-    # Plain aggregation (no prolongation smoothing) takes twice the CG iterations of
-    # smoothed aggregation but a tenth of its setup: measured 0.6 s against 1.2 s on Soldier
-    # at resolution 128. A sparse LU on the small coarsest level beats the dense pseudo-inverse.
+    # Measured on Soldier at 256^3 (2M unknowns), each choice against pyamg's defaults:
+    # - plain aggregation (no prolongation smoothing): twice the CG iterations, a third of the setup;
+    # - no strength filter: every coupling of a voxel Laplacian is equally strong, so the
+    #   filter keeps them all and only costs time (1.3 s);
+    # - one forward Gauss-Seidel sweep before and one backward after: a symmetric V-cycle, as CG
+    #   needs, at half the smoothing work of symmetric sweeps;
+    # - a sparse LU on the small coarsest level beats the dense pseudo-inverse.
     hierarchy = pyamg.smoothed_aggregation_solver(
-        matrix, symmetry="symmetric", smooth=None, max_coarse=500, coarse_solver="splu"
+        matrix,
+        symmetry="symmetric",
+        strength=None,
+        smooth=None,
+        improve_candidates=None,
+        max_coarse=500,
+        coarse_solver="splu",
+        presmoother=("gauss_seidel", {"sweep": "forward"}),
+        postsmoother=("gauss_seidel", {"sweep": "backward"}),
     )
+    # pyamg keeps coarse levels as BSR with 1x1 blocks, where its Gauss-Seidel and the
+    # transfers run at half the speed of CSR (V-cycle 0.23 s -> 0.16 s at 256^3).
+    for level in hierarchy.levels:
+        level.A = sp.csr_matrix(level.A)
+        if hasattr(level, "P"):
+            level.P, level.R = sp.csr_matrix(level.P), sp.csr_matrix(level.R)
     return hierarchy.solve(rhs, tol=tolerance, accel="cg", maxiter=MAX_CG_ITERATIONS)
 
 
@@ -156,15 +177,15 @@ def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -
     owner = nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
     near = neighbourhoods(adjacency, owner, n_bones)
     # Solid neighbours outside a field's neighbourhood count in the degree: held at 0 there.
-    laplacian = (sp.diags(np.diff(adjacency.indptr).astype(np.float64)) - adjacency).tocsr()
+    laplacian = (sp.diags(np.diff(adjacency.indptr).astype(SOLVE_DTYPE)) - adjacency.astype(SOLVE_DTYPE)).tocsr()
 
     blocks, rhs, unknown_voxel, unknown_bone = [], [], [], []
     for bone in np.unique(bone_of[seed_rows]):
         region = np.isin(owner, np.flatnonzero(near[bone]))
         free = np.flatnonzero(region & (bone_of < 0))
-        hot = np.flatnonzero(bone_of == bone)
-        blocks.append(laplacian[free][:, free])
-        rhs.append(np.asarray(adjacency[free][:, hot].sum(axis=1)).ravel())
+        rows = laplacian[free]
+        blocks.append(rows[:, free])
+        rhs.append(-(rows @ (bone_of == bone).astype(SOLVE_DTYPE)))
         unknown_voxel.append(free)
         unknown_bone.append(np.full(len(free), bone))
     voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
