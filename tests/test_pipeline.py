@@ -1,5 +1,7 @@
 """The engine on synthetic hard cases."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
@@ -148,10 +150,23 @@ def test_report_has_times_memory_and_counts():
     result = pipeline.skin(synthetic.as_asset(meshes, skel), PARAMS, lambda s, f: progress.append((s, f)))
     report = result.report
     assert set(report["stages"]) == set(pipeline.STAGES)
-    assert all(s["seconds"] >= 0 and s["peak_mib"] >= 0 for s in report["stages"].values())
+    assert all(s["seconds"] >= 0 and s["peak_mib"] > 0 for s in report["stages"].values())
     assert report["solid_voxels"] > 0 and report["resolution"] == 64
     assert progress[-1] == ("weights", 1.0)
     assert [f for _, f in progress] == sorted(f for _, f in progress)
+
+
+@pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="peak memory resets only on Linux")
+def test_each_stage_reports_its_own_peak_memory():
+    stages = pipeline._Stages(lambda s, f: None, {"stages": {}})
+    with stages.run("voxelize"):
+        big = np.ones(2**26)  # 512 MiB, touched
+        del big
+    with stages.run("filaments"):
+        pass
+    peaks = {name: s["peak_mib"] for name, s in stages.report["stages"].items()}
+    assert peaks["voxelize"] >= 512
+    assert peaks["filaments"] < peaks["voxelize"] - 400
 
 
 def test_joint_count_over_the_limit_is_refused_before_any_work():

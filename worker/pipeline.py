@@ -4,11 +4,13 @@ voxelize all parts into one solid -> rasterize bone filaments -> solve the heat 
 -> sample it at the vertices -> sharpen, cap and normalize.
 """
 
+import re
+import sys
 import time
-import tracemalloc
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -39,6 +41,30 @@ def _no_progress(stage: str, fraction: float) -> None:
     pass
 
 
+def _reset_peak_memory() -> None:
+    """Start a new peak-memory window: Linux resets the peak RSS when 5 is written to clear_refs."""
+    with suppress(OSError):
+        Path("/proc/self/clear_refs").write_text("5")
+
+
+def _peak_memory_mib() -> float:
+    """Peak resident memory of the process since the last reset (elsewhere: since it started).
+
+    Read from the kernel rather than tracemalloc, which slowed the engine by 10-20% and could not
+    see what pyamg and SuperLU allocate in C++.
+    """
+    with suppress(OSError):
+        found = re.search(r"VmHWM:\s+(\d+) kB", Path("/proc/self/status").read_text())
+        if found:
+            return int(found.group(1)) / 1024
+    try:
+        import resource
+    except ImportError:  # Windows
+        return 0.0
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, KiB elsewhere
+
+
 @dataclass
 class _Stages:
     progress: Progress
@@ -48,18 +74,12 @@ class _Stages:
     @contextmanager
     def run(self, name: str) -> Iterator[None]:
         self.progress(name, self.done)
-        tracing = tracemalloc.is_tracing()
-        if not tracing:
-            tracemalloc.start()
-        tracemalloc.reset_peak()
+        _reset_peak_memory()
         start = time.perf_counter()
         yield
-        _, peak = tracemalloc.get_traced_memory()
-        if not tracing:
-            tracemalloc.stop()
         self.report["stages"][name] = {
             "seconds": round(time.perf_counter() - start, 4),
-            "peak_mib": round(peak / 2**20, 1),
+            "peak_mib": round(_peak_memory_mib(), 1),
         }
         self.done += _STAGE_SHARE[name]
         self.progress(name, min(self.done, 1.0))
@@ -111,9 +131,10 @@ def skin(asset: Asset, params: SkinParams, progress: Progress | None = None) -> 
 
     with stages.run("weights"):
         power = np.array([params.bone_sharpness.get(n, params.sharpness) for n in skeleton.names])
+        heat_at_vertices = weights.sampling_matrix(grid, index, vertices) @ fields  # one pass: parts can be many
         results, islands = [], 0
-        for part in asset.parts:
-            heat = (weights.sampling_matrix(grid, index, part.vertices) @ fields).toarray()
+        for part, offset in zip(asset.parts, offsets, strict=True):
+            heat = heat_at_vertices[offset : offset + len(part.vertices)].toarray()
             allowed = sources if part.joint_mask is None else sources & part.joint_mask
             if not allowed.any():
                 raise InvalidAsset(f"mesh part {part.name!r} may bind to no deforming bone")
