@@ -1,12 +1,12 @@
 """Time and peak memory per stage: `python -m bench.speed [--resolutions 64 128 256] [models...]`.
 
 Each model is skinned REPEATS times at each resolution from file bytes to written file; the
-median of each stage is printed, with the process's peak resident memory.
+median of each stage is printed, with the process's peak resident memory in that stage (the
+engine resets the kernel's peak counter per stage, so getrusage would under-report).
 """
 
 import argparse
 import json
-import resource
 import statistics
 from pathlib import Path
 
@@ -33,7 +33,7 @@ def measure(path: Path, resolution: int) -> dict:
         "engine_seconds": statistics.median(r["engine_seconds"] for r in runs),
         "solid_voxels": runs[0]["solid_voxels"],
         "stages": stages,
-        "max_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_mib": max(stage["peak_mib"] for stage in stages.values()),
     }
 
 
@@ -53,7 +53,7 @@ def main() -> None:
             rows.append(row)
             stages = "  ".join(f"{k} {v['seconds']:.3f}/{v['peak_mib']:.0f}" for k, v in row["stages"].items())
             print(f"{row['model']:<16}{resolution:>5}{row['solid_voxels']:>9}{row['engine_seconds']:>9.3f}  {stages}")
-    print(f"process peak RSS: {rows[-1]['max_rss_mib']:.0f} MiB" if rows else "no models")
+    print(f"process peak RSS: {max(r['peak_mib'] for r in rows):.0f} MiB" if rows else "no models")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(rows, indent=2))
 

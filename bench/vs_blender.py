@@ -2,7 +2,8 @@
 
 `python -m bench.vs_blender --blender-python PATH [models...]`, where PATH is a Python with
 `bpy` installed (`python3 -m venv /tmp/bpy && /tmp/bpy/bin/pip install 'bpy==4.5.*'`). Each tool
-runs REPEATS times per model as a fresh process; medians and their ratio are printed.
+runs REPEATS times per model as a fresh process, the two taking turns; medians and their ratio
+are printed.
 """
 
 import argparse
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from bench.models import model_paths
 
-REPEATS = 3
+REPEATS = 5
 BLENDER_SCRIPT = Path(__file__).with_name("blender_auto_weights.py")
 
 
@@ -36,12 +37,11 @@ def main() -> None:
         for path in model_paths():
             if args.models and path.stem not in args.models:
                 continue
-            ours = [
-                _wall([sys.executable, "-m", "service.cli", "skin", str(path), "-q", "-o", f"{tmp}/h.glb"])[0]
-                for _ in range(REPEATS)
-            ]
-            theirs, detail = [], ""
+            # Alternate the two tools so that the machine's drift hits both alike.
+            heatskin = [sys.executable, "-m", "service.cli", "skin", str(path), "-q", "-o", f"{tmp}/h.glb"]
+            ours, theirs, detail = [], [], ""
             for _ in range(REPEATS):
+                ours.append(_wall(heatskin)[0])
                 seconds, detail = _wall([args.blender_python, str(BLENDER_SCRIPT), str(path), f"{tmp}/b.glb"])
                 theirs.append(seconds)
             row = {
