@@ -253,5 +253,17 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def entry() -> None:
+    """The `heatskin` command: main(), then exit without the interpreter's teardown.
+
+    Every file is written and closed and every child process stopped by the time main()
+    returns; unloading numpy, scipy and pyamg would only add 0.08 s to a 0.9 s `heatskin skin`.
+    """
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
