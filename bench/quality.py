@@ -21,6 +21,9 @@ from worker.params import SkinParams
 
 INFLUENCE_THRESHOLD = 0.01
 """A joint 'influences' a vertex when its weight is above this."""
+TIE_TOLERANCE = 1e-3
+"""Artist weights this close to a vertex's largest all count as its strongest bone (Fox has 134
+vertices split exactly 50/50, where argmax alone would pick one side by joint order)."""
 RANDOM_POSES = 8
 RANDOM_POSE_MAX_DEGREES = 40.0
 ANIMATION_FRAMES_PER_CLIP = 6
@@ -107,6 +110,12 @@ def nearest_bone(asset: Asset) -> list[np.ndarray]:
     return out
 
 
+def strongest_bone_agrees(ours: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """(V,) bool: our strongest bone is one of the artist's strongest (ties included)."""
+    mine = truth[np.arange(len(truth)), ours.argmax(axis=1)]
+    return mine >= truth.max(axis=1) - TIE_TOLERANCE
+
+
 def compare(asset: Asset, ours: list[np.ndarray], truth: list[np.ndarray], poses: dict[str, list[np.ndarray]]) -> dict:
     """Weight and deformation metrics of `ours` against `truth` (lists of (V, J) per part)."""
     w, t = np.concatenate(ours), np.concatenate(truth)
@@ -117,7 +126,7 @@ def compare(asset: Asset, ours: list[np.ndarray], truth: list[np.ndarray], poses
         "precision": float(both / max(ours_on.sum(), 1)),
         "recall": float(both / max(truth_on.sum(), 1)),
         "l1": float(np.abs(w - t).sum(axis=1).mean()),
-        "dominant_agreement": float((w.argmax(axis=1) == t.argmax(axis=1)).mean()),
+        "dominant_agreement": float(strongest_bone_agrees(w, t).mean()),
         "unweighted_vertices": int((w.sum(axis=1) < 0.999).sum()),
     }
     for name, pose_list in poses.items():
