@@ -87,6 +87,7 @@ def enqueue(redis: Redis, settings: Settings, record: dict[str, Any], batch: boo
         "max_triangles": settings.max_triangles,
         "max_joints": settings.max_joints,
         "max_resolution": settings.max_resolution,
+        "max_job_memory_mb": settings.max_job_memory_mb,
     }
     queue = queues(redis)[1 if batch else 0]
     queue.enqueue(

@@ -28,6 +28,11 @@ class Settings(BaseSettings):
     max_resolution: int = Field(
         MAX_RESOLUTION, ge=32, le=MAX_RESOLUTION, description="Highest resolution a job may ask."
     )
+    max_job_memory_mb: int = Field(
+        8192,
+        ge=256,
+        description="Estimated memory one job may use; a bigger job fails at once, naming a resolution that fits.",
+    )
     job_timeout_s: int = Field(600, ge=10, description="Job time limit at resolution 128; scales with resolution^3.")
     web_vendor_dir: Path = Field(
         PROJECT_ROOT / "node_modules" / "three", description="three.js from npm, served to the page (no CDN)."

@@ -4,6 +4,7 @@ import contextlib
 import io
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -289,6 +290,20 @@ def test_caps_fail_the_job_in_the_worker_with_a_clear_message(redis_url, tmp_pat
         failed = wait(client, job["id"])
         assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
         assert "3273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
+
+
+def test_a_job_too_big_for_memory_fails_at_once_naming_a_resolution_that_fits(redis_url, tmp_path, shared_models):
+    mesh = {"mesh": ("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())}
+    with service(redis_url, tmp_path, max_job_memory_mb=256) as client:
+        job = client.post("/v1/jobs", files=mesh, data={"params": '{"resolution": 256}'}).json()
+        failed = wait(client, job["id"])
+        assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
+        message = failed["error"]["message"]
+        assert "GiB of memory" in message and "at most 0.2 GiB" in message
+        fitting = int(re.search(r"ask for resolution (\d+) or lower", message).group(1))
+        assert 128 < fitting < 256
+        retry = client.post("/v1/jobs", files=mesh, data={"params": json.dumps({"resolution": fitting})}).json()
+        assert wait(client, retry["id"])["status"] == "succeeded"
 
 
 def test_health_and_metrics(client, worker, shared_models):

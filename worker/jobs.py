@@ -53,7 +53,7 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
             inputs["mesh"], store.get(upload_key(job_id, "mesh")), skeleton, skeleton_root=skin_params.skeleton_root
         )
         check_limits(asset, skin_params, limits)
-        result = pipeline.skin(asset, skin_params, progress)
+        result = pipeline.skin(asset, skin_params, progress, memory_limit_mib=limits.get("max_job_memory_mb"))
         written = []
         for fmt in formats.output_formats(asset):
             store.put(result_key(job_id, fmt), formats.write(asset, result.weights, fmt))

@@ -25,6 +25,9 @@ Progress = Callable[[str, float], None]
 
 MAX_JOINTS = 1024
 """Joints per skeleton; the heat system grows with every bone's neighbourhood."""
+SOLVE_BYTES_PER_SOLID_VOXEL = 1600
+"""Peak memory of the heat solve per solid voxel, measured at resolutions 256 and 512: 1260
+(Soldier) to 1520 (Fox, whose cells have more neighbours), plus some margin."""
 STAGES = ("voxelize", "filaments", "diffuse", "weights")
 _STAGE_SHARE = {"voxelize": 0.1, "filaments": 0.05, "diffuse": 0.75, "weights": 0.1}
 
@@ -85,8 +88,27 @@ class _Stages:
         self.progress(name, min(self.done, 1.0))
 
 
-def skin(asset: Asset, params: SkinParams, progress: Progress | None = None) -> SkinResult:
+def check_memory(solid_voxels: int, resolution: int, memory_limit_mib: float) -> None:
+    """Refuse, before the solve, a job whose heat system would not fit in `memory_limit_mib`."""
+    needed_mib = solid_voxels * SOLVE_BYTES_PER_SOLID_VOXEL / 2**20
+    if needed_mib > memory_limit_mib:
+        # Solid voxels grow as resolution^2.8 on the shared models (the shell is a surface); 2.5
+        # keeps the suggestion on the safe side.
+        fitting = int(resolution * (memory_limit_mib / needed_mib) ** (1 / 2.5))
+        raise LimitExceeded(
+            f"at resolution {resolution} the model fills {solid_voxels:,} voxels, and the heat solve would need "
+            f"about {needed_mib / 1024:.1f} GiB of memory; at most {memory_limit_mib / 1024:.1f} GiB is allowed: "
+            f"ask for resolution {fitting} or lower"
+        )
+
+
+def skin(
+    asset: Asset, params: SkinParams, progress: Progress | None = None, memory_limit_mib: float | None = None
+) -> SkinResult:
     """Compute skin weights for every part of `asset`.
+
+    A job whose heat solve is estimated to need more than `memory_limit_mib` fails right after
+    voxelizing, with the resolution that would fit.
 
     Returns
     -------
@@ -116,6 +138,8 @@ def skin(asset: Asset, params: SkinParams, progress: Progress | None = None) -> 
     report["grid"] = list(grid.shape)
     report["voxel_size"] = grid.voxel_size
     report["solid_voxels"] = int(solid.sum())
+    if memory_limit_mib is not None:
+        check_memory(report["solid_voxels"], params.resolution, memory_limit_mib)
 
     with stages.run("filaments"):
         segments, owner = filaments.bone_segments(skeleton, sources)
