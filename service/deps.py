@@ -55,6 +55,8 @@ def _keyed_client(key_name: Annotated[str | None, Depends(_key_name)]) -> str:
 
 
 ClientDep = Annotated[str, Depends(_client)]
+KeyNameDep = Annotated[str | None, Depends(_key_name)]
+"""The name of the caller's API key, None without one: jobs made with a key belong to it."""
 AUTHENTICATED = Depends(_client)
 """For routes that only need the caller checked: `dependencies=[AUTHENTICATED]`."""
 KeyedClientDep = Annotated[str, Depends(_keyed_client)]

@@ -46,8 +46,12 @@ def create_job(
     skeleton: tuple[str, bytes] | None,
     params: SkinParams,
     batch_id: str | None = None,
+    owner: str | None = None,
 ) -> dict[str, Any]:
-    """Store and queue one skinning job (or copy a cached result); returns its record."""
+    """Store and queue one skinning job (or copy a cached result); returns its record.
+
+    A job with an `owner` (an API key's name) is visible to that key only.
+    """
     formats.check_upload(*mesh, role="mesh")
     if skeleton is not None:
         formats.check_upload(*skeleton, role="skeleton")
@@ -61,6 +65,7 @@ def create_job(
         "inputs": {"mesh": mesh[0]} | ({"skeleton": skeleton[0]} if skeleton else {}),
         "params": params.model_dump(),
         "batch_id": batch_id,
+        "owner": owner,
         "content_hash": content_hash(mesh, skeleton, params),
     }
     cached_id = redis.get(CACHE_KEY.format(record["content_hash"]))

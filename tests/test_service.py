@@ -74,10 +74,10 @@ def service(redis_url: str, data_dir: Path, with_worker: bool = True, **override
             embedded.stop([process])
 
 
-def wait(client: TestClient, job_id: str, timeout_s: float = 120) -> dict:
+def wait(client: TestClient, job_id: str, timeout_s: float = 120, headers: dict | None = None) -> dict:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        body = client.get(f"/v1/jobs/{job_id}").json()
+        body = client.get(f"/v1/jobs/{job_id}", headers=headers).json()
         if body["status"] in TERMINAL:
             return body
         time.sleep(0.2)
@@ -280,6 +280,31 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
         limited = [a for a in answers if a.status_code == 429]
         assert limited and int(limited[0].headers["Retry-After"]) > 0
         assert "at most 3 a minute" in limited[0].json()["error"]["message"]
+
+
+def test_jobs_and_batches_made_with_a_key_are_that_keys_alone(redis_url, tmp_path, shared_models):
+    with service(redis_url, tmp_path) as client:
+        redis = client.app.state.redis
+        owner, other = ({"X-API-Key": keys.add(redis, name)} for name in ("studio", "rival"))
+        mesh = {"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
+        mine = client.post("/v1/jobs", files=mesh, headers=owner).json()["id"]
+        assert wait(client, mine, headers=owner)["status"] == "succeeded"
+        for headers in (other, {}):
+            for method, path in (
+                ("GET", ""),
+                ("GET", "/events"),
+                ("GET", "/result"),
+                ("DELETE", ""),
+            ):
+                answer = client.request(method, f"/v1/jobs/{mine}{path}", headers=headers)
+                assert answer.status_code == 404 and answer.json()["error"]["message"] == f"no job with id {mine!r}"
+        assert client.get(f"/v1/jobs/{mine}/result", headers=owner).status_code == 200
+        anonymous = client.post("/v1/jobs", files=mesh).json()["id"]
+        assert client.get(f"/v1/jobs/{anonymous}", headers=other).status_code == 200
+        batch = client.post("/v1/batches", files=mesh, headers=owner).json()["id"]
+        assert client.get(f"/v1/batches/{batch}", headers=owner).status_code == 200
+        assert client.get(f"/v1/batches/{batch}", headers=other).status_code == 404
+        assert client.get(f"/v1/batches/{batch}/result", headers=other).status_code == 404
 
 
 def test_caps_fail_the_job_in_the_worker_with_a_clear_message(redis_url, tmp_path, shared_models):

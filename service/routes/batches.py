@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.datastructures import UploadFile
 
 from service import queue
-from service.deps import KeyedClientDep, RedisDep, SettingsDep, StoreDep
+from service.deps import KeyedClientDep, KeyNameDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, NotFound
 from service.limits import check_rate
 from service.storage import result_key
@@ -73,7 +73,12 @@ BATCH_BODY = {
     "", status_code=202, summary="Submit many meshes (multipart 'mesh' parts, or one .zip)", openapi_extra=BATCH_BODY
 )
 async def submit(
-    request: Request, redis: RedisDep, store: StoreDep, settings: SettingsDep, client: KeyedClientDep
+    request: Request,
+    redis: RedisDep,
+    store: StoreDep,
+    settings: SettingsDep,
+    client: KeyedClientDep,
+    key_name: KeyNameDep,
 ) -> JSONResponse:
     check_rate(redis, client, settings.rate_limit_per_minute)
     form = await request.form(max_part_size=settings.max_upload_bytes)
@@ -89,11 +94,12 @@ async def submit(
     entries = []
     for mesh, skeleton in _pair_inputs(files):
         try:
-            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id)
+            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=key_name)
             entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
         except HeatskinError as exc:
             entries.append({"input": mesh[0], "job_id": None, "error": {"code": exc.code, "message": exc.message}})
-    redis.set(BATCH_KEY.format(batch_id), json.dumps({"id": batch_id, "created_at": time.time(), "entries": entries}))
+    batch = {"id": batch_id, "created_at": time.time(), "owner": key_name, "entries": entries}
+    redis.set(BATCH_KEY.format(batch_id), json.dumps(batch))
     body = {
         "id": batch_id,
         "jobs": entries,
@@ -102,11 +108,13 @@ async def submit(
     return JSONResponse(body, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
 
 
-def _batch(redis: RedisDep, batch_id: str) -> dict:
+def _batch(redis: RedisDep, batch_id: str, key_name: str | None) -> dict:
+    """The batch, if it was made with the caller's key (others get the answer for a missing one)."""
     raw = redis.get(BATCH_KEY.format(batch_id))
-    if raw is None:
+    batch = json.loads(raw) if raw is not None else None
+    if batch is None or batch.get("owner") not in (None, key_name):
         raise NotFound(f"no batch with id {batch_id!r}")
-    return json.loads(raw)
+    return batch
 
 
 def _statuses(redis: RedisDep, batch: dict) -> list[dict]:
@@ -126,14 +134,16 @@ def _statuses(redis: RedisDep, batch: dict) -> list[dict]:
 
 
 @router.get("/{batch_id}", summary="Counts by status and each job's status")
-def get_batch(batch_id: str, redis: RedisDep, client: KeyedClientDep) -> dict:
-    jobs = _statuses(redis, _batch(redis, batch_id))
+def get_batch(batch_id: str, redis: RedisDep, client: KeyedClientDep, key_name: KeyNameDep) -> dict:
+    jobs = _statuses(redis, _batch(redis, batch_id, key_name))
     return {"id": batch_id, "counts": dict(Counter(j["status"] for j in jobs)), "jobs": jobs}
 
 
 @router.get("/{batch_id}/result", summary="A zip of every succeeded result plus manifest.json")
-def batch_result(batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep) -> Response:
-    jobs = _statuses(redis, _batch(redis, batch_id))
+def batch_result(
+    batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep, key_name: KeyNameDep
+) -> Response:
+    jobs = _statuses(redis, _batch(redis, batch_id, key_name))
     buffer = io.BytesIO()
     manifest = []
     with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.datastructures import UploadFile
 
 from service import queue
-from service.deps import AUTHENTICATED, ClientDep, RedisDep, SettingsDep, StoreDep
+from service.deps import AUTHENTICATED, ClientDep, KeyNameDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.limits import check_rate
 from service.storage import result_key
@@ -21,10 +21,11 @@ EVENT_POLL_S = 0.5
 MEDIA_TYPES = {"glb": "model/gltf-binary", "smd": "text/plain", "json": "application/json"}
 
 
-def _record(redis: RedisDep, job_id: str) -> dict:
+def _record(redis: RedisDep, job_id: str, key_name: str | None) -> dict:
+    """The job's record, if the caller may see it: a job made with a key is only that key's."""
     record = queue.load_record(redis, job_id)
-    if record is None:
-        raise NotFound(f"no job with id {job_id!r}")
+    if record is None or record.get("owner") not in (None, key_name):
+        raise NotFound(f"no job with id {job_id!r}")  # the same answer, so ids of others' jobs stay unknown
     return record
 
 
@@ -69,6 +70,7 @@ async def submit(
     store: StoreDep,
     settings: SettingsDep,
     client: ClientDep,
+    key_name: KeyNameDep,
     idempotency_key: Annotated[str | None, Header()] = None,
     filename: Annotated[str | None, Query(description="name of a raw-body upload, e.g. knight.glb")] = None,
     params_query: Annotated[str | None, Query(alias="params", description="SkinParams as JSON (raw uploads)")] = None,
@@ -98,19 +100,21 @@ async def submit(
             raise BadRequest("send multipart/form-data with a 'mesh' file, or a raw body with ?filename=NAME")
         mesh_file, skeleton_file = (PurePath(filename).name, await request.body()), None
         params = parse_params(params_query)
-    record = await asyncio.to_thread(create_job, redis, store, settings, mesh_file, skeleton_file, params)
+    record = await asyncio.to_thread(
+        create_job, redis, store, settings, mesh_file, skeleton_file, params, owner=key_name
+    )
     idempotent(redis, client, idempotency_key, record["id"])
     return _accepted(record)
 
 
 @router.get("/{job_id}", response_model=queue.JobView, summary="Status, progress and report of a job")
-def get_job(job_id: str, redis: RedisDep) -> queue.JobView:
-    return queue.view(redis, _record(redis, job_id))
+def get_job(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> queue.JobView:
+    return queue.view(redis, _record(redis, job_id, key_name))
 
 
 @router.get("/{job_id}/events", summary="Server-Sent Events with status and progress until the job ends")
-async def events(job_id: str, redis: RedisDep) -> StreamingResponse:
-    record = _record(redis, job_id)
+async def events(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> StreamingResponse:
+    record = _record(redis, job_id, key_name)
 
     async def stream():
         last = None
@@ -133,9 +137,10 @@ def result(
     redis: RedisDep,
     store: StoreDep,
     settings: SettingsDep,
+    key_name: KeyNameDep,
     format: Annotated[str | None, Query(pattern="^(glb|smd|json)$")] = None,
 ) -> Response:
-    record = _record(redis, job_id)
+    record = _record(redis, job_id, key_name)
     view = queue.view(redis, record)
     if view.error and view.error.code == "expired":
         raise Gone(view.error.message)
@@ -158,9 +163,9 @@ def result(
 
 
 @router.delete("/{job_id}", response_model=queue.JobView, summary="Cancel a queued or running job")
-def delete(job_id: str, redis: RedisDep) -> queue.JobView:
-    record = _record(redis, job_id)
+def delete(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> queue.JobView:
+    record = _record(redis, job_id, key_name)
     if queue.view(redis, record).status in ("succeeded", "failed", "canceled"):
         return queue.view(redis, record)
     queue.cancel(redis, record)
-    return queue.view(redis, _record(redis, job_id))
+    return queue.view(redis, _record(redis, job_id, key_name))
