@@ -1,14 +1,18 @@
 """The upload page in a real Chromium against the running service (embedded Redis and worker)."""
 
+import json
 import shutil
 from pathlib import Path
 
 import pytest
 from playwright.sync_api import Page, expect, sync_playwright
 
+from service import keys
 from tests.conftest import OUTPUT_DIR, serving, shared_model
 
 PORT = 18877
+KEYED_PORT = 18878
+API_KEY = "page-test-key"
 CHROMIUM_ARGS = [
     "--no-sandbox",
     "--disable-gpu",
@@ -94,6 +98,7 @@ def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     assert pixels(page)["checksum"] != bent["checksum"]
     shot(page, "dominant")
 
+    page.locator("#viewer").scroll_into_view_if_needed()
     box = page.locator("#viewer").bounding_box()
     page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
     expect(page.locator("#bones li[aria-selected=true]")).not_to_have_text("leg_joint_L_2")
@@ -142,7 +147,7 @@ def test_a_reload_finds_the_running_job_again(page, shared_models):
 
 def test_cancel_a_running_job(page, shared_models):
     page.set_input_files("#mesh-input", str(shared_model(shared_models, "Soldier")))
-    page.fill("input[name=resolution]", "256")
+    page.fill("input[name=resolution]", "384")
     page.click("#skin")
     expect(page.locator("#progress-text")).to_contain_text("running", timeout=60_000)
     page.click("#cancel")
@@ -167,3 +172,28 @@ def test_phone_width_and_labelled_controls(browser, server):
     assert page.evaluate("document.activeElement.id") == "drop"
     page.screenshot(path=str(OUTPUT_DIR / "page-phone.png"), full_page=True)
     context.close()
+
+
+def test_a_service_that_requires_a_key_works_once_the_key_is_given(browser, shared_models, tmp_path, validator):
+    env = {"HEATSKIN_REQUIRE_API_KEY": "true", "HEATSKIN_API_KEY_HASHES": json.dumps([keys.digest(API_KEY)])}
+    with serving(tmp_path, KEYED_PORT, env=env) as base:
+        context = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
+        page = context.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(base)
+        page.set_input_files("#mesh-input", str(shared_model(shared_models, "SimpleSkin")))
+        page.click("#skin")
+        expect(page.locator("#error")).to_contain_text("requires an X-API-Key")
+        page.fill("#api-key", API_KEY)
+        page.dispatch_event("#api-key", "change")
+        page.click("#skin")
+        page.wait_for_function("document.body.dataset.state === 'viewing'", timeout=60_000)
+        with page.expect_download() as download:
+            page.get_by_role("button", name="Download GLB").click()
+        assert download.value.suggested_filename == "SimpleSkin.skinned.glb"
+        validator(Path(download.value.path()).read_bytes())
+        page.reload()
+        expect(page.locator("#api-key")).to_have_value(API_KEY)
+        context.close()
+        assert not errors, errors

@@ -5,6 +5,7 @@ const MESH_EXT = ['glb', 'gltf', 'obj', 'ply', 'stl', 'off', 'smd'];
 const SKELETON_EXT = ['bvh', 'smd', 'json'];
 const MAIN_PARAMS = ['resolution', 'sharpness', 'max_influences', 'min_weight', 'exclude_bones'];
 const RECENT_KEY = 'heatskin.recent';
+const API_KEY_KEY = 'heatskin.apiKey';
 const TERMINAL = ['succeeded', 'failed', 'canceled'];
 
 const $ = (id) => document.getElementById(id);
@@ -23,6 +24,15 @@ function showError(message) {
 async function apiError(response) {
   try { return (await response.json()).error.message; } catch { return `the server answered ${response.status}`; }
 }
+
+// Every API call goes through here, so the optional key travels with all of them.
+const apiKey = () => $('api-key').value.trim();
+function api(path, options = {}) {
+  const headers = { ...(options.headers || {}), ...(apiKey() ? { 'X-API-Key': apiKey() } : {}) };
+  return fetch(path, { ...options, headers });
+}
+$('api-key').value = localStorage.getItem(API_KEY_KEY) || '';
+$('api-key').addEventListener('change', () => localStorage.setItem(API_KEY_KEY, apiKey()));
 
 // --- files --------------------------------------------------------------------------------
 
@@ -91,7 +101,7 @@ function field(name, spec) {
 }
 
 async function buildParams() {
-  const response = await fetch('/v1/params');
+  const response = await api('/v1/params');
   state.schema = await response.json();
   for (const [name, spec] of Object.entries(state.schema.properties)) {
     (MAIN_PARAMS.includes(name) ? $('params') : $('advanced-fields')).append(field(name, spec));
@@ -150,7 +160,7 @@ async function submit() {
   if (state.skeleton) body.append('skeleton', state.skeleton, state.skeleton.name);
   body.append('params', JSON.stringify(params));
   $('skin').disabled = true;
-  const response = await fetch('/v1/jobs', { method: 'POST', body });
+  const response = await api('/v1/jobs', { method: 'POST', body });
   $('skin').disabled = false;
   if (!response.ok) { showError(await apiError(response)); return; }
   const job = await response.json();
@@ -175,7 +185,7 @@ function showProgress(update) {
 
 async function finished(id, name) {
   stopFollowing();
-  const job = await (await fetch(`/v1/jobs/${id}`)).json();
+  const job = await (await api(`/v1/jobs/${id}`)).json();
   showProgress(job);
   remember({ id, name, status: job.status });
   if (job.status === 'failed') { showError(job.error ? job.error.message : 'The job failed.'); return; }
@@ -184,25 +194,31 @@ async function finished(id, name) {
   const downloads = $('downloads');
   downloads.replaceChildren();
   for (const fmt of job.formats) {
-    const a = document.createElement('a');
-    a.href = `/v1/jobs/${id}/result?format=${fmt}`;
-    a.download = '';
-    a.textContent = `Download ${fmt.toUpperCase()}`;
-    a.className = 'button-link';
     const button = document.createElement('button');
     button.type = 'button';
-    button.append(a.textContent);
-    button.addEventListener('click', () => a.click());
+    button.append(`Download ${fmt.toUpperCase()}`);
+    button.addEventListener('click', () => download(id, name, fmt));
     downloads.append(button);
   }
   if (!job.formats.includes('glb')) { $('viewer-empty').textContent = 'This format has no 3D preview; download the result.'; return; }
-  const result = await fetch(`/v1/jobs/${id}/result?format=glb`);
+  const result = await api(`/v1/jobs/${id}/result?format=glb`);
   const loaded = await viewer.load(await result.arrayBuffer());
   $('viewer-empty').hidden = true;
   renderBones(loaded.bones);
   const select = $('animation');
   select.replaceChildren(new Option('None', ''), ...loaded.animations.map((a) => new Option(a, a)));
   document.body.dataset.state = 'viewing';
+}
+
+// Fetched, not linked: a link could not carry the API key.
+async function download(id, name, fmt) {
+  const response = await api(`/v1/jobs/${id}/result?format=${fmt}`);
+  if (!response.ok) { showError(await apiError(response)); return; }
+  const a = document.createElement('a');
+  a.href = URL.createObjectURL(await response.blob());
+  a.download = `${name.replace(/\.[^.]+$/, '')}.skinned.${fmt}`;
+  a.click();
+  setTimeout(() => URL.revokeObjectURL(a.href), 60_000);
 }
 
 function showReport(report) {
@@ -233,9 +249,9 @@ function follow(id, name) {
     showProgress(data);
     if (TERMINAL.includes(data.status)) finished(id, name);
   };
-  const poll = () => fetch(`/v1/jobs/${id}`).then((r) => (r.ok ? r.json() : Promise.reject(r))).then(update)
+  const poll = () => api(`/v1/jobs/${id}`).then((r) => (r.ok ? r.json() : Promise.reject(r))).then(update)
     .catch(async (r) => { stopFollowing(); showError(r.json ? await apiError(r) : String(r)); });
-  if (window.EventSource) {
+  if (window.EventSource && !apiKey()) {  // EventSource cannot send the key: poll instead
     state.source = new EventSource(`/v1/jobs/${id}/events`);
     state.source.addEventListener('status', (e) => update(JSON.parse(e.data)));
     state.source.onerror = () => { if (state.source) state.source.close(); state.source = null; if (!state.poll) state.poll = setInterval(poll, 1000); };
@@ -248,7 +264,7 @@ function follow(id, name) {
 $('skin').addEventListener('click', submit);
 $('cancel').addEventListener('click', async () => {
   if (!state.job) return;
-  const response = await fetch(`/v1/jobs/${state.job}`, { method: 'DELETE' });
+  const response = await api(`/v1/jobs/${state.job}`, { method: 'DELETE' });
   if (!response.ok) showError(await apiError(response));
 });
 
