@@ -30,8 +30,13 @@ def _accessor_bytes(document: gltf.Document, index: int) -> bytes:
 def test_shared_model_round_trip_keeps_everything_but_the_weights(path, validator):
     original = path.read_bytes()
     out = skin_files((path.name, original), FAST)
-    validator(out.data)
+    report = validator(out.data)
     before, after = _doc(original), _doc(out.data)
+    # The new weights take the old ones' place: nothing stale is left behind, nothing grows.
+    assert len(after.json["accessors"]) == len(before.json["accessors"])
+    assert len(after.json["bufferViews"]) == len(before.json["bufferViews"])
+    assert len(after.blob) <= len(before.blob)
+    assert not [m for m in report["messages"] if m["code"] == "UNUSED_OBJECT" and "/accessors/" in m["pointer"]]
     for key in ("nodes", "materials", "animations", "images", "textures", "skins", "scenes", "asset"):
         if key == "skins":
             for a, b in zip(before.json.get(key, []), after.json.get(key, []), strict=True):
@@ -54,6 +59,20 @@ def test_shared_model_round_trip_keeps_everything_but_the_weights(path, validato
             for row_j, row_w in zip(joints, weights, strict=True):
                 used = row_j[row_w > 0]
                 assert len(set(used.tolist())) == len(used)
+
+
+def test_old_weights_read_by_anything_else_are_left_alone(shared_models, validator):
+    document = _doc(shared_model(shared_models, "CesiumMan").read_bytes())
+    primitive = document.json["meshes"][0]["primitives"][0]
+    old_weights = primitive["attributes"]["WEIGHTS_0"]
+    document.json["accessors"].append(dict(document.json["accessors"][old_weights]))  # same bytes, twice
+    primitive["attributes"]["_WEIGHTS_COPY"] = len(document.json["accessors"]) - 1
+    before = gltf.read_accessor(document, old_weights).copy()
+    out = _doc(skin_files(("aliased.glb", gltf.pack_glb(document)), FAST).data)
+    validator(gltf.pack_glb(out))
+    attributes = out.json["meshes"][0]["primitives"][0]["attributes"]
+    assert attributes["WEIGHTS_0"] != old_weights
+    assert np.array_equal(gltf.read_accessor(out, attributes["_WEIGHTS_COPY"]), before)
 
 
 def test_smd_round_trip_caps_links_at_three(shared_models):

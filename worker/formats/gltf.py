@@ -521,24 +521,146 @@ def read(
 # --- writing ----------------------------------------------------------------------------
 
 
-def _weight_accessors(document: Document, weights: PartWeights, slot_of: np.ndarray) -> dict[str, int]:
-    """JOINTS_n/WEIGHTS_n accessors for one primitive, joints renumbered into the skin."""
+def _weight_accessors(
+    document: Document, weights: PartWeights, slot_of: np.ndarray, reuse: dict[str, int]
+) -> dict[str, int]:
+    """JOINTS_n/WEIGHTS_n accessors for one primitive, joints renumbered into the skin.
+
+    `reuse` maps attribute names to old weight accessors whose bytes may be overwritten;
+    a column goes there when it has the old element size, else it is appended.
+    """
     joints = slot_of[weights.joints]
     w = weights.weights
     width = 4 * int(np.ceil(w.shape[1] / 4))
     joints = np.pad(np.where(w > 0, joints, 0), ((0, 0), (0, width - w.shape[1])))
     w = np.pad(w, ((0, 0), (0, width - w.shape[1]))).astype(np.float32)
     w[:, 0] += (1.0 - w.astype(np.float64).sum(axis=1)).astype(np.float32)
-    dtype = np.uint8 if joints.max(initial=0) < 256 else np.uint16
-    attributes = {}
+    smallest = np.uint8 if joints.max(initial=0) < 256 else np.uint16
+    columns = {}
     for n in range(width // 4):
-        attributes[f"JOINTS_{n}"] = add_accessor(
-            document, joints[:, 4 * n : 4 * n + 4].astype(dtype), "VEC4", _ARRAY_BUFFER
-        )
-        attributes[f"WEIGHTS_{n}"] = add_accessor(
-            document, np.ascontiguousarray(w[:, 4 * n : 4 * n + 4]), "VEC4", _ARRAY_BUFFER
-        )
-    return attributes
+        old = document.json["accessors"][reuse[f"JOINTS_{n}"]] if f"JOINTS_{n}" in reuse else {}
+        wide_enough = old.get("componentType") == 5123 or (old.get("componentType") == 5121 and smallest == np.uint8)
+        dtype = _COMPONENT[old["componentType"]] if wide_enough else smallest
+        columns[f"JOINTS_{n}"] = joints[:, 4 * n : 4 * n + 4].astype(dtype)
+        columns[f"WEIGHTS_{n}"] = np.ascontiguousarray(w[:, 4 * n : 4 * n + 4])
+    out = {}
+    for name, array in columns.items():
+        old = document.json["accessors"][reuse[name]] if name in reuse else None
+        if old is not None and old["count"] == len(array) and _element_size(old) == array.itemsize * 4:
+            out[name] = _overwrite_accessor(document, reuse[name], array)
+        else:
+            out[name] = add_accessor(document, array, "VEC4", _ARRAY_BUFFER)
+    return out
+
+
+def _byte_window(flat: np.ndarray, doc: dict[str, Any], accessor: dict[str, Any]) -> np.ndarray | None:
+    """(count, element size) strided window over an accessor's bytes, or None past the data.
+
+    `flat` has one entry per byte of the blob: the blob itself, or a counter per byte.
+    """
+    view = doc["bufferViews"][accessor["bufferView"]]
+    element = _element_size(accessor)
+    stride = view.get("byteStride", element)
+    start = view.get("byteOffset", 0) + accessor.get("byteOffset", 0)
+    if accessor["count"] < 1 or start + (accessor["count"] - 1) * stride + element > len(flat):
+        return None
+    step = flat.itemsize
+    return np.lib.stride_tricks.as_strided(
+        flat[start:], shape=(accessor["count"], element), strides=(stride * step, step), writeable=True
+    )
+
+
+def _overwrite_accessor(document: Document, index: int, array: np.ndarray) -> int:
+    """Write a (V, 4) array over an old accessor's own bytes, so re-skinning leaves nothing stale."""
+    old = document.json["accessors"][index]
+    window = _byte_window(np.frombuffer(document.blob, dtype=np.uint8), document.json, old)
+    assert window is not None  # checked by _overwritable_weights
+    window[:] = np.ascontiguousarray(array).view(np.uint8).reshape(len(array), -1)
+    component = next(code for code, dtype in _COMPONENT.items() if dtype == array.dtype)
+    kept = {k: old[k] for k in ("name", "byteOffset") if k in old}
+    document.json["accessors"][index] = kept | {
+        "bufferView": old["bufferView"],
+        "componentType": component,
+        "count": len(array),
+        "type": "VEC4",
+    }
+    return index
+
+
+def _element_size(accessor: dict[str, Any]) -> int:
+    return _WIDTH[accessor["type"]] * np.dtype(_COMPONENT[accessor["componentType"]]).itemsize
+
+
+def _ints_in(value: Any) -> set[int]:
+    if isinstance(value, bool):
+        return set()
+    if isinstance(value, int):
+        return {value}
+    items = value.values() if isinstance(value, dict) else value if isinstance(value, list) else []
+    return set().union(*(_ints_in(v) for v in items))
+
+
+def _extension_values(value: Any) -> list[Any]:
+    """Every value stored under an "extensions" key, anywhere in a JSON tree."""
+    if isinstance(value, dict):
+        return [v for k, v in value.items() if k == "extensions"] + [
+            x for k, v in value.items() if k != "extensions" for x in _extension_values(v)
+        ]
+    return [x for v in value for x in _extension_values(v)] if isinstance(value, list) else []
+
+
+def _overwritable_weights(document: Document, rewritten: set[tuple[int, int]]) -> set[int]:
+    """Old JOINTS_n/WEIGHTS_n accessors that only the re-skinned primitives read, on bytes of their own.
+
+    Any number inside an extension counts as a possible reference, to stay safe with extensions
+    this writer does not know.
+    """
+    doc = document.json
+    accessors = doc.get("accessors", [])
+    uses: dict[int, int] = {}
+    weight_uses: dict[int, int] = {}
+    for m, mesh in enumerate(doc.get("meshes", [])):
+        for p, primitive in enumerate(mesh.get("primitives", [])):
+            named = list(primitive.get("attributes", {}).items())
+            named += [(name, i) for target in primitive.get("targets", []) for name, i in target.items()]
+            named += [("indices", primitive["indices"])] if "indices" in primitive else []
+            for name, index in named:
+                uses[index] = uses.get(index, 0) + 1
+                if (m, p) in rewritten and name.startswith(("JOINTS_", "WEIGHTS_")):
+                    weight_uses[index] = weight_uses.get(index, 0) + 1
+    in_extensions = _ints_in(_extension_values(doc))
+    other_accessors = {skin.get("inverseBindMatrices") for skin in doc.get("skins", [])} | in_extensions
+    other_accessors |= {
+        i for a in doc.get("animations", []) for s in a.get("samplers", []) for i in (s["input"], s["output"])
+    }
+    shared_views = {image["bufferView"] for image in doc.get("images", []) if "bufferView" in image} | in_extensions
+    shared_views |= {
+        a["sparse"][part]["bufferView"] for a in accessors if "sparse" in a for part in ("indices", "values")
+    }
+    candidates = [
+        i
+        for i, count in weight_uses.items()
+        if count == uses[i]
+        and i not in other_accessors
+        and "sparse" not in accessors[i]
+        and accessors[i].get("bufferView") not in shared_views | {None}
+    ]
+    # How many accessors read each blob byte (0, 1, or 2 for "more"): a candidate's bytes must
+    # be read by it alone (interleaved attributes share a view, not bytes).
+    readers = np.zeros(len(document.blob), dtype=np.uint8)
+    for accessor in accessors:
+        window = _byte_window(readers, doc, accessor) if "bufferView" in accessor else None
+        if window is None and "bufferView" in accessor:
+            return set()  # an accessor past its data: leave everything where it is
+        if window is not None:
+            window[:] = np.minimum(window, 1) + 1
+    own = set()
+    for i in candidates:
+        view = doc["bufferViews"][accessors[i]["bufferView"]]
+        window = _byte_window(readers, doc, accessors[i])
+        if (view.get("byteOffset", 0) + accessors[i].get("byteOffset", 0)) % 4 == 0 and window is not None:
+            own |= {i} if (window == 1).all() else set()
+    return own
 
 
 def _create_joint_nodes(document: Document, skeleton: Skeleton) -> list[int]:
@@ -571,9 +693,16 @@ def _repack_strided_non_vertex_data(document: Document) -> None:
         for sampler in animation.get("samplers", []):
             used += [sampler["input"], sampler["output"]]
     views = doc.get("bufferViews", [])
+    element_sizes: dict[int, set[int]] = {}
+    for accessor in doc.get("accessors", []):
+        if "bufferView" in accessor:
+            element_sizes.setdefault(accessor["bufferView"], set()).add(_element_size(accessor))
     for index in sorted(set(used)):
         accessor = doc["accessors"][index]
-        if "bufferView" in accessor and views[accessor["bufferView"]].get("byteStride"):
+        view = views[accessor["bufferView"]] if "bufferView" in accessor else {}
+        if view.get("byteStride") and element_sizes[accessor["bufferView"]] == {view["byteStride"]}:
+            del view["byteStride"]  # the data is packed already: the stride only restated it
+        elif view.get("byteStride"):
             values = read_accessor(document, index)
             packed = values.astype(_COMPONENT[accessor["componentType"]])
             accessor["bufferView"] = _append(document, packed.tobytes())
@@ -604,6 +733,7 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
             )
             nodes[mesh_node]["skin"] = len(doc["skins"]) - 1
     written: dict[tuple[int, int, int], dict[str, int]] = {}
+    overwritable = _overwritable_weights(document, {(part.source[1], part.source[2]) for part in asset.parts})
     for part, part_weights in zip(asset.parts, weights, strict=True):
         mesh_node, mesh, p = part.source
         skin = doc["skins"][nodes[mesh_node]["skin"]]
@@ -615,7 +745,9 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
         attributes = primitive["attributes"]
         key = (nodes[mesh_node]["skin"], attributes["POSITION"], part_weights.weights.shape[1])
         if key not in written:
-            written[key] = _weight_accessors(document, part_weights, slot_of)
+            reuse = {name: i for name, i in attributes.items() if i in overwritable}
+            overwritable -= set(reuse.values())
+            written[key] = _weight_accessors(document, part_weights, slot_of, reuse)
         for name in [a for a in attributes if a.startswith(("JOINTS_", "WEIGHTS_"))]:
             del attributes[name]
         attributes.update(written[key])
