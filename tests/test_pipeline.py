@@ -174,3 +174,13 @@ def test_joint_count_over_the_limit_is_refused_before_any_work():
     meshes, _ = synthetic.two_legged_figure()
     with pytest.raises(LimitExceeded, match="joints"):
         pipeline.skin(synthetic.as_asset(meshes, synthetic.skeleton(joints)), PARAMS)
+
+
+def test_memory_refusal_names_a_resolution_or_says_none_fits():
+    with pytest.raises(
+        LimitExceeded, match=r"about 1,526 MiB of memory; at most 512 MiB is allowed: ask for resolution 165"
+    ):
+        pipeline.check_memory(1_000_000, 256, 512)
+    with pytest.raises(LimitExceeded, match="split the model"):
+        pipeline.check_memory(500_000_000, 512, 512)
+    pipeline.check_memory(1_000, 64, 512)

@@ -324,7 +324,7 @@ def test_a_job_too_big_for_memory_fails_at_once_naming_a_resolution_that_fits(re
         failed = wait(client, job["id"])
         assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
         message = failed["error"]["message"]
-        assert "GiB of memory" in message and "at most 0.2 GiB" in message
+        assert "MiB of memory" in message and "at most 256 MiB is allowed" in message
         fitting = int(re.search(r"ask for resolution (\d+) or lower", message).group(1))
         assert 128 < fitting < 256
         retry = client.post("/v1/jobs", files=mesh, data={"params": json.dumps({"resolution": fitting})}).json()

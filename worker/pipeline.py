@@ -18,7 +18,7 @@ import numpy as np
 from worker import diffuse, filaments, voxelize, weights
 from worker.asset import Asset, PartWeights
 from worker.errors import InvalidAsset, LimitExceeded
-from worker.params import SkinParams
+from worker.params import MIN_RESOLUTION, SkinParams
 
 Progress = Callable[[str, float], None]
 """Called with (stage name, fraction of the whole job done in 0..1)."""
@@ -95,10 +95,10 @@ def check_memory(solid_voxels: int, resolution: int, memory_limit_mib: float) ->
         # Solid voxels grow as resolution^2.8 on the shared models (the shell is a surface); 2.5
         # keeps the suggestion on the safe side.
         fitting = int(resolution * (memory_limit_mib / needed_mib) ** (1 / 2.5))
+        advice = f"ask for resolution {fitting} or lower" if fitting >= MIN_RESOLUTION else "split the model"
         raise LimitExceeded(
             f"at resolution {resolution} the model fills {solid_voxels:,} voxels, and the heat solve would need "
-            f"about {needed_mib / 1024:.1f} GiB of memory; at most {memory_limit_mib / 1024:.1f} GiB is allowed: "
-            f"ask for resolution {fitting} or lower"
+            f"about {needed_mib:,.0f} MiB of memory; at most {memory_limit_mib:,.0f} MiB is allowed: {advice}"
         )
 
 
