@@ -85,7 +85,7 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
     outside_joints = np.setdiff1d(owner, owner[seg[inside]])
     attached = []
     if len(outside_joints):
-        _, nearest = ndimage.distance_transform_edt(~solid, return_indices=True)
+        nearest = ndimage.distance_transform_edt(~solid, return_distances=False, return_indices=True)
         for joint in outside_joints:
             mine = owner[seg] == joint
             hits = nearest[:, cells[mine, 0], cells[mine, 1], cells[mine, 2]].T
