@@ -1,6 +1,7 @@
 """`heatskin submit`, the Python Client and the Blender add-on, against a running service."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -12,6 +13,7 @@ import pytest
 from heatskin import Client
 from tests import synthetic
 from tests.conftest import ROOT, serving, shared_model
+from worker.params import SkinParams
 
 BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
 
@@ -108,3 +110,11 @@ def test_addon_zips_into_an_extension(tmp_path):
     with zipfile.ZipFile(build.stdout.strip()) as archive:
         names = archive.namelist()
     assert {"blender_manifest.toml", "__init__.py", "transport.py", "exchange.py"} <= set(names)
+
+
+def test_blender_add_on_defaults_are_the_engines():
+    source = (ROOT / "blender" / "heatskin_blender" / "__init__.py").read_text()
+    defaults = SkinParams()
+    for name in ("resolution", "sharpness", "max_influences", "min_weight"):
+        found = re.search(rf"{name}: bpy\.props\.\w+\([^)]*?default=([\d.]+)", source, re.S)
+        assert found and float(found.group(1)) == getattr(defaults, name), name

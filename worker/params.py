@@ -27,7 +27,7 @@ class SkinParams(BaseModel):
         "and near-touching limbs better, at about 8x the time per doubling.",
     )
     sharpness: float = Field(
-        6.0,
+        4.0,
         gt=0,
         le=16,
         description="Power applied to each bone's heat before normalizing: 1 keeps the "

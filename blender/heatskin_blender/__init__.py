@@ -23,7 +23,7 @@ class HeatskinSettings(bpy.types.PropertyGroup):
         name="Resolution", default=128, min=32, max=512, description="Voxels along the longest axis of the model"
     )
     sharpness: bpy.props.FloatProperty(
-        name="Sharpness", default=6.0, min=0.1, max=16, description="Higher gives harder joints"
+        name="Sharpness", default=4.0, min=0.1, max=16, description="Higher gives harder joints"
     )
     max_influences: bpy.props.IntProperty(name="Max influences", default=4, min=1, max=8)
     min_weight: bpy.props.FloatProperty(name="Min weight", default=0.01, min=0, max=0.49)
