@@ -111,7 +111,7 @@ def test_bone_sticking_out_of_the_mesh_is_clipped_and_one_outside_is_attached():
     asset = synthetic.as_asset(meshes, skel2)
     result = pipeline.skin(asset, PARAMS)
     _check_clean(result, asset, 4)
-    assert any("prop" in w for w in result.report["warnings"])
+    assert any("prop" in w and "exclude_bones" in w for w in result.report["warnings"])
     head = _dense(asset, result)[1]
     assert (head.argmax(axis=1) == skel2.names.index("head")).mean() > 0.8
 

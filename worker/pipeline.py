@@ -147,7 +147,9 @@ def skin(
     report["seed_voxels"] = int((seeds >= 0).sum())
     if len(attached):
         report["warnings"].append(
-            "bones outside the mesh, bound to its nearest surface: " + ", ".join(skeleton.names[j] for j in attached)
+            "bones outside the mesh, bound to its nearest surface: "
+            + ", ".join(skeleton.names[j] for j in attached)
+            + " (if they are IK targets or other controls, name them in exclude_bones)"
         )
 
     with stages.run("diffuse"):
