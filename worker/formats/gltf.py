@@ -554,7 +554,8 @@ def _weight_accessors(
 
 
 def _byte_window(flat: np.ndarray, doc: dict[str, Any], accessor: dict[str, Any]) -> np.ndarray | None:
-    """(count, element size) strided window over an accessor's bytes, or None past the data.
+    """(count, element size) strided window over an accessor's bytes; None past the data or
+    where elements would overlap (a stride shorter than an element).
 
     `flat` has one entry per byte of the blob: the blob itself, or a counter per byte.
     """
@@ -562,7 +563,7 @@ def _byte_window(flat: np.ndarray, doc: dict[str, Any], accessor: dict[str, Any]
     element = _element_size(accessor)
     stride = view.get("byteStride", element)
     start = view.get("byteOffset", 0) + accessor.get("byteOffset", 0)
-    if accessor["count"] < 1 or start + (accessor["count"] - 1) * stride + element > len(flat):
+    if accessor["count"] < 1 or stride < element or start + (accessor["count"] - 1) * stride + element > len(flat):
         return None
     step = flat.itemsize
     return np.lib.stride_tricks.as_strided(
