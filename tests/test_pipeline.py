@@ -138,6 +138,20 @@ def test_exclude_bones_and_per_bone_sharpness():
     assert any("nope" in w for w in result.report["warnings"])
 
 
+def test_bone_patterns_exclude_and_sharpen_by_shell_pattern():
+    meshes, skel = synthetic.two_legged_figure()
+    asset = synthetic.as_asset(meshes, skel)
+    params = SkinParams(resolution=64, exclude_bones=["*.R", "x*"], bone_sharpness={"*leg*": 1.0, "upleg.L": 16.0})
+    result = pipeline.skin(asset, params)
+    dense = np.concatenate(_dense(asset, result))
+    right = [skel.names.index(n) for n in ("upleg.R", "leg.R", "foot.R")]
+    assert dense[:, right].max() == 0
+    assert pipeline._sharpness_of("leg.L", params) == 1.0 and pipeline._sharpness_of("upleg.L", params) == 16.0
+    assert pipeline._sharpness_of("head", params) == params.sharpness
+    warnings = result.report["warnings"]
+    assert any("x*" in w for w in warnings) and not any("*.R" in w for w in warnings)
+
+
 def test_everything_excluded_is_a_clear_error():
     meshes, skel = synthetic.two_legged_figure()
     with pytest.raises(InvalidAsset, match="no deforming bone"):

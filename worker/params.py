@@ -4,6 +4,7 @@ The CLI flags, the HTTP API schema, the upload page and the worker all read this
 defaults live here and nowhere else.
 """
 
+from fnmatch import fnmatchcase
 from typing import Annotated
 
 from pydantic import BaseModel, ConfigDict, Field
@@ -35,7 +36,8 @@ class SkinParams(BaseModel):
     )
     bone_sharpness: dict[str, Annotated[float, Field(gt=0, le=16)]] = Field(
         default_factory=dict,
-        description="Per-bone overrides of sharpness, by joint name (e.g. harder fingers).",
+        description="Per-bone overrides of sharpness, by joint name or shell pattern "
+        '(e.g. {"*Finger*": 8} for harder fingers); an exact name wins over a pattern.',
     )
     max_influences: int = Field(4, ge=1, le=8, description="Most bones that may move one vertex.")
     min_weight: float = Field(
@@ -46,7 +48,8 @@ class SkinParams(BaseModel):
     )
     exclude_bones: list[str] = Field(
         default_factory=list,
-        description="Joint names that receive no weight (IK targets, helpers, roots).",
+        description="Joints that receive no weight (IK targets, helpers, roots), by name or "
+        'shell pattern such as "MCH-*" or "*Pole*".',
     )
     skeleton_root: str | None = Field(
         None,
@@ -59,3 +62,8 @@ class SkinParams(BaseModel):
         le=1e-1,
         description="Relative residual at which the heat solve stops.",
     )
+
+
+def joint_matches(pattern: str, name: str) -> bool:
+    """A joint name matches itself, or a shell-style pattern ("MCH-*", "*Finger?")."""
+    return name == pattern or fnmatchcase(name, pattern)

@@ -18,7 +18,7 @@ import numpy as np
 from worker import diffuse, filaments, voxelize, weights
 from worker.asset import Asset, PartWeights
 from worker.errors import InvalidAsset, LimitExceeded
-from worker.params import MIN_RESOLUTION, SkinParams
+from worker.params import MIN_RESOLUTION, SkinParams, joint_matches
 
 Progress = Callable[[str, float], None]
 """Called with (stage name, fraction of the whole job done in 0..1)."""
@@ -88,6 +88,13 @@ class _Stages:
         self.progress(name, min(self.done, 1.0))
 
 
+def _sharpness_of(joint: str, params: SkinParams) -> float:
+    """The joint's own override, else the first pattern that matches it, else the global sharpness."""
+    if joint in params.bone_sharpness:
+        return params.bone_sharpness[joint]
+    return next((v for p, v in params.bone_sharpness.items() if joint_matches(p, joint)), params.sharpness)
+
+
 def check_memory(solid_voxels: int, resolution: int, memory_limit_mib: float) -> None:
     """Refuse, before the solve, a job whose heat system would not fit in `memory_limit_mib`."""
     needed_mib = solid_voxels * SOLVE_BYTES_PER_SOLID_VOXEL / 2**20
@@ -118,11 +125,14 @@ def skin(
     if len(skeleton) > MAX_JOINTS:
         raise LimitExceeded(f"the skeleton has {len(skeleton)} joints; at most {MAX_JOINTS} are supported")
     names = set(skeleton.names)
-    unknown = sorted((set(params.exclude_bones) | set(params.bone_sharpness)) - names)
+    unknown = sorted(
+        p for p in {*params.exclude_bones, *params.bone_sharpness} if not any(joint_matches(p, n) for n in names)
+    )
     report: dict[str, Any] = {"resolution": params.resolution, "stages": {}, "warnings": list(asset.warnings)}
     if unknown:
         report["warnings"].append(f"unknown bone names ignored: {', '.join(unknown)}")
-    sources = skeleton.deform & ~np.isin(np.array(skeleton.names), params.exclude_bones)
+    excluded = np.array([any(joint_matches(p, n) for p in params.exclude_bones) for n in skeleton.names])
+    sources = skeleton.deform & ~excluded
     if not sources.any():
         raise InvalidAsset("no deforming bone left: every joint is excluded or an end site")
     stages = _Stages(progress or _no_progress, report)
@@ -156,7 +166,7 @@ def skin(
         index, fields = diffuse.heat(solid, seeds, len(skeleton), params.tolerance)
 
     with stages.run("weights"):
-        power = np.array([params.bone_sharpness.get(n, params.sharpness) for n in skeleton.names])
+        power = np.array([_sharpness_of(n, params) for n in skeleton.names])
         heat_at_vertices = weights.sampling_matrix(grid, index, vertices) @ fields  # one pass: parts can be many
         results, islands = [], 0
         for part, offset in zip(asset.parts, offsets, strict=True):
