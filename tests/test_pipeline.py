@@ -170,6 +170,15 @@ def test_report_has_times_memory_and_counts():
     assert [f for _, f in progress] == sorted(f for _, f in progress)
 
 
+def test_the_heat_solve_reports_progress_as_it_converges():
+    meshes, skel = synthetic.two_legged_figure()
+    progress = []
+    pipeline.skin(synthetic.as_asset(meshes, skel), SkinParams(resolution=96), lambda s, f: progress.append((s, f)))
+    start, end = (sum(pipeline._STAGE_SHARE[s] for s in pipeline.STAGES[:i]) for i in (2, 3))
+    inside = [f for s, f in progress if s == "diffuse" and start < f < end]
+    assert len(inside) >= 3 and inside == sorted(inside)
+
+
 @pytest.mark.skipif(not Path("/proc/self/clear_refs").exists(), reason="peak memory resets only on Linux")
 def test_each_stage_reports_its_own_peak_memory():
     stages = pipeline._Stages(lambda s, f: None, {"stages": {}})

@@ -11,6 +11,9 @@ neighbourhoods go into one block-diagonal system, solved once with algebraic mul
 preconditioner of conjugate gradients.
 """
 
+import math
+from collections.abc import Callable
+
 import numpy as np
 import pyamg
 import scipy.sparse as sp
@@ -108,7 +111,24 @@ def block_diagonal(blocks: list[sp.csr_matrix]) -> sp.csr_matrix:
     return sp.csr_matrix((data, indices, indptr), shape=(starts[-1], starts[-1]))
 
 
-def solve(matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float) -> np.ndarray:
+class _ResidualProgress(list):
+    """pyamg's residual history, reporting each CG iteration as the share of the way, in orders of
+    magnitude, from the first residual to the tolerance."""
+
+    def __init__(self, tolerance: float, report: Callable[[float], None]) -> None:
+        super().__init__()
+        self.tolerance, self.report, self.best = tolerance, report, 0.0
+
+    def append(self, norm: float) -> None:
+        super().append(norm)
+        if self[0] > 0 and norm > 0:
+            self.best = max(self.best, min(1.0, math.log(norm / self[0]) / math.log(self.tolerance)))
+            self.report(self.best)
+
+
+def solve(
+    matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float, progress: Callable[[float], None] | None = None
+) -> np.ndarray:
     """Solve the SPD system: direct when small, else CG preconditioned by smoothed aggregation.
 
     Parameters
@@ -116,6 +136,7 @@ def solve(matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float) -> np.ndarra
     matrix : (U, U) csr, symmetric positive definite
     rhs : (U,) float
     tolerance : float, relative residual
+    progress : called with the fraction of the solve done, after each CG iteration
 
     Returns
     -------
@@ -148,10 +169,17 @@ def solve(matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float) -> np.ndarra
         level.A = sp.csr_matrix(level.A)
         if hasattr(level, "P"):
             level.P, level.R = sp.csr_matrix(level.P), sp.csr_matrix(level.R)
-    return hierarchy.solve(rhs, tol=tolerance, accel="cg", maxiter=MAX_CG_ITERATIONS)
+    residuals = _ResidualProgress(tolerance, progress) if progress else None
+    return hierarchy.solve(rhs, tol=tolerance, accel="cg", maxiter=MAX_CG_ITERATIONS, residuals=residuals)
 
 
-def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -> tuple[np.ndarray, sp.csr_matrix]:
+def heat(
+    solid: np.ndarray,
+    seeds: np.ndarray,
+    n_bones: int,
+    tolerance: float,
+    progress: Callable[[float], None] | None = None,
+) -> tuple[np.ndarray, sp.csr_matrix]:
     """Steady heat of every bone at every solid voxel.
 
     Parameters
@@ -162,6 +190,7 @@ def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -
     n_bones : int
     tolerance : float
         Relative residual of the linear solve.
+    progress : called with the fraction of the solve done, as it goes
 
     Returns
     -------
@@ -190,7 +219,7 @@ def heat(solid: np.ndarray, seeds: np.ndarray, n_bones: int, tolerance: float) -
         unknown_voxel.append(free)
         unknown_bone.append(np.full(len(free), bone))
     voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
-    values = solve(block_diagonal(blocks), np.concatenate(rhs), tolerance) if len(voxel) else voxel
+    values = solve(block_diagonal(blocks), np.concatenate(rhs), tolerance, progress) if len(voxel) else voxel
 
     fixed = seed_rows
     rows = np.concatenate([voxel, fixed])

@@ -87,6 +87,10 @@ class _Stages:
         self.done += _STAGE_SHARE[name]
         self.progress(name, min(self.done, 1.0))
 
+    def within(self, name: str) -> Callable[[float], None]:
+        """A callback for progress inside stage `name`, as a fraction of that stage."""
+        return lambda fraction: self.progress(name, min(self.done + _STAGE_SHARE[name] * fraction, 1.0))
+
 
 def _sharpness_of(joint: str, params: SkinParams) -> float:
     """The joint's own override, else the first pattern that matches it, else the global sharpness."""
@@ -163,7 +167,7 @@ def skin(
         )
 
     with stages.run("diffuse"):
-        index, fields = diffuse.heat(solid, seeds, len(skeleton), params.tolerance)
+        index, fields = diffuse.heat(solid, seeds, len(skeleton), params.tolerance, stages.within("diffuse"))
 
     with stages.run("weights"):
         power = np.array([_sharpness_of(n, params) for n in skeleton.names])
