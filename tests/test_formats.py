@@ -218,3 +218,12 @@ def test_more_than_four_influences_write_joints_1_and_stay_valid(shared_models, 
     assert {"JOINTS_0", "WEIGHTS_0", "JOINTS_1", "WEIGHTS_1"} <= set(attributes)
     weights = np.hstack([gltf.read_accessor(document, attributes[f"WEIGHTS_{n}"]) for n in (0, 1)])
     assert np.allclose(weights.sum(axis=1), 1, atol=1e-6) and ((weights > 0).sum(axis=1) > 4).any()
+    # Re-skinned with 4 influences, the second set stays in place, all zero, and nothing is orphaned.
+    again = skin_files(("eight.glb", out.data), FAST)
+    report = validator(again.data)
+    redone = _doc(again.data)
+    assert len(redone.json["accessors"]) == len(document.json["accessors"])
+    assert not [m for m in report["messages"] if m["code"] == "UNUSED_OBJECT" and "/accessors/" in m["pointer"]]
+    second = redone.json["meshes"][0]["primitives"][0]["attributes"]
+    assert not gltf.read_accessor(redone, second["WEIGHTS_1"]).any()
+    assert np.allclose(gltf.read_accessor(redone, second["WEIGHTS_0"]).sum(axis=1), 1, atol=1e-6)

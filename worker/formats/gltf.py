@@ -531,7 +531,10 @@ def _weight_accessors(
     """
     joints = slot_of[weights.joints]
     w = weights.weights
-    width = 4 * int(np.ceil(w.shape[1] / 4))
+    # As many sets as the old weights had, where their places can be reused: a file re-skinned
+    # with fewer influences keeps its JOINTS_1/WEIGHTS_1, zeroed, rather than orphaning them.
+    old_sets = max((int(name.split("_")[1]) + 1 for name in reuse if name.startswith("JOINTS_")), default=0)
+    width = 4 * max(int(np.ceil(w.shape[1] / 4)), old_sets)
     joints = np.pad(np.where(w > 0, joints, 0), ((0, 0), (0, width - w.shape[1])))
     w = np.pad(w, ((0, 0), (0, width - w.shape[1]))).astype(np.float32)
     w[:, 0] += (1.0 - w.astype(np.float64).sum(axis=1)).astype(np.float32)
