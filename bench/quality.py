@@ -106,7 +106,8 @@ def nearest_bone(asset: Asset) -> list[np.ndarray]:
     out = []
     for part in asset.parts:
         mine = np.ones(len(owner), dtype=bool) if part.joint_mask is None else part.joint_mask[owner]
-        out.append(weights.nearest_bone_fallback(part.vertices, segments[mine], owner[mine], len(asset.skeleton)))
+        bone = weights.nearest_segment_bone(part.vertices, segments[mine], owner[mine])
+        out.append(np.eye(len(asset.skeleton))[bone])
     return out
 
 

@@ -1,4 +1,5 @@
 import numpy as np
+import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -27,7 +28,7 @@ def test_selected_weights_are_a_clean_partition(scores, max_influences, min_weig
 
 
 def test_sharpness_hardens_the_blend():
-    heat = np.array([[0.6, 0.4]])
+    heat = sp.csr_matrix(np.array([[0.6, 0.4]]))
     soft = weights.select(weights.sharpen(heat, np.array([1.0, 1.0])), 2, 0).weights
     hard = weights.select(weights.sharpen(heat, np.array([4.0, 4.0])), 2, 0).weights
     assert hard[0, 0] > soft[0, 0] > 0.5
@@ -36,3 +37,15 @@ def test_sharpness_hardens_the_blend():
 def test_min_weight_drops_small_influences():
     chosen = weights.select(np.array([[0.9, 0.095, 0.005]]), 3, 0.01)
     assert (chosen.weights[0] > 0).sum() == 2
+
+
+def test_vertex_weights_mask_bones_and_fall_back_to_the_nearest_segment():
+    heat = sp.csr_matrix(np.array([[0.2, 0.8, 0.0], [0.0, 0.0, 0.9], [0.0, 0.0, 0.0]]))
+    segments = np.array([[[0, 0, 0], [0, 0, 1]], [[0, 0, 1], [0, 0, 2]], [[5, 0, 0], [6, 0, 0]]], dtype=float)
+    owner = np.array([0, 1, 2])
+    vertices = np.array([[0, 0, 0.5], [0, 0, 1.5], [0.1, 0, 0.2]])
+    allowed = np.array([True, True, False])
+    chosen, cold = weights.vertex_weights(heat, np.ones(3), allowed, vertices, segments, owner, 4, 0.0)
+    assert cold == 2  # the second vertex heard only a bone it may not use, the third heard none
+    assert chosen.joints[:, 0].tolist() == [1, 1, 0]
+    assert np.allclose(chosen.weights[0, :2], [0.8, 0.2]) and np.allclose(chosen.weights.sum(axis=1), 1)

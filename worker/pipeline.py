@@ -174,19 +174,21 @@ def skin(
         heat_at_vertices = weights.sampling_matrix(grid, index, vertices) @ fields  # one pass: parts can be many
         results, islands = [], 0
         for part, offset in zip(asset.parts, offsets, strict=True):
-            heat = heat_at_vertices[offset : offset + len(part.vertices)].toarray()
             allowed = sources if part.joint_mask is None else sources & part.joint_mask
             if not allowed.any():
                 raise InvalidAsset(f"mesh part {part.name!r} may bind to no deforming bone")
-            scores = weights.sharpen(heat, power) * allowed
-            cold = scores.sum(axis=1) <= 0
-            if cold.any():
-                mine = allowed[owner]
-                scores[cold] = weights.nearest_bone_fallback(
-                    part.vertices[cold], segments[mine], owner[mine], len(skeleton)
-                )
-                islands += int(cold.sum())
-            results.append(weights.select(scores, params.max_influences, params.min_weight))
+            part_weights, cold = weights.vertex_weights(
+                heat_at_vertices[offset : offset + len(part.vertices)],
+                power,
+                allowed,
+                part.vertices,
+                segments,
+                owner,
+                params.max_influences,
+                params.min_weight,
+            )
+            results.append(part_weights)
+            islands += cold
     report["island_vertices"] = islands
     if islands:
         report["warnings"].append(f"{islands} vertices lie on parts no heat reaches; bound to the nearest bone")

@@ -6,6 +6,9 @@ import scipy.sparse as sp
 from worker.asset import PartWeights
 from worker.voxelize import Grid
 
+FALLBACK_CHUNK_ELEMENTS = 2**22
+"""Vertex x segment distances computed at a time by the nearest-bone fallback (96 MiB)."""
+
 
 def sampling_matrix(grid: Grid, index: np.ndarray, vertices: np.ndarray) -> sp.csr_matrix:
     """Trilinear interpolation from the solid voxel centres around each vertex.
@@ -43,52 +46,58 @@ def sampling_matrix(grid: Grid, index: np.ndarray, vertices: np.ndarray) -> sp.c
     return sp.diags(1 / np.where(total > 0, total, 1)) @ matrix
 
 
-def sharpen(heat: np.ndarray, sharpness: np.ndarray) -> np.ndarray:
+def sharpen(heat: sp.csr_matrix, sharpness: np.ndarray) -> sp.csr_matrix:
     """Raise each bone's heat to its own power; rows are renormalized later.
+
+    Kept sparse: a vertex hears only the few bones around it, and a dense (V, J) array of a
+    million-vertex scan with 200 joints took 8 GiB.
 
     Parameters
     ----------
-    heat : (V, J) float64 in [0, 1]
+    heat : (V, J) csr float64 in [0, 1]
     sharpness : (J,) float64 > 0
 
     Returns
     -------
-    (V, J) float64
+    (V, J) csr float64
     """
-    return np.power(np.clip(heat, 0, None), sharpness[None, :])
+    out = sp.csr_matrix(heat, copy=True)
+    out.data = np.power(np.clip(out.data, 0, None), sharpness[out.indices])
+    out.eliminate_zeros()
+    return out
 
 
-def nearest_bone_fallback(vertices: np.ndarray, segments: np.ndarray, owner: np.ndarray, n_joints: int) -> np.ndarray:
-    """One-hot weights on the bone whose segment is nearest in straight-line distance.
+def nearest_segment_bone(vertices: np.ndarray, segments: np.ndarray, owner: np.ndarray) -> np.ndarray:
+    """The bone whose segment is nearest to each vertex in a straight line.
 
     Parameters
     ----------
     vertices : (V, 3) float64
-    segments : (S, 2, 3) float64
+    segments : (S, 2, 3) float64, S >= 1
     owner : (S,) int64
-    n_joints : int
 
     Returns
     -------
-    (V, J) float64
+    (V,) int64
     """
     a, b = segments[:, 0], segments[:, 1]
     ab = b - a
     length2 = np.where((ab**2).sum(axis=1) > 0, (ab**2).sum(axis=1), 1)
-    t = np.clip(((vertices[:, None, :] - a[None]) * ab[None]).sum(axis=2) / length2, 0, 1)
-    gap = np.linalg.norm(vertices[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2)
-    out = np.zeros((len(vertices), n_joints))
-    if len(segments):
-        out[np.arange(len(vertices)), owner[gap.argmin(axis=1)]] = 1
-    return out
+    rows = max(1, FALLBACK_CHUNK_ELEMENTS // len(segments))
+    nearest = []
+    for chunk in np.array_split(vertices, max(1, -(-len(vertices) // rows))):
+        t = np.clip(((chunk[:, None, :] - a[None]) * ab[None]).sum(axis=2) / length2, 0, 1)
+        gap = np.linalg.norm(chunk[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2)
+        nearest.append(owner[gap.argmin(axis=1)])
+    return np.concatenate(nearest)
 
 
-def select(scores: np.ndarray, max_influences: int, min_weight: float) -> PartWeights:
+def select(scores: sp.csr_matrix | np.ndarray, max_influences: int, min_weight: float) -> PartWeights:
     """Keep the strongest bones of each vertex and renormalize.
 
     Parameters
     ----------
-    scores : (V, J) float64, non-negative, every row with a positive entry
+    scores : (V, J) csr or array, non-negative, every row with a positive entry
     max_influences : int
     min_weight : float
         Weights below this (after a first normalization) are dropped; the strongest bone of
@@ -96,12 +105,56 @@ def select(scores: np.ndarray, max_influences: int, min_weight: float) -> PartWe
 
     Returns
     -------
-    PartWeights with K = min(max_influences, J) columns, sorted by decreasing weight
+    PartWeights with K = min(max_influences, J) columns, sorted by decreasing weight (ties:
+    lower joint first)
     """
-    k = min(max_influences, scores.shape[1])
-    top = np.argsort(-scores, axis=1, kind="stable")[:, :k]
-    picked = np.take_along_axis(scores, top, axis=1)
+    scores = sp.csr_matrix(scores)
+    scores.eliminate_zeros()
+    scores.sort_indices()
+    n, k = scores.shape[0], min(max_influences, scores.shape[1])
+    row = np.repeat(np.arange(n), np.diff(scores.indptr))
+    order = np.lexsort((-scores.data, row))  # by row, then strongest first; stable keeps ties in joint order
+    rank = np.arange(len(order)) - scores.indptr[row[order]]
+    kept = order[rank < k]
+    picked = np.zeros((n, k))
+    top = np.zeros((n, k), dtype=np.int64)
+    picked[row[kept], rank[rank < k]] = scores.data[kept]
+    top[row[kept], rank[rank < k]] = scores.indices[kept]
     picked = picked / picked.sum(axis=1, keepdims=True)
     picked[:, 1:][picked[:, 1:] < min_weight] = 0
     picked = picked / picked.sum(axis=1, keepdims=True)
     return PartWeights(joints=np.where(picked > 0, top, 0).astype(np.int64), weights=picked)
+
+
+def vertex_weights(
+    heat: sp.csr_matrix,
+    sharpness: np.ndarray,
+    allowed: np.ndarray,
+    vertices: np.ndarray,
+    segments: np.ndarray,
+    owner: np.ndarray,
+    max_influences: int,
+    min_weight: float,
+) -> tuple[PartWeights, int]:
+    """Heat at a part's vertices -> its weights.
+
+    Parameters
+    ----------
+    heat : (V, J) csr, each bone's heat at each vertex
+    sharpness : (J,) float64
+    allowed : (J,) bool, the bones this part may bind to
+    vertices : (V, 3) float64, for the nearest-bone fallback of vertices no heat reaches
+    segments : (S, 2, 3) float64 and owner : (S,) int64, the bone segments
+    max_influences, min_weight : as in SkinParams
+
+    Returns
+    -------
+    (PartWeights, number of vertices that took the fallback)
+    """
+    scores = sharpen(heat @ sp.diags(allowed.astype(np.float64)), sharpness)
+    cold = np.flatnonzero(np.diff(scores.indptr) == 0)
+    if len(cold):
+        near = allowed[owner]
+        bone = nearest_segment_bone(vertices[cold], segments[near], owner[near])
+        scores = scores + sp.csr_matrix((np.ones(len(cold)), (cold, bone)), shape=scores.shape)
+    return select(scores, max_influences, min_weight), len(cold)
