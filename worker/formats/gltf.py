@@ -169,18 +169,45 @@ def _append(document: Document, payload: bytes, target: int | None = None) -> in
     return len(views) - 1
 
 
+def _component_code(dtype: np.dtype) -> int:
+    return next(code for code, known in _COMPONENT.items() if known == dtype)
+
+
 def add_accessor(document: Document, array: np.ndarray, kind: str, target: int | None = None) -> int:
     """Store an array as a new accessor; returns its index."""
-    component = next(code for code, dtype in _COMPONENT.items() if dtype == array.dtype)
     accessor: dict[str, Any] = {
         "bufferView": _append(document, np.ascontiguousarray(array).tobytes(), target),
-        "componentType": component,
+        "componentType": _component_code(array.dtype),
         "count": int(array.shape[0]),
         "type": kind,
     }
     accessors = document.json.setdefault("accessors", [])
     accessors.append(accessor)
     return len(accessors) - 1
+
+
+def _element_size(accessor: dict[str, Any]) -> int:
+    return _WIDTH[accessor["type"]] * np.dtype(_COMPONENT[accessor["componentType"]]).itemsize
+
+
+def _accessor_window(flat: np.ndarray, doc: dict[str, Any], index: int) -> np.ndarray:
+    """(count, element size) strided window of `flat` over accessor `index`'s bytes.
+
+    `flat` has one entry per byte of the blob: the blob itself, or a counter per byte.
+    Raises InvalidAsset when the accessor reaches past its data.
+    """
+    accessor = doc["accessors"][index]
+    view = doc["bufferViews"][accessor["bufferView"]]
+    element, count = _element_size(accessor), int(accessor["count"])
+    stride = view.get("byteStride") or element
+    start = view.get("byteOffset", 0) + accessor.get("byteOffset", 0)
+    needed = stride * (count - 1) + element if count else 0
+    if start + needed > min(view.get("byteOffset", 0) + view.get("byteLength", 0), len(flat)):
+        raise InvalidAsset(f"glTF accessor {index} needs {needed} bytes at offset {start}, past the end of its data")
+    step = flat.itemsize
+    return np.lib.stride_tricks.as_strided(
+        flat[start:], shape=(count, element), strides=(stride * step, step), writeable=True
+    )
 
 
 def read_accessor(document: Document, index: int) -> np.ndarray:
@@ -202,19 +229,8 @@ def read_accessor(document: Document, index: int) -> np.ndarray:
         views = document.json.get("bufferViews", [])
         if not 0 <= acc["bufferView"] < len(views):
             raise InvalidAsset(f"glTF accessor {index} points at a missing bufferView")
-        view = views[acc["bufferView"]]
-        stride = view.get("byteStride") or width * dtype.itemsize
-        start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
-        needed = stride * (count - 1) + width * dtype.itemsize if count else 0
-        end_of_view = view.get("byteOffset", 0) + view.get("byteLength", 0)
-        if start + needed > min(end_of_view, len(document.blob)):
-            raise InvalidAsset(
-                f"glTF accessor {index} needs {needed} bytes at offset {start}, past the end of its data"
-            )
-        if count:
-            raw = np.frombuffer(bytes(document.blob[start : start + needed]), dtype=np.uint8)
-            rows = np.lib.stride_tricks.as_strided(raw, shape=(count, width * dtype.itemsize), strides=(stride, 1))
-            out = np.ascontiguousarray(rows).view(dtype).reshape(count, width)
+        rows = _accessor_window(np.frombuffer(document.blob, dtype=np.uint8), document.json, index)
+        out = np.ascontiguousarray(rows).view(dtype).reshape(count, width)
     if "sparse" in acc:
         sparse = acc["sparse"]
         idx_doc = {
@@ -556,43 +572,19 @@ def _weight_accessors(
     return out
 
 
-def _byte_window(flat: np.ndarray, doc: dict[str, Any], accessor: dict[str, Any]) -> np.ndarray | None:
-    """(count, element size) strided window over an accessor's bytes; None past the data or
-    where elements would overlap (a stride shorter than an element).
-
-    `flat` has one entry per byte of the blob: the blob itself, or a counter per byte.
-    """
-    view = doc["bufferViews"][accessor["bufferView"]]
-    element = _element_size(accessor)
-    stride = view.get("byteStride", element)
-    start = view.get("byteOffset", 0) + accessor.get("byteOffset", 0)
-    if accessor["count"] < 1 or stride < element or start + (accessor["count"] - 1) * stride + element > len(flat):
-        return None
-    step = flat.itemsize
-    return np.lib.stride_tricks.as_strided(
-        flat[start:], shape=(accessor["count"], element), strides=(stride * step, step), writeable=True
-    )
-
-
 def _overwrite_accessor(document: Document, index: int, array: np.ndarray) -> int:
     """Write a (V, 4) array over an old accessor's own bytes, so re-skinning leaves nothing stale."""
     old = document.json["accessors"][index]
-    window = _byte_window(np.frombuffer(document.blob, dtype=np.uint8), document.json, old)
-    assert window is not None  # checked by _overwritable_weights
+    window = _accessor_window(np.frombuffer(document.blob, dtype=np.uint8), document.json, index)
     window[:] = np.ascontiguousarray(array).view(np.uint8).reshape(len(array), -1)
-    component = next(code for code, dtype in _COMPONENT.items() if dtype == array.dtype)
     kept = {k: old[k] for k in ("name", "byteOffset") if k in old}
     document.json["accessors"][index] = kept | {
         "bufferView": old["bufferView"],
-        "componentType": component,
+        "componentType": _component_code(array.dtype),
         "count": len(array),
         "type": "VEC4",
     }
     return index
-
-
-def _element_size(accessor: dict[str, Any]) -> int:
-    return _WIDTH[accessor["type"]] * np.dtype(_COMPONENT[accessor["componentType"]]).itemsize
 
 
 def _ints_in(value: Any) -> set[int]:
@@ -652,18 +644,20 @@ def _overwritable_weights(document: Document, rewritten: set[tuple[int, int]]) -
     # How many accessors read each blob byte (0, 1, or 2 for "more"): a candidate's bytes must
     # be read by it alone (interleaved attributes share a view, not bytes).
     readers = np.zeros(len(document.blob), dtype=np.uint8)
-    for accessor in accessors:
-        window = _byte_window(readers, doc, accessor) if "bufferView" in accessor else None
-        if window is None and "bufferView" in accessor:
-            return set()  # an accessor past its data: leave everything where it is
-        if window is not None:
-            window[:] = np.minimum(window, 1) + 1
+    try:
+        for index, accessor in enumerate(accessors):
+            if "bufferView" in accessor:
+                window = _accessor_window(readers, doc, index)
+                window[:] = np.minimum(window, 1) + 1
+    except InvalidAsset:
+        return set()  # an accessor past its data: leave everything where it is
     own = set()
     for i in candidates:
         view = doc["bufferViews"][accessors[i]["bufferView"]]
-        window = _byte_window(readers, doc, accessors[i])
-        if (view.get("byteOffset", 0) + accessors[i].get("byteOffset", 0)) % 4 == 0 and window is not None:
-            own |= {i} if (window == 1).all() else set()
+        aligned = (view.get("byteOffset", 0) + accessors[i].get("byteOffset", 0)) % 4 == 0
+        apart = (view.get("byteStride") or _element_size(accessors[i])) >= _element_size(accessors[i])
+        if aligned and apart and (_accessor_window(readers, doc, i) == 1).all():
+            own.add(i)
     return own
 
 
