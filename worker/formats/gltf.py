@@ -557,9 +557,14 @@ def _weight_accessors(
     smallest = np.uint8 if joints.max(initial=0) < 256 else np.uint16
     columns = {}
     for n in range(width // 4):
-        old = document.json["accessors"][reuse[f"JOINTS_{n}"]] if f"JOINTS_{n}" in reuse else {}
-        wide_enough = old.get("componentType") == 5123 or (old.get("componentType") == 5121 and smallest == np.uint8)
-        dtype = _COMPONENT[old["componentType"]] if wide_enough else smallest
+        # Joints keep the old unsigned type where it holds them all, so they fit the old bytes.
+        old_type = (
+            np.dtype(_COMPONENT[document.json["accessors"][reuse[f"JOINTS_{n}"]]["componentType"]])
+            if f"JOINTS_{n}" in reuse
+            else None
+        )
+        holds = old_type in (np.uint8, np.uint16) and old_type.itemsize >= np.dtype(smallest).itemsize
+        dtype = old_type if holds else smallest
         columns[f"JOINTS_{n}"] = joints[:, 4 * n : 4 * n + 4].astype(dtype)
         columns[f"WEIGHTS_{n}"] = np.ascontiguousarray(w[:, 4 * n : 4 * n + 4])
     out = {}
