@@ -115,11 +115,11 @@ def select(scores: sp.csr_matrix | np.ndarray, max_influences: int, min_weight: 
     row = np.repeat(np.arange(n), np.diff(scores.indptr))
     order = np.lexsort((-scores.data, row))  # by row, then strongest first; stable keeps ties in joint order
     rank = np.arange(len(order)) - scores.indptr[row[order]]
-    kept = order[rank < k]
+    kept, slot = order[rank < k], rank[rank < k]
     picked = np.zeros((n, k))
     top = np.zeros((n, k), dtype=np.int64)
-    picked[row[kept], rank[rank < k]] = scores.data[kept]
-    top[row[kept], rank[rank < k]] = scores.indices[kept]
+    picked[row[kept], slot] = scores.data[kept]
+    top[row[kept], slot] = scores.indices[kept]
     picked = picked / picked.sum(axis=1, keepdims=True)
     picked[:, 1:][picked[:, 1:] < min_weight] = 0
     picked = picked / picked.sum(axis=1, keepdims=True)
