@@ -1,7 +1,9 @@
 """The upload page in a real Chromium against the running service (embedded Redis and worker)."""
 
+import contextlib
 import json
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -42,16 +44,23 @@ def browser():
         launched.close()
 
 
-@pytest.fixture
-def page(browser, server) -> Page:
+@contextlib.contextmanager
+def opened(browser, url: str) -> Iterator[Page]:
+    """The page at `url` in a fresh browser context; fails on any script error it raised."""
     context = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
     page = context.new_page()
     errors = []
     page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(server)
+    page.goto(url)
     yield page
     context.close()
     assert not errors, errors
+
+
+@pytest.fixture
+def page(browser, server) -> Iterator[Page]:
+    with opened(browser, server) as page:
+        yield page
 
 
 def shot(page: Page, name: str) -> None:
@@ -176,12 +185,7 @@ def test_phone_width_and_labelled_controls(browser, server):
 
 def test_a_service_that_requires_a_key_works_once_the_key_is_given(browser, shared_models, tmp_path, validator):
     env = {"HEATSKIN_REQUIRE_API_KEY": "true", "HEATSKIN_API_KEY_HASHES": json.dumps([keys.digest(API_KEY)])}
-    with serving(tmp_path, KEYED_PORT, env=env) as base:
-        context = browser.new_context(viewport={"width": 1280, "height": 800}, accept_downloads=True)
-        page = context.new_page()
-        errors = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(base)
+    with serving(tmp_path, KEYED_PORT, env=env) as base, opened(browser, base) as page:
         page.set_input_files("#mesh-input", str(shared_model(shared_models, "SimpleSkin")))
         page.click("#skin")
         expect(page.locator("#error")).to_contain_text("requires an X-API-Key")
@@ -195,5 +199,3 @@ def test_a_service_that_requires_a_key_works_once_the_key_is_given(browser, shar
         validator(Path(download.value.path()).read_bytes())
         page.reload()
         expect(page.locator("#api-key")).to_have_value(API_KEY)
-        context.close()
-        assert not errors, errors
