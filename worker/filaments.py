@@ -11,6 +11,8 @@ SAMPLES_PER_VOXEL = 4
 """Points per voxel length when rasterizing a segment."""
 ATTACH_SLACK_VOXELS = 1.0
 """An outside bone binds to solid voxels up to this much farther than its nearest one."""
+AIM_SAMPLES_PER_AXIS = 32
+"""Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
 
 def bone_segments(skeleton: Skeleton, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -47,11 +49,70 @@ def bone_segments(skeleton: Skeleton, sources: np.ndarray) -> tuple[np.ndarray, 
 
 
 def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(N, 3) points, (N, 3) segment ends -> (N,) distances, pairwise."""
+    """Distances from points to segments a-b, broadcast over the leading axes: (..., 3) -> (...)."""
     ab = b - a
-    length2 = np.einsum("ni,ni->n", ab, ab)
-    t = np.clip(np.einsum("ni,ni->n", points - a, ab) / np.where(length2 > 0, length2, 1), 0, 1)
-    return np.linalg.norm(points - (a + t[:, None] * ab), axis=1)
+    length2 = (ab * ab).sum(axis=-1)
+    t = np.clip(((points - a) * ab).sum(axis=-1) / np.where(length2 > 0, length2, 1), 0, 1)
+    return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
+
+
+def _solid_samples_around(centre: np.ndarray, reach: float, solid: np.ndarray) -> np.ndarray:
+    """Points of the solid within `reach` of `centre`, at most AIM_SAMPLES_PER_AXIS per axis.
+
+    The points lie on a lattice through the centre itself, so that their spacing tilts no
+    direction.
+
+    Returns
+    -------
+    (N, 3) float64, voxel units
+    """
+    step = max(1.0, 2 * reach / AIM_SAMPLES_PER_AXIS)
+    offsets = step * np.arange(-np.floor(reach / step), np.floor(reach / step) + 1)
+    grid = np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"), axis=-1).reshape(-1, 3)
+    points = centre + grid[np.linalg.norm(grid, axis=1) <= reach]
+    cells = np.floor(points).astype(np.int64)
+    inside = np.all((cells >= 0) & (cells < solid.shape), axis=1)
+    points, cells = points[inside], cells[inside]
+    return points[solid[cells[:, 0], cells[:, 1], cells[:, 2]]]
+
+
+def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """Turn each leaf's segment toward the part of the body beyond its head.
+
+    Continuing the parent's direction can leave the body at once: a toe bone that continues the
+    ankle's downward slope points into the floor while the foot runs forward. The body beyond a
+    leaf's head is the solid within the leaf's length of the head that is no nearer to any other
+    segment; the leaf turns toward its centroid and keeps its length. Along a straight limb that
+    is the parent's direction.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    leaf : (S,) bool, segments of joints with no children
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    (S, 2, 3) float64, leaf tails moved
+    """
+    aimed = segments.copy()
+    for i in np.flatnonzero(leaf):
+        head, tail = segments[i]
+        length = float(np.linalg.norm(tail - head))
+        if length == 0:
+            continue
+        reach = max(length, 2.0)
+        points = _solid_samples_around(head, reach, solid)
+        others = np.flatnonzero(np.arange(len(segments)) != i)
+        # A segment farther than 2 * reach from the head is farther than reach from every point.
+        others = others[_distance_to_segments(head, segments[others, 0], segments[others, 1]) <= 2 * reach]
+        if len(others):
+            nearest_other = _distance_to_segments(points[:, None], segments[others, 0], segments[others, 1])
+            points = points[np.linalg.norm(points - head, axis=1) <= nearest_other.min(axis=1) + 1e-6]
+        direction = points.mean(axis=0) - head if len(points) else np.zeros(3)
+        if np.linalg.norm(direction) > 0:
+            aimed[i, 1] = head + direction / np.linalg.norm(direction) * length
+    return aimed
 
 
 def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

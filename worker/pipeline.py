@@ -157,7 +157,9 @@ def skin(
 
     with stages.run("filaments"):
         segments, owner = filaments.bone_segments(skeleton, sources)
-        seeds, attached = filaments.seed_voxels(grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3), owner, solid)
+        in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
+        in_voxels = filaments.aim_leaves(in_voxels, ~np.isin(owner, skeleton.parents), solid)
+        seeds, attached = filaments.seed_voxels(in_voxels, owner, solid)
     report["seed_voxels"] = int((seeds >= 0).sum())
     if len(attached):
         report["warnings"].append(

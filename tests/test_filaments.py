@@ -1,0 +1,57 @@
+import numpy as np
+
+from tests import synthetic
+from worker import filaments
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v)
+
+
+def test_a_leaf_continues_its_parent_and_an_end_site_only_shapes_it():
+    skel = synthetic.skeleton(
+        [
+            ("hip", -1, (0, 0, 2)),
+            ("knee", 0, (0, 0, 1)),
+            ("toe", 1, (0, 0.5, 0)),
+            ("head", 0, (0, 0, 3)),
+            ("top", 3, (0, 0, 4)),
+        ],
+        deform=[True, True, True, True, False],
+    )
+    segments, owner = filaments.bone_segments(skel, skel.deform)
+    assert sorted(owner.tolist()) == [0, 0, 1, 2, 3]
+    toe = segments[owner == 2][0]
+    assert np.allclose(toe, [(0, 0.5, 0), (0, 1.0, -1)])
+    assert np.allclose(segments[owner == 3][0], [(0, 0, 3), (0, 0, 4)])
+
+
+def test_a_leaf_along_a_straight_limb_keeps_its_direction():
+    solid = np.zeros((40, 12, 12), dtype=bool)
+    solid[1:39, 2:10, 2:10] = True
+    segments = np.array([[(2.0, 6, 6), (20.0, 6, 6)], [(20.0, 6, 6), (38.0, 6, 6)]])
+    aimed = filaments.aim_leaves(segments, np.array([False, True]), solid)
+    assert np.allclose(aimed[0], segments[0])
+    assert np.allclose(aimed[1, 0], segments[1, 0])
+    assert np.linalg.norm(aimed[1, 1] - aimed[1, 0]) == np.linalg.norm(segments[1, 1] - segments[1, 0])
+    assert _unit(aimed[1, 1] - aimed[1, 0]) @ np.array([1.0, 0, 0]) > np.cos(np.radians(3))
+
+
+def test_a_toe_that_would_point_into_the_floor_turns_along_the_foot():
+    solid = np.zeros((40, 12, 32), dtype=bool)
+    solid[2:9, 2:10, 1:30] = True  # the leg, standing on z = 1
+    solid[2:36, 2:10, 1:7] = True  # the foot, running forward along +x
+    ankle, ball = np.array([5.0, 6, 20]), np.array([8.0, 6, 4])
+    segments = np.array([[ankle, ball], [ball, ball + (ball - ankle)]])  # the toe continues down into the floor
+    aimed = filaments.aim_leaves(segments, np.array([False, True]), solid)
+    toe = _unit(aimed[1, 1] - aimed[1, 0])
+    assert toe[0] > 0.9 and abs(toe[2]) < 0.4
+    seeds, _ = filaments.seed_voxels(aimed, np.array([0, 1]), solid)
+    assert (seeds == 1).sum() >= 10 and np.argwhere(seeds == 1)[:, 0].max() > 20
+
+
+def test_a_leaf_outside_the_body_keeps_its_direction():
+    solid = np.zeros((20, 20, 20), dtype=bool)
+    solid[2:6, 2:6, 2:6] = True
+    segments = np.array([[(15.0, 15, 15), (17.0, 17, 17)]])
+    assert np.array_equal(filaments.aim_leaves(segments, np.array([True]), solid), segments)
