@@ -4,7 +4,9 @@ For each model in ../shared/models: strip the weights, skin it, compare with the
 (influence precision and recall, mean L1 error, strongest-bone agreement) and measure the
 linear-blend-skinning deformation error under the model's own animation frames and under
 random poses, in % of the bounding-box diagonal. The nearest-bone-by-distance baseline is
-measured the same way.
+measured the same way, and so are two references built from the artist's own weights, which show
+how much of the random-pose ratio is the artist's particular blend: their strongest bone alone,
+and their weights squared (same bones, same blend centres, joints a little harder).
 """
 
 import argparse
@@ -111,6 +113,13 @@ def nearest_bone(asset: Asset) -> list[np.ndarray]:
     return out
 
 
+def artist_references(truth: list[np.ndarray]) -> dict[str, list[np.ndarray]]:
+    """Weights derived from the artist's own (V, J) per part: the strongest bone alone, and squared."""
+    strongest = [np.eye(t.shape[1])[t.argmax(axis=1)] for t in truth]
+    squared = [t**2 / (t**2).sum(axis=1, keepdims=True) for t in truth]
+    return {"artist_strongest_only": strongest, "artist_squared": squared}
+
+
 def strongest_bone_agrees(ours: np.ndarray, truth: np.ndarray) -> np.ndarray:
     """(V,) bool: our strongest bone is one of the artist's strongest (ties included)."""
     mine = truth[np.arange(len(truth)), ours.argmax(axis=1)]
@@ -150,10 +159,12 @@ def evaluate(path: Path, params: SkinParams) -> dict:
     ours = [densify(pw, len(asset.skeleton)) for pw in skinned.weights]
     rng = np.random.default_rng(SEED)
     poses = {"random": random_poses(asset, rng), "anim": animation_poses(asset)}
+    references = {name: compare(asset, w, truth, poses) for name, w in artist_references(truth).items()}
     return {
         "model": path.stem,
         "heatskin": compare(asset, ours, truth, poses),
         "nearest_bone": compare(asset, nearest_bone(asset), truth, poses),
+        "references": references,
         "seconds": sum(s["seconds"] for s in skinned.report["stages"].values()),
         "island_vertices": skinned.report["island_vertices"],
     }
@@ -189,10 +200,19 @@ def main() -> None:
         f"mean random-pose error ratio to nearest bone: {mean_ratio:.2f}; "
         f"mean strongest-bone agreement: {100 * mean_dom:.1f}%"
     )
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(
-        json.dumps({"params": params.model_dump(), "models": rows, "mean_random_ratio": mean_ratio}, indent=2)
+    reference_ratios = {
+        name: float(
+            np.mean([r["references"][name]["random_mean_pct"] / r["nearest_bone"]["random_mean_pct"] for r in rows])
+        )
+        for name in rows[0]["references"]
+    }
+    print(
+        "the same ratio for the artist's own weights: strongest bone alone "
+        f"{reference_ratios['artist_strongest_only']:.2f}, squared {reference_ratios['artist_squared']:.2f}"
     )
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    summary = {"mean_random_ratio": mean_ratio, "reference_mean_random_ratios": reference_ratios}
+    args.json.write_text(json.dumps({"params": params.model_dump(), "models": rows, **summary}, indent=2))
 
 
 if __name__ == "__main__":
