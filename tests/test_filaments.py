@@ -26,15 +26,15 @@ def test_a_leaf_continues_its_parent_and_an_end_site_only_shapes_it():
     assert np.allclose(segments[owner == 3][0], [(0, 0, 3), (0, 0, 4)])
 
 
-def test_a_leaf_along_a_straight_limb_keeps_its_direction():
+def test_a_leaf_along_a_straight_limb_keeps_its_direction_and_spans_the_rest_of_it():
     solid = np.zeros((40, 12, 12), dtype=bool)
     solid[1:39, 2:10, 2:10] = True
-    segments = np.array([[(2.0, 6, 6), (20.0, 6, 6)], [(20.0, 6, 6), (38.0, 6, 6)]])
+    segments = np.array([[(2.0, 6, 6), (20.0, 6, 6)], [(20.0, 6, 6), (30.0, 6, 6)]])
     aimed = filaments.aim_leaves(segments, np.array([False, True]), solid)
     assert np.allclose(aimed[0], segments[0])
     assert np.allclose(aimed[1, 0], segments[1, 0])
-    assert np.linalg.norm(aimed[1, 1] - aimed[1, 0]) == np.linalg.norm(segments[1, 1] - segments[1, 0])
     assert _unit(aimed[1, 1] - aimed[1, 0]) @ np.array([1.0, 0, 0]) > np.cos(np.radians(3))
+    assert 36 <= aimed[1, 1, 0] <= 40
 
 
 def test_a_toe_that_would_point_into_the_floor_turns_along_the_foot():
@@ -53,5 +53,5 @@ def test_a_toe_that_would_point_into_the_floor_turns_along_the_foot():
 def test_a_leaf_outside_the_body_keeps_its_direction():
     solid = np.zeros((20, 20, 20), dtype=bool)
     solid[2:6, 2:6, 2:6] = True
-    segments = np.array([[(15.0, 15, 15), (17.0, 17, 17)]])
+    segments = np.array([[(8.0, 4, 4), (10.0, 4, 4)]])  # the body lies within reach, behind it
     assert np.array_equal(filaments.aim_leaves(segments, np.array([True]), solid), segments)

@@ -11,6 +11,9 @@ SAMPLES_PER_VOXEL = 4
 """Points per voxel length when rasterizing a segment."""
 ATTACH_SLACK_VOXELS = 1.0
 """An outside bone binds to solid voxels up to this much farther than its nearest one."""
+LEAF_REACH = 4.0
+"""How far beyond its head a leaf looks for its body part, in multiples of its parent's length
+(a head bone is often a fifth of the head's height)."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
@@ -76,14 +79,26 @@ def _solid_samples_around(centre: np.ndarray, reach: float, solid: np.ndarray) -
     return points[solid[cells[:, 0], cells[:, 1], cells[:, 2]]]
 
 
+def _body_part_beyond(head: np.ndarray, reach: float, others: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """Sampled points of the solid within `reach` of `head` that are no nearer to any of the
+    (K, 2, 3) `others` segments: (N, 3), voxel units."""
+    points = _solid_samples_around(head, reach, solid)
+    if not len(others):
+        return points
+    nearest_other = _distance_to_segments(points[:, None], others[:, 0], others[:, 1]).min(axis=1)
+    return points[np.linalg.norm(points - head, axis=1) <= nearest_other + 1e-6]
+
+
 def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.ndarray:
-    """Turn each leaf's segment toward the part of the body beyond its head.
+    """Turn each leaf's segment toward the part of the body beyond its head, and span it.
 
     Continuing the parent's direction can leave the body at once: a toe bone that continues the
-    ankle's downward slope points into the floor while the foot runs forward. The body beyond a
-    leaf's head is the solid within the leaf's length of the head that is no nearer to any other
-    segment; the leaf turns toward its centroid and keeps its length. Along a straight limb that
-    is the parent's direction.
+    ankle's downward slope points into the floor while the foot runs forward; and a head bone as
+    long as a short neck leaves most of a skull unheated, so its weights swing with where the
+    voxel grid falls. The body part beyond a leaf's head is the solid near the head that is no
+    nearer to any other segment; the leaf runs from its head through that part's centroid to as
+    far again. Along a straight limb that is the parent's direction. A leaf whose head is outside
+    the solid is left as it is.
 
     Parameters
     ----------
@@ -99,19 +114,21 @@ def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.
     for i in np.flatnonzero(leaf):
         head, tail = segments[i]
         length = float(np.linalg.norm(tail - head))
-        if length == 0:
-            continue
-        reach = max(length, 2.0)
-        points = _solid_samples_around(head, reach, solid)
+        cell = np.floor(head).astype(np.int64)
+        if length == 0 or np.any(cell < 0) or np.any(cell >= solid.shape) or not solid[tuple(cell)]:
+            continue  # a leaf outside the body stays as it is, to be clipped or attached
+        reach = max(LEAF_REACH * length, 2.0)
         others = np.flatnonzero(np.arange(len(segments)) != i)
         # A segment farther than 2 * reach from the head is farther than reach from every point.
         others = others[_distance_to_segments(head, segments[others, 0], segments[others, 1]) <= 2 * reach]
-        if len(others):
-            nearest_other = _distance_to_segments(points[:, None], segments[others, 0], segments[others, 1])
-            points = points[np.linalg.norm(points - head, axis=1) <= nearest_other.min(axis=1) + 1e-6]
+        points = _body_part_beyond(head, reach, segments[others], solid)
+        if len(points):  # sampled again, finer, over just the extent of the part
+            points = _body_part_beyond(
+                head, min(reach, np.linalg.norm(points - head, axis=1).max() + 2), segments[others], solid
+            )
         direction = points.mean(axis=0) - head if len(points) else np.zeros(3)
         if np.linalg.norm(direction) > 0:
-            aimed[i, 1] = head + direction / np.linalg.norm(direction) * length
+            aimed[i, 1] = head + 2 * direction  # through the centroid to the far side of that body part
     return aimed
 
 
@@ -159,7 +176,9 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
             attached.append(joint)
 
     cells, seg = cells[inside], seg[inside]
-    distance = _distance_to_segments(cells + 0.5, segments[seg, 0], segments[seg, 1])
+    # Rounded so that a voxel as near to two segments (beside the joint they share) goes to the
+    # first, whatever the rounding of the model's scale.
+    distance = np.round(_distance_to_segments(cells + 0.5, segments[seg, 0], segments[seg, 1]), 9)
     flat = np.ravel_multi_index(cells.T, solid.shape)
     order = np.lexsort((distance, flat))
     first = np.unique(flat[order], return_index=True)[1]
