@@ -77,7 +77,8 @@ def test_loose_eyeball_inside_the_head_binds_to_the_head():
 def test_mesh_with_a_hole_and_a_duplicate_inner_shell():
     meshes, skel = synthetic.two_legged_figure()
     torso = meshes[0]
-    holed = trimesh.Trimesh(torso.vertices, torso.faces[torso.triangles_center[:, 1] < 0.2], process=False)
+    kept_faces = torso.faces[torso.triangles_center[:, 1] < 0.2]
+    holed = trimesh.Trimesh(torso.vertices, kept_faces, process=False)
     holed.remove_unreferenced_vertices()
     inner = torso.copy()
     inner.apply_scale(0.9)
@@ -86,8 +87,12 @@ def test_mesh_with_a_hole_and_a_duplicate_inner_shell():
     result = pipeline.skin(asset, PARAMS)
     _check_clean(result, asset, 4)
     assert result.report["island_vertices"] == 0
-    torso_weights = _dense(asset, result)[0]
-    assert (torso_weights.argmax(axis=1) == skel.names.index("spine")).mean() > 0.4
+    # The torso still fills as a solid: its weights are those of the whole, closed figure.
+    holed_torso = _dense(asset, result)[0]
+    whole = synthetic.as_asset(meshes, skel)
+    whole_torso = _dense(whole, pipeline.skin(whole, PARAMS))[0][np.unique(kept_faces)]
+    assert (holed_torso.argmax(axis=1) == whole_torso.argmax(axis=1)).mean() > 0.95
+    assert np.abs(holed_torso - whole_torso).sum(axis=1).mean() < 0.05
 
 
 @pytest.mark.parametrize("scale", [0.001, 1000.0])

@@ -60,7 +60,10 @@ def fit_grid(vertices: np.ndarray, resolution: int) -> Grid:
         raise InvalidAsset("the mesh has no extent: all vertices are at one point")
     voxel_size = extent / resolution
     cells = np.ceil((hi - lo) / voxel_size).astype(int) + 1 + 2 * PADDING_VOXELS
-    origin = lo - PADDING_VOXELS * voxel_size
+    # An odd count centred on the bounding box puts a mirror-symmetric model's midline in the
+    # middle of a voxel and its left and right sides in mirrored voxels, so they get the same weights.
+    cells += 1 - cells % 2
+    origin = (lo + hi) / 2 - cells * voxel_size / 2
     return Grid(origin=origin, voxel_size=voxel_size, shape=tuple(int(c) for c in cells))
 
 
