@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from bench.models import densify
 from tests import synthetic
@@ -93,6 +94,18 @@ def test_mesh_with_a_hole_and_a_duplicate_inner_shell():
     whole_torso = _dense(whole, pipeline.skin(whole, PARAMS))[0][np.unique(kept_faces)]
     assert (holed_torso.argmax(axis=1) == whole_torso.argmax(axis=1)).mean() > 0.95
     assert np.abs(holed_torso - whole_torso).sum(axis=1).mean() < 0.05
+
+
+def test_mirrored_sides_get_mirrored_weights():
+    meshes, skel = synthetic.two_legged_figure(gap=0.1)
+    mirror = np.array([-1.0, 1.0, 1.0])
+    meshes[3] = trimesh.Trimesh(meshes[2].vertices * mirror, meshes[2].faces[:, ::-1], process=False)
+    asset = synthetic.as_asset(meshes, skel)
+    left, right = _dense(asset, pipeline.skin(asset, PARAMS))[2:4]
+    match = cKDTree(meshes[3].vertices).query(meshes[2].vertices * mirror)
+    assert match[0].max() < 1e-9
+    swap = [skel.names.index(n.replace(".L", ".#").replace(".R", ".L").replace(".#", ".R")) for n in skel.names]
+    assert np.abs(left - right[match[1]][:, swap]).max() < 0.02
 
 
 @pytest.mark.parametrize("scale", [0.001, 1000.0])
