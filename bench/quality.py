@@ -170,21 +170,12 @@ def evaluate(path: Path, params: SkinParams) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--resolution", type=int, default=SkinParams().resolution)
-    parser.add_argument("--sharpness", type=float, default=SkinParams().sharpness)
-    parser.add_argument("--min-weight", type=float, default=SkinParams().min_weight)
-    parser.add_argument("--json", type=Path, default=Path("bench/results/quality.json"))
-    parser.add_argument("models", nargs="*", help="model stems to run (default: all)")
-    args = parser.parse_args()
-    params = SkinParams(resolution=args.resolution, sharpness=args.sharpness, min_weight=args.min_weight)
-    rows = [evaluate(p, params) for p in model_paths() if not args.models or p.stem in args.models]
-    header = (
+def _print_table(rows: list[dict]) -> None:
+    """One line per model; sets each row's random_ratio_to_nearest_bone."""
+    print(
         f"{'model':<16}{'prec':>6}{'rec':>6}{'L1':>6}{'dom%':>6}{'rand%':>7}{'max%':>7}{'anim%':>7}"
         f"{'NB rand%':>9}{'NB anim%':>9}{'ratio':>7}"
     )
-    print(header)
     for r in rows:
         h, nb = r["heatskin"], r["nearest_bone"]
         ratio = h["random_mean_pct"] / nb["random_mean_pct"]
@@ -194,25 +185,66 @@ def main() -> None:
             f"{h['random_mean_pct']:7.2f}{h['random_max_pct']:7.1f}{h.get('anim_mean_pct', float('nan')):7.2f}"
             f"{nb['random_mean_pct']:9.2f}{nb.get('anim_mean_pct', float('nan')):9.2f}{ratio:7.2f}"
         )
-    mean_ratio = float(np.mean([r["random_ratio_to_nearest_bone"] for r in rows]))
-    mean_dom = float(np.mean([r["heatskin"]["dominant_agreement"] for r in rows]))
-    print(
-        f"mean random-pose error ratio to nearest bone: {mean_ratio:.2f}; "
-        f"mean strongest-bone agreement: {100 * mean_dom:.1f}%"
-    )
-    reference_ratios = {
-        name: float(
-            np.mean([r["references"][name]["random_mean_pct"] / r["nearest_bone"]["random_mean_pct"] for r in rows])
-        )
-        for name in rows[0]["references"]
+
+
+def _summary(rows: list[dict]) -> dict:
+    """Means over the models of one run."""
+    return {
+        "mean_random_ratio": float(np.mean([r["random_ratio_to_nearest_bone"] for r in rows])),
+        "mean_dominant_agreement": float(np.mean([r["heatskin"]["dominant_agreement"] for r in rows])),
+        "reference_mean_random_ratios": {
+            name: float(
+                np.mean([r["references"][name]["random_mean_pct"] / r["nearest_bone"]["random_mean_pct"] for r in rows])
+            )
+            for name in rows[0]["references"]
+        },
     }
-    print(
-        "the same ratio for the artist's own weights: strongest bone alone "
-        f"{reference_ratios['artist_strongest_only']:.2f}, squared {reference_ratios['artist_squared']:.2f}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--resolution",
+        type=int,
+        nargs="+",
+        default=[SkinParams().resolution],
+        help="one or more; several (say 120 124 128 132 136) average out where the voxel grid happens to fall, "
+        "which moves one model's ratio by up to 0.4",
     )
+    parser.add_argument("--sharpness", type=float, default=SkinParams().sharpness)
+    parser.add_argument("--min-weight", type=float, default=SkinParams().min_weight)
+    parser.add_argument("--json", type=Path, default=Path("bench/results/quality.json"))
+    parser.add_argument("models", nargs="*", help="model stems to run (default: all)")
+    args = parser.parse_args()
+    runs = []
+    for resolution in args.resolution:
+        params = SkinParams(resolution=resolution, sharpness=args.sharpness, min_weight=args.min_weight)
+        rows = [evaluate(p, params) for p in model_paths() if not args.models or p.stem in args.models]
+        print(f"resolution {resolution}")
+        _print_table(rows)
+        summary = _summary(rows)
+        references = summary["reference_mean_random_ratios"]
+        print(
+            f"mean random-pose error ratio to nearest bone: {summary['mean_random_ratio']:.2f}; "
+            f"mean strongest-bone agreement: {100 * summary['mean_dominant_agreement']:.1f}%; "
+            f"the artist's own weights score {references['artist_strongest_only']:.2f} "
+            f"(strongest bone alone) and {references['artist_squared']:.2f} (squared)"
+        )
+        runs.append({"params": params.model_dump(), "models": rows, **summary})
+    overall = {
+        "mean_random_ratio": float(np.mean([run["mean_random_ratio"] for run in runs])),
+        "mean_dominant_agreement": float(np.mean([run["mean_dominant_agreement"] for run in runs])),
+    }
+    if len(runs) > 1:
+        print(
+            f"over resolutions {', '.join(map(str, args.resolution))}: ratio {overall['mean_random_ratio']:.3f}, "
+            f"strongest-bone agreement {100 * overall['mean_dominant_agreement']:.1f}%"
+        )
+        for i, row in enumerate(runs[0]["models"]):
+            ratios = [run["models"][i]["random_ratio_to_nearest_bone"] for run in runs]
+            print(f"  {row['model']:<16} ratio {np.mean(ratios):.2f} (from {min(ratios):.2f} to {max(ratios):.2f})")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    summary = {"mean_random_ratio": mean_ratio, "reference_mean_random_ratios": reference_ratios}
-    args.json.write_text(json.dumps({"params": params.model_dump(), "models": rows, **summary}, indent=2))
+    args.json.write_text(json.dumps({"runs": runs, **overall}, indent=2))
 
 
 if __name__ == "__main__":
