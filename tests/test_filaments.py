@@ -55,3 +55,11 @@ def test_a_leaf_outside_the_body_keeps_its_direction():
     solid[2:6, 2:6, 2:6] = True
     segments = np.array([[(8.0, 4, 4), (10.0, 4, 4)]])  # the body lies within reach, behind it
     assert np.array_equal(filaments.aim_leaves(segments, np.array([True]), solid), segments)
+
+
+def test_ground_and_control_bones_are_those_with_nothing_inside_above_them():
+    solid = np.zeros((20, 20, 20), dtype=bool)
+    solid[5:15, 5:15, 5:15] = True
+    heads = np.array([(10.0, 10, 1), (10.0, 10, 10), (10.0, 10, 18), (10.0, 1, 3), (10.0, 2, 2)])
+    parents = np.array([-1, 0, 1, 0, 3])  # root on the floor, hips, a prop above the head, an IK target and its end
+    assert filaments.ground_controls(heads, parents, solid).tolist() == [True, False, False, True, True]

@@ -134,6 +134,42 @@ def test_bone_sticking_out_of_the_mesh_is_clipped_and_one_outside_is_attached():
     assert (head.argmax(axis=1) == skel2.names.index("head")).mean() > 0.8
 
 
+def _with_ground_root_and_ik_target(skel):
+    """The figure's skeleton under a root on the floor between the feet, with an IK target in front of a foot."""
+    joints = [("root", -1, (0.0, 0.0, -0.05))]
+    joints += [(n, int(p) + 1, tuple(h)) for n, p, h in zip(skel.names, skel.parents, skel.heads, strict=True)]
+    joints[1] = (joints[1][0], 0, joints[1][2])
+    joints.append(("ik_foot.L", 0, (0.16, 0.4, 0.0)))
+    return synthetic.skeleton(joints, [True, *skel.deform, True])
+
+
+def test_ground_root_and_ik_target_take_no_weight():
+    meshes, skel = synthetic.two_legged_figure()
+    rig = _with_ground_root_and_ik_target(skel)
+    asset = synthetic.as_asset(meshes, rig)
+    result = pipeline.skin(asset, PARAMS)
+    _check_clean(result, asset, 4)
+    dense = np.concatenate(_dense(asset, result))
+    assert dense[:, [rig.names.index("root"), rig.names.index("ik_foot.L")]].max() == 0
+    assert any("root, ik_foot.L" in w for w in result.report["warnings"])
+    assert (dense.argmax(axis=1) == rig.names.index("hips")).any()
+
+
+def test_a_skeleton_wholly_off_the_mesh_still_binds_it():
+    meshes, skel = synthetic.two_legged_figure()
+    away = synthetic.skeleton(
+        [
+            (n, int(p), tuple(h + np.array([3.0, 0, 0])))
+            for n, p, h in zip(skel.names, skel.parents, skel.heads, strict=True)
+        ],
+        list(skel.deform),
+    )
+    asset = synthetic.as_asset(meshes, away)
+    result = pipeline.skin(asset, PARAMS)
+    _check_clean(result, asset, 4)
+    assert any("bound to its nearest surface" in w for w in result.report["warnings"])
+
+
 def test_two_hundred_joints():
     tube = synthetic.capsule((0, 0, 0), (0, 0, 20), 0.5)
     joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.1 * i)) for i in range(201)]

@@ -51,6 +51,34 @@ def bone_segments(skeleton: Skeleton, sources: np.ndarray) -> tuple[np.ndarray, 
     return np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3), np.asarray(owner, dtype=np.int64)
 
 
+def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """Joints that are ground or control bones: their head and every ancestor's lie outside the solid.
+
+    A game rig's root sits on the floor between the feet, and IK targets and pole targets hang
+    from it in the air; glTF keeps no deform flag to tell them apart, but a bone inside the body
+    never has only such bones above it. A bone outside the body under one inside it (a prop, a
+    ponytail) is not one of them.
+
+    Parameters
+    ----------
+    heads : (J, 3) float64, voxel units
+    parents : (J,) int64, parents before children, -1 for roots
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    (J,) bool
+    """
+    cells = np.floor(heads).astype(np.int64)
+    in_grid = np.all((cells >= 0) & (cells < solid.shape), axis=1)
+    outside = np.ones(len(heads), dtype=bool)
+    outside[in_grid] = ~solid[cells[in_grid, 0], cells[in_grid, 1], cells[in_grid, 2]]
+    ground = outside.copy()
+    for joint in np.flatnonzero(parents >= 0):
+        ground[joint] &= ground[parents[joint]]
+    return ground
+
+
 def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distances from points to segments a-b, broadcast over the leading axes: (..., 3) -> (...)."""
     ab = b - a
