@@ -209,7 +209,7 @@ def main() -> None:
         nargs="+",
         default=[SkinParams().resolution],
         help="one or more; several (say 120 124 128 132 136) average out where the voxel grid happens to fall, "
-        "which moves one model's ratio by up to 0.4",
+        "which moves one model's ratio by 0.2 or more",
     )
     parser.add_argument("--sharpness", type=float, default=SkinParams().sharpness)
     parser.add_argument("--min-weight", type=float, default=SkinParams().min_weight)
