@@ -51,6 +51,14 @@ def bone_segments(skeleton: Skeleton, sources: np.ndarray) -> tuple[np.ndarray, 
     return np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3), np.asarray(owner, dtype=np.int64)
 
 
+def _in_solid(points: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """(N, 3) points in voxel units -> (N,) bool: inside a solid voxel (False off the grid)."""
+    cells = np.floor(points).astype(np.int64)
+    inside = np.all((cells >= 0) & (cells < solid.shape), axis=1)
+    inside[inside] = solid[cells[inside, 0], cells[inside, 1], cells[inside, 2]]
+    return inside
+
+
 def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -> np.ndarray:
     """Joints that are ground or control bones: their head and every ancestor's lie outside the solid.
 
@@ -69,11 +77,7 @@ def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -
     -------
     (J,) bool
     """
-    cells = np.floor(heads).astype(np.int64)
-    in_grid = np.all((cells >= 0) & (cells < solid.shape), axis=1)
-    outside = np.ones(len(heads), dtype=bool)
-    outside[in_grid] = ~solid[cells[in_grid, 0], cells[in_grid, 1], cells[in_grid, 2]]
-    ground = outside.copy()
+    ground = ~_in_solid(heads, solid)
     for joint in np.flatnonzero(parents >= 0):
         ground[joint] &= ground[parents[joint]]
     return ground
@@ -101,10 +105,7 @@ def _solid_samples_around(centre: np.ndarray, reach: float, solid: np.ndarray) -
     offsets = step * np.arange(-np.floor(reach / step), np.floor(reach / step) + 1)
     grid = np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"), axis=-1).reshape(-1, 3)
     points = centre + grid[np.linalg.norm(grid, axis=1) <= reach]
-    cells = np.floor(points).astype(np.int64)
-    inside = np.all((cells >= 0) & (cells < solid.shape), axis=1)
-    points, cells = points[inside], cells[inside]
-    return points[solid[cells[:, 0], cells[:, 1], cells[:, 2]]]
+    return points[_in_solid(points, solid)]
 
 
 def _body_part_beyond(head: np.ndarray, reach: float, others: np.ndarray, solid: np.ndarray) -> np.ndarray:
@@ -142,8 +143,7 @@ def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.
     for i in np.flatnonzero(leaf):
         head, tail = segments[i]
         length = float(np.linalg.norm(tail - head))
-        cell = np.floor(head).astype(np.int64)
-        if length == 0 or np.any(cell < 0) or np.any(cell >= solid.shape) or not solid[tuple(cell)]:
+        if length == 0 or not _in_solid(head[None], solid)[0]:
             continue  # a leaf outside the body stays as it is, to be clipped or attached
         reach = max(LEAF_REACH * length, 2.0)
         others = np.flatnonzero(np.arange(len(segments)) != i)

@@ -155,15 +155,14 @@ def skin(
     if memory_limit_mib is not None:
         check_memory(report["solid_voxels"], params.resolution, memory_limit_mib)
 
-    ground = filaments.ground_controls(grid.to_voxel(skeleton.heads), skeleton.parents, solid) & sources
-    if ground.any() and (sources & ~ground).any():  # a skeleton wholly off the mesh keeps every bone
-        sources = sources & ~ground
-        report["warnings"].append(
-            "ground and control bones take no weight, since they and every bone above them lie outside the mesh: "
-            + ", ".join(skeleton.names[j] for j in np.flatnonzero(ground))
-        )
-
     with stages.run("filaments"):
+        ground = filaments.ground_controls(grid.to_voxel(skeleton.heads), skeleton.parents, solid) & sources
+        if ground.any() and (sources & ~ground).any():  # a skeleton wholly off the mesh keeps every bone
+            sources = sources & ~ground
+            report["warnings"].append(
+                "ground and control bones take no weight, since they and every bone above them lie outside the mesh: "
+                + ", ".join(skeleton.names[j] for j in np.flatnonzero(ground))
+            )
         segments, owner = filaments.bone_segments(skeleton, sources)
         in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
         in_voxels = filaments.aim_leaves(in_voxels, ~np.isin(owner, skeleton.parents), solid)
