@@ -90,7 +90,7 @@ def animation_poses(asset: Asset) -> list[np.ndarray]:
             for node, path, times, values in channels:
                 nodes[node].pop("matrix", None)
                 nodes[node][path] = _sample(times, values, t, path == "rotation").tolist()
-            _, world = gltf._hierarchy({"nodes": nodes})
+            world = gltf._hierarchy({"nodes": nodes}).world
             poses.append(world[list(binding.joint_nodes)] @ np.linalg.inv(asset.skeleton.bind))
     return poses
 

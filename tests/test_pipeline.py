@@ -11,6 +11,7 @@ from bench.models import densify
 from tests import synthetic
 from worker import pipeline
 from worker.errors import InvalidAsset, LimitExceeded
+from worker.limits import Limits
 from worker.params import SkinParams
 
 PARAMS = SkinParams(resolution=64)
@@ -247,7 +248,7 @@ def test_each_stage_reports_its_own_peak_memory():
 
 
 def test_joint_count_over_the_limit_is_refused_before_any_work():
-    joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.01 * i)) for i in range(pipeline.MAX_JOINTS + 1)]
+    joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.01 * i)) for i in range(Limits().max_joints + 1)]
     meshes, _ = synthetic.two_legged_figure()
     with pytest.raises(LimitExceeded, match="joints"):
         pipeline.skin(synthetic.as_asset(meshes, synthetic.skeleton(joints)), PARAMS)
@@ -255,9 +256,16 @@ def test_joint_count_over_the_limit_is_refused_before_any_work():
 
 def test_memory_refusal_names_a_resolution_or_says_none_fits():
     with pytest.raises(
-        LimitExceeded, match=r"about 1,526 MiB of memory; at most 512 MiB is allowed: ask for resolution 165"
+        LimitExceeded, match=r"would need about 1,526 MiB of memory; at most 512 MiB is allowed: ask for resolution 165"
     ):
-        pipeline.check_memory(1_000_000, 256, 512)
+        pipeline.check_memory(1526, "the solve", 256, 2.5, 512)
     with pytest.raises(LimitExceeded, match="split the model"):
-        pipeline.check_memory(500_000_000, 512, 512)
-    pipeline.check_memory(1_000, 64, 512)
+        pipeline.check_memory(762_939, "the solve", 512, 2.5, 512)
+    pipeline.check_memory(1, "the solve", 64, 2.5, 512)
+
+
+def test_a_grid_too_big_for_the_memory_limit_is_refused_before_voxelizing():
+    ball = synthetic.capsule((0, 0, 0), (0, 0, 0.1), 1.0)  # a 517^3 grid: 3.7 GB of temporaries
+    asset = synthetic.as_asset([ball], synthetic.skeleton([("root", -1, (0.0, 0.0, 0.0))]))
+    with pytest.raises(LimitExceeded, match=r"the voxel grid would need about .* ask for resolution"):
+        pipeline.skin(asset, SkinParams(resolution=512), limits=Limits(max_job_memory_mb=256))

@@ -314,7 +314,7 @@ def test_caps_fail_the_job_in_the_worker_with_a_clear_message(redis_url, tmp_pat
         ).json()
         failed = wait(client, job["id"])
         assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
-        assert "3273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
+        assert "3,273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
 
 
 def test_a_job_too_big_for_memory_fails_at_once_naming_a_resolution_that_fits(redis_url, tmp_path, shared_models):

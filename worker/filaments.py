@@ -160,6 +160,33 @@ def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.
     return aimed
 
 
+def clip_to_grid(segments: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Each segment cut to the part inside the grid's box; one that misses the box is moved onto it.
+
+    Only voxels inside the grid can be seeds, and a bone far off the mesh (a joint at 1e7) would
+    otherwise be rasterized over millions of voxel lengths.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    shape : (3,) grid shape
+
+    Returns
+    -------
+    (S, 2, 3) float64 within [0, shape]
+    """
+    a, d = segments[:, 0], segments[:, 1] - segments[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = -a / d, (np.asarray(shape) - a) / d
+    enter = np.where(d == 0, np.where((a >= 0) & (a <= shape), 0.0, np.inf), np.minimum(t0, t1)).max(axis=1)
+    leave = np.where(d == 0, np.where((a >= 0) & (a <= shape), 1.0, -np.inf), np.maximum(t0, t1)).min(axis=1)
+    enter, leave = np.maximum(enter, 0), np.minimum(leave, 1)
+    crosses = enter <= leave
+    ends = np.where(crosses[:, None], np.stack([enter, leave], axis=1), 0)
+    clipped = a[:, None] + ends[..., None] * d[:, None]
+    return np.where(crosses[:, None, None], clipped, np.clip(segments, 0, np.asarray(shape)))
+
+
 def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rasterize segments (in voxel units) into the solid; each voxel goes to the nearest bone.
 
@@ -180,6 +207,7 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
         Joints that lay wholly outside the solid and were attached to its surface.
     """
     shape = np.array(solid.shape)
+    segments = clip_to_grid(segments, solid.shape)
     lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
     counts = np.maximum(np.ceil(lengths * SAMPLES_PER_VOXEL).astype(np.int64), 1) + 1
     seg = np.repeat(np.arange(len(segments)), counts)

@@ -5,6 +5,7 @@ Progress and the outcome travel in the RQ job's meta: ``stage``, ``progress`` (0
 finished job with an error, not an exception, so RQ does not retry what cannot succeed.
 """
 
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -12,27 +13,16 @@ from rq import get_current_job
 
 from service.storage import LocalStore, result_key, upload_key
 from worker import formats, pipeline
-from worker.asset import Asset
 from worker.errors import HeatskinError, LimitExceeded
+from worker.limits import Limits
 from worker.local import SMD_CAP_WARNING
 from worker.params import SkinParams
 
 STAGE_SECONDS_KEY = "heatskin:metrics:stage_seconds"
 """Redis hash: stage name -> total seconds spent in it by succeeded jobs."""
 STAGE_COUNT_KEY = "heatskin:metrics:stage_count"
-
-
-def check_limits(asset: Asset, params: SkinParams, limits: dict[str, int]) -> None:
-    """Refuse assets over the service's caps before anything large is allocated."""
-    vertices = sum(len(p.vertices) for p in asset.parts)
-    triangles = sum(len(p.faces) for p in asset.parts)
-    for name, value in (("vertices", vertices), ("triangles", triangles), ("joints", len(asset.skeleton))):
-        if value > limits[f"max_{name}"]:
-            raise LimitExceeded(f"the asset has {value} {name}; this service accepts at most {limits[f'max_{name}']}")
-    if params.resolution > limits["max_resolution"]:
-        raise LimitExceeded(
-            f"resolution {params.resolution} is over this service's limit of {limits['max_resolution']}"
-        )
+OUT_OF_MEMORY = "the job ran out of memory; ask for a lower resolution or send a smaller mesh"
+log = logging.getLogger("heatskin.worker")
 
 
 def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str, Any], limits: dict[str, int]) -> str:
@@ -47,13 +37,17 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
 
     try:
         skin_params = SkinParams.model_validate(params)
+        job_limits = Limits.model_validate(limits)
         skeleton = (inputs["skeleton"], store.get(upload_key(job_id, "skeleton"))) if "skeleton" in inputs else None
         progress("load", 0.0)
         asset = formats.read_asset(
-            inputs["mesh"], store.get(upload_key(job_id, "mesh")), skeleton, skeleton_root=skin_params.skeleton_root
+            inputs["mesh"],
+            store.get(upload_key(job_id, "mesh")),
+            skeleton,
+            skeleton_root=skin_params.skeleton_root,
+            limits=job_limits,
         )
-        check_limits(asset, skin_params, limits)
-        result = pipeline.skin(asset, skin_params, progress, memory_limit_mib=limits.get("max_job_memory_mb"))
+        result = pipeline.skin(asset, skin_params, progress, job_limits)
         written = []
         for fmt in formats.output_formats(asset):
             store.put(result_key(job_id, fmt), formats.write(asset, result.weights, fmt))
@@ -63,6 +57,12 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
         outcome: dict[str, Any] = {"report": result.report, "formats": written, "error": None}
     except HeatskinError as exc:
         outcome = {"error": {"code": exc.code, "message": exc.message}, "report": None, "formats": []}
+    except MemoryError:
+        outcome = {"error": {"code": LimitExceeded.code, "message": OUT_OF_MEMORY}, "report": None, "formats": []}
+    except Exception as exc:  # a file that reaches a case no check foresaw fails once, with its reason
+        log.exception("job %s failed unexpectedly", job_id)
+        message = f"Heatskin could not skin this file ({type(exc).__name__}: {exc}); please report it with the file"
+        outcome = {"error": {"code": "internal_error", "message": message}, "report": None, "formats": []}
     if job is not None:
         job.meta.update(outcome, stage="done", progress=1.0)
         job.save_meta()

@@ -6,6 +6,7 @@ from typing import Any
 
 from worker import formats, pipeline
 from worker.errors import UnsupportedFormat
+from worker.limits import Limits
 from worker.params import SkinParams
 from worker.pipeline import Progress
 
@@ -28,19 +29,22 @@ def skin_files(
     skeleton: tuple[str, bytes] | None = None,
     resources: dict[str, bytes] | None = None,
     progress: Progress | None = None,
+    limits: Limits | None = None,
 ) -> Outcome:
     """Skin one mesh file (plus optional skeleton file) and write it in `fmt` (default: its own kind).
 
     Writing SMD caps max_influences at 3 (studiomdl's limit), with a warning in the report.
     """
     start = time.perf_counter()
-    asset = formats.read_asset(*mesh, skeleton_file=skeleton, resources=resources, skeleton_root=params.skeleton_root)
+    asset = formats.read_asset(
+        *mesh, skeleton_file=skeleton, resources=resources, skeleton_root=params.skeleton_root, limits=limits
+    )
     loaded = time.perf_counter()
     fmt = fmt or formats.output_formats(asset)[0]
     if fmt not in formats.OUTPUT_FORMATS:
         raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {fmt!r}")
     formats.check_output(asset, fmt)
-    result = pipeline.skin(asset, params, progress)
+    result = pipeline.skin(asset, params, progress, limits)
     written = time.perf_counter()
     data = formats.write(asset, result.weights, fmt)
     report = result.report

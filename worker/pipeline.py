@@ -18,13 +18,12 @@ import numpy as np
 from worker import diffuse, filaments, voxelize, weights
 from worker.asset import Asset, PartWeights
 from worker.errors import InvalidAsset, LimitExceeded
+from worker.limits import Limits
 from worker.params import MIN_RESOLUTION, SkinParams, joint_matches
 
 Progress = Callable[[str, float], None]
 """Called with (stage name, fraction of the whole job done in 0..1)."""
 
-MAX_JOINTS = 1024
-"""Joints per skeleton; the heat system grows with every bone's neighbourhood."""
 SOLVE_BYTES_PER_SOLID_VOXEL = 1600
 """Peak memory of the heat solve per solid voxel, measured at resolutions 256 and 512: 1260
 (Soldier) to 1520 (Fox, whose cells have more neighbours), plus some margin."""
@@ -99,35 +98,37 @@ def _sharpness_of(joint: str, params: SkinParams) -> float:
     return next((v for p, v in params.bone_sharpness.items() if joint_matches(p, joint)), params.sharpness)
 
 
-def check_memory(solid_voxels: int, resolution: int, memory_limit_mib: float) -> None:
-    """Refuse, before the solve, a job whose heat system would not fit in `memory_limit_mib`."""
-    needed_mib = solid_voxels * SOLVE_BYTES_PER_SOLID_VOXEL / 2**20
+def check_memory(needed_mib: float, what: str, resolution: int, exponent: float, memory_limit_mib: float) -> None:
+    """Refuse a job whose stage `what` would need more than `memory_limit_mib`, before it runs.
+
+    `exponent` is how that stage's memory grows with the resolution, for the advice.
+    """
     if needed_mib > memory_limit_mib:
-        # Solid voxels grow as resolution^2.8 on the shared models (the shell is a surface); 2.5
-        # keeps the suggestion on the safe side.
-        fitting = int(resolution * (memory_limit_mib / needed_mib) ** (1 / 2.5))
+        fitting = int(resolution * (memory_limit_mib / needed_mib) ** (1 / exponent))
         advice = f"ask for resolution {fitting} or lower" if fitting >= MIN_RESOLUTION else "split the model"
         raise LimitExceeded(
-            f"at resolution {resolution} the model fills {solid_voxels:,} voxels, and the heat solve would need "
-            f"about {needed_mib:,.0f} MiB of memory; at most {memory_limit_mib:,.0f} MiB is allowed: {advice}"
+            f"at resolution {resolution} {what} would need about {needed_mib:,.0f} MiB of memory; "
+            f"at most {memory_limit_mib:,.0f} MiB is allowed: {advice}"
         )
 
 
 def skin(
-    asset: Asset, params: SkinParams, progress: Progress | None = None, memory_limit_mib: float | None = None
+    asset: Asset, params: SkinParams, progress: Progress | None = None, limits: Limits | None = None
 ) -> SkinResult:
-    """Compute skin weights for every part of `asset`.
+    """Compute skin weights for every part of `asset`, within `limits`.
 
-    A job whose heat solve is estimated to need more than `memory_limit_mib` fails right after
-    voxelizing, with the resolution that would fit.
+    A job whose voxel grid or heat solve is estimated to need more than the memory limit fails
+    before that stage allocates it, with the resolution that would fit.
 
     Returns
     -------
     SkinResult whose weights[i] belongs to asset.parts[i]
     """
+    limits = limits or Limits()
     skeleton = asset.skeleton
-    if len(skeleton) > MAX_JOINTS:
-        raise LimitExceeded(f"the skeleton has {len(skeleton)} joints; at most {MAX_JOINTS} are supported")
+    limits.check("joints", len(skeleton), "max_joints")
+    if params.resolution > limits.max_resolution:
+        raise LimitExceeded(f"resolution {params.resolution} is over this service's limit of {limits.max_resolution}")
     names = set(skeleton.names)
     unknown = sorted(
         p for p in {*params.exclude_bones, *params.bone_sharpness} if not any(joint_matches(p, n) for n in names)
@@ -147,13 +148,23 @@ def skin(
     if not len(faces):
         raise InvalidAsset("the mesh has no triangles")
 
+    # The grid's temporaries, and the filaments' distance transform after them, grow with the cells.
+    grid_mib = np.prod(voxelize.fit_grid(vertices, params.resolution).shape) * voxelize.BYTES_PER_CELL / 2**20
+    check_memory(grid_mib, "the voxel grid", params.resolution, 3, limits.max_job_memory_mb)
     with stages.run("voxelize"):
         grid, solid = voxelize.voxelize(vertices, faces, params.resolution)
     report["grid"] = list(grid.shape)
     report["voxel_size"] = grid.voxel_size
     report["solid_voxels"] = int(solid.sum())
-    if memory_limit_mib is not None:
-        check_memory(report["solid_voxels"], params.resolution, memory_limit_mib)
+    # Solid voxels grow as resolution^2.8 on the shared models (the shell is a surface); 2.5 keeps
+    # the advice on the safe side.
+    check_memory(
+        report["solid_voxels"] * SOLVE_BYTES_PER_SOLID_VOXEL / 2**20,
+        f"the heat solve over {report['solid_voxels']:,} solid voxels",
+        params.resolution,
+        2.5,
+        limits.max_job_memory_mb,
+    )
 
     with stages.run("filaments"):
         ground = filaments.ground_controls(grid.to_voxel(skeleton.heads), skeleton.parents, solid) & sources

@@ -11,6 +11,7 @@ from pathlib import PurePath
 from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import bvh, gltf, mesh, skeleton_json, smd
+from worker.limits import Limits
 
 MESH_FORMATS = ("gltf", "smd", *mesh.MESH_TYPES)
 SKELETON_FORMATS = ("bvh", "smd", "skeleton_json")
@@ -49,31 +50,33 @@ def detect(filename: str, data: bytes) -> str:
     )
 
 
-def check_upload(filename: str, data: bytes, role: str) -> str:
+def check_upload(filename: str, data: bytes, role: str, limits: Limits | None = None) -> str:
     """Cheap checks an upload must pass before it is queued: a known format for its role, and
-    for glTF a readable container whose accessors all stay inside their data. Returns the kind.
+    for glTF a well-formed document within `limits` whose accessors all stay inside their data
+    (nothing is decoded). Returns the kind.
     """
     kind = detect(filename, data)
     allowed = MESH_FORMATS if role == "mesh" else SKELETON_FORMATS
     if kind not in allowed:
         raise UnsupportedFormat(f"{filename} looks like a {kind} file, which is not a {role} Heatskin reads")
     if kind == "gltf":
-        document = gltf.load_document(data)
-        for index in range(len(document.json.get("accessors", []))):
-            gltf.read_accessor(document, index)
+        gltf.check(data, limits=limits)
     return kind
 
 
-def read_skeleton(filename: str, data: bytes) -> Skeleton:
-    """A skeleton file (BVH, SMD nodes + frame 0, or the JSON skeleton format)."""
+def read_skeleton(filename: str, data: bytes, limits: Limits | None = None) -> Skeleton:
+    """A skeleton file (BVH, SMD nodes + frame 0, or the JSON skeleton format), within `limits`."""
     kind = detect(filename, data)
     if kind == "bvh":
-        return bvh.read(data)
-    if kind == "skeleton_json":
-        return skeleton_json.read(data)
-    if kind == "smd":
-        return smd.read_skeleton(data)
-    raise UnsupportedFormat(f"{filename} is a {kind} file, not a skeleton (.bvh, .smd or .json)")
+        skeleton = bvh.read(data)
+    elif kind == "skeleton_json":
+        skeleton = skeleton_json.read(data)
+    elif kind == "smd":
+        skeleton = smd.read_skeleton(data)
+    else:
+        raise UnsupportedFormat(f"{filename} is a {kind} file, not a skeleton (.bvh, .smd or .json)")
+    (limits or Limits()).check("joints", len(skeleton), "max_joints")
+    return skeleton
 
 
 def read_asset(
@@ -82,21 +85,37 @@ def read_asset(
     skeleton_file: tuple[str, bytes] | None = None,
     resources: Mapping[str, bytes] | None = None,
     skeleton_root: str | None = None,
+    limits: Limits | None = None,
 ) -> Asset:
-    """The Asset of a mesh file plus an optional separate skeleton file."""
+    """The Asset of a mesh file plus an optional separate skeleton file, within `limits`.
+
+    Every count is checked against `limits` as soon as it is known, before the arrays it
+    sizes are decoded; the whole asset is checked once more when it is built.
+    """
+    limits = limits or Limits()
     kind = detect(filename, data)
-    skeleton = read_skeleton(*skeleton_file) if skeleton_file else None
+    skeleton = read_skeleton(*skeleton_file, limits=limits) if skeleton_file else None
     if kind == "smd":
         if skeleton is not None:
             raise InvalidAsset("an SMD carries its own skeleton; do not send a separate one")
-        return smd.read(data)
-    if kind in mesh.MESH_TYPES:
+        asset = smd.read(data)
+    elif kind in mesh.MESH_TYPES:
         if skeleton is None:
             raise InvalidAsset(f"a .{kind} mesh has no skeleton: send a .bvh, .smd or .json skeleton with it")
-        return gltf.read(mesh.to_glb(data, kind), skeleton=skeleton)
-    if kind != "gltf":
+        asset = gltf.read(mesh.to_glb(data, kind), skeleton=skeleton, limits=limits)
+    elif kind == "gltf":
+        asset = gltf.read(data, resources, skeleton=skeleton, skeleton_root=skeleton_root, limits=limits)
+    else:
         raise UnsupportedFormat(f"{filename} is a {kind} file, not a mesh")
-    return gltf.read(data, resources, skeleton=skeleton, skeleton_root=skeleton_root)
+    check_asset(asset, limits)
+    return asset
+
+
+def check_asset(asset: Asset, limits: Limits) -> None:
+    """Refuse an asset over `limits`: vertices, triangles and joints."""
+    limits.check("vertices", sum(len(p.vertices) for p in asset.parts), "max_vertices")
+    limits.check("triangles", sum(len(p.faces) for p in asset.parts), "max_triangles")
+    limits.check("joints", len(asset.skeleton), "max_joints")
 
 
 def output_formats(asset: Asset) -> tuple[str, ...]:

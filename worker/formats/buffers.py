@@ -76,3 +76,8 @@ def load_json(data: bytes, what: str) -> Any:
         return json.loads(data)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
         raise InvalidAsset(f"{what} is not valid JSON: {exc}") from exc
+
+
+def byte_array(blob: bytes | bytearray) -> np.ndarray:
+    """(N,) uint8 view of a whole blob, writeable when the blob is a bytearray."""
+    return np.frombuffer(blob, dtype=np.uint8)

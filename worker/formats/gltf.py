@@ -8,6 +8,7 @@ promise here is that only the weights change.
 
 import base64
 import json
+import re
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -16,7 +17,9 @@ from typing import Any
 import numpy as np
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
-from worker.errors import InvalidAsset
+from worker.errors import InvalidAsset, UnsupportedFormat
+from worker.formats import buffers, gltf_schema
+from worker.limits import Limits
 
 GLB_MAGIC = b"glTF"
 _CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
@@ -24,6 +27,12 @@ _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 51
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
 _ARRAY_BUFFER = 34962
+KNOWN_REQUIRED_EXTENSIONS = ("KHR_materials_unlit", "KHR_texture_transform", "KHR_materials_emissive_strength")
+"""Required extensions that change nothing the reader reads (materials and textures pass through)."""
+_KEPT_WEIGHT_SET = re.compile(r"JOINTS_([0-3])")
+"""Old weight sets a re-skin keeps in place (zeroed when unused): the first four, never more."""
+SYNTHESIZED_FLOOR_BYTES = 2**20
+"""An accessor with no data of its own may always expand to this many bytes."""
 
 
 @dataclass
@@ -64,6 +73,9 @@ def _decode_uri(uri: str, resources: Mapping[str, bytes]) -> bytes:
 def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> Document:
     """Parse .glb or .gltf bytes into a Document with a single merged buffer.
 
+    The JSON's structure is checked first (`gltf_schema.check`), and every bufferView against
+    the buffer it lies in, so later code may index without checking types again.
+
     Parameters
     ----------
     data : bytes
@@ -73,33 +85,33 @@ def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> 
     if data[:4] == GLB_MAGIC:
         doc, chunks = _split_glb(data)
     else:
-        try:
-            doc = json.loads(data)
-        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise InvalidAsset(f"not a glTF file: neither GLB nor JSON ({exc})") from exc
-        chunks = None
-    if not isinstance(doc, dict) or not str(doc.get("asset", {}).get("version", "")).startswith("2"):
-        raise InvalidAsset("not a glTF 2.0 document: asset.version must be 2.x")
+        doc, chunks = buffers.load_json(data, "the glTF JSON"), None
+    structure = gltf_schema.check(doc)
+    if not structure.asset.version.startswith("2"):
+        raise InvalidAsset(f"not a glTF 2.0 document: asset.version is {structure.asset.version!r}")
     blobs = []
-    for i, buffer in enumerate(doc.get("buffers", [])):
-        if "uri" in buffer:
-            blobs.append(_decode_uri(buffer["uri"], resources))
+    for i, buffer in enumerate(structure.buffers):
+        if buffer.uri is not None:
+            blobs.append(_decode_uri(buffer.uri, resources))
         elif i == 0 and chunks is not None:
             blobs.append(chunks)
         else:
             raise InvalidAsset(f"glTF buffer {i} has no data")
-        if len(blobs[-1]) < buffer.get("byteLength", 0):
-            raise InvalidAsset(f"glTF buffer {i} claims {buffer['byteLength']} bytes but holds {len(blobs[-1])}")
+        if len(blobs[-1]) < buffer.byteLength:
+            raise InvalidAsset(f"glTF buffer {i} claims {buffer.byteLength} bytes but holds {len(blobs[-1])}")
+    for i, view in enumerate(structure.bufferViews):
+        if view.byteOffset + view.byteLength > structure.buffers[view.buffer].byteLength:
+            raise InvalidAsset(
+                f"glTF bufferView {i} spans bytes {view.byteOffset} to {view.byteOffset + view.byteLength} "
+                f"of buffer {view.buffer}, which has {structure.buffers[view.buffer].byteLength}"
+            )
     merged, starts = bytearray(), []
     for blob in blobs:
         merged += b"\0" * (-len(merged) % 16)
         starts.append(len(merged))
         merged += blob
     for view in doc.get("bufferViews", []):
-        buffer = view.get("buffer", 0)
-        if not 0 <= buffer < len(starts):
-            raise InvalidAsset(f"glTF bufferView points at buffer {buffer}, which does not exist")
-        view["byteOffset"] = view.get("byteOffset", 0) + starts[buffer]
+        view["byteOffset"] = view.get("byteOffset", 0) + starts[view["buffer"]]
         view["buffer"] = 0
     if doc.get("buffers"):
         doc["buffers"] = [{k: v for k, v in doc["buffers"][0].items() if k != "uri"} | {"byteLength": len(merged)}]
@@ -130,10 +142,7 @@ def _split_glb(data: bytes) -> tuple[dict[str, Any], bytes | None]:
         if len(body) < size:
             raise InvalidAsset("GLB file is truncated inside a chunk")
         if kind == _CHUNK_JSON and doc is None:
-            try:
-                doc = json.loads(body)
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise InvalidAsset(f"GLB JSON chunk is not valid JSON: {exc}") from exc
+            doc = buffers.load_json(body, "the GLB JSON chunk")
         elif kind == _CHUNK_BIN and binary is None:
             binary = bytes(body)
         offset += 8 + size + (-size % 4)
@@ -193,68 +202,82 @@ def _element_size(accessor: dict[str, Any]) -> int:
 def _accessor_window(flat: np.ndarray, doc: dict[str, Any], index: int) -> np.ndarray:
     """(count, element size) strided window of `flat` over accessor `index`'s bytes.
 
-    `flat` has one entry per byte of the blob: the blob itself, or a counter per byte.
+    `flat` has one entry per byte of the blob: the blob itself, or a counter per byte. The
+    window is proven to lie inside the accessor's bufferView, which lies inside the blob.
     Raises InvalidAsset when the accessor reaches past its data.
     """
     accessor = doc["accessors"][index]
     view = doc["bufferViews"][accessor["bufferView"]]
-    element, count = _element_size(accessor), int(accessor["count"])
-    stride = view.get("byteStride") or element
-    start = view.get("byteOffset", 0) + accessor.get("byteOffset", 0)
-    needed = stride * (count - 1) + element if count else 0
-    if start + needed > min(view.get("byteOffset", 0) + view.get("byteLength", 0), len(flat)):
-        raise InvalidAsset(f"glTF accessor {index} needs {needed} bytes at offset {start}, past the end of its data")
-    step = flat.itemsize
-    return np.lib.stride_tricks.as_strided(
-        flat[start:], shape=(count, element), strides=(stride * step, step), writeable=True
+    element = _element_size(accessor)
+    view_start = view.get("byteOffset", 0)
+    view_bytes = flat[view_start : view_start + view.get("byteLength", 0)]
+    return buffers.strided_window(
+        view_bytes,
+        accessor.get("byteOffset", 0),
+        accessor["count"],
+        element,
+        view.get("byteStride") or element,
+        f"glTF accessor {index}",
     )
 
 
 def read_accessor(document: Document, index: int) -> np.ndarray:
     """Decode accessor `index` to an (count, width) array (float64 for normalized ints).
 
-    Raises InvalidAsset when the accessor reaches past its data.
+    An accessor without a bufferView of its own (zeros, or sparse values over zeros) may not
+    expand to more bytes than the file's binary data holds, so that a 1 KB file cannot ask for
+    gigabytes. Raises InvalidAsset when the accessor reaches past its data.
     """
     accessors = document.json.get("accessors", [])
-    if not isinstance(index, int) or not 0 <= index < len(accessors):
-        raise InvalidAsset(f"glTF refers to accessor {index}, which does not exist")
+    if not buffers.is_count(index) or index >= len(accessors):
+        raise InvalidAsset(f"glTF refers to accessor {index!r}, which does not exist")
     acc = accessors[index]
-    try:
-        dtype = np.dtype(_COMPONENT[acc["componentType"]])
-        width, count = _WIDTH[acc["type"]], int(acc["count"])
-    except KeyError as exc:
-        raise InvalidAsset(f"glTF accessor {index} has an unknown component or element type") from exc
-    out = np.zeros((count, width), dtype=dtype)
+    dtype = np.dtype(_COMPONENT[acc["componentType"]])
+    width, count = _WIDTH[acc["type"]], acc["count"]
     if "bufferView" in acc:
-        views = document.json.get("bufferViews", [])
-        if not 0 <= acc["bufferView"] < len(views):
-            raise InvalidAsset(f"glTF accessor {index} points at a missing bufferView")
-        rows = _accessor_window(np.frombuffer(document.blob, dtype=np.uint8), document.json, index)
+        rows = _accessor_window(buffers.byte_array(document.blob), document.json, index)
         out = np.ascontiguousarray(rows).view(dtype).reshape(count, width)
+    else:
+        expanded = count * _element_size(acc)
+        if expanded > max(len(document.blob), SYNTHESIZED_FLOOR_BYTES):
+            raise InvalidAsset(
+                f"glTF accessor {index} has no data of its own but would expand to {expanded:,} bytes, "
+                f"more than the file's {len(document.blob):,} bytes of binary data"
+            )
+        out = np.zeros((count, width), dtype=dtype)
     if "sparse" in acc:
-        sparse = acc["sparse"]
-        idx_doc = {
-            "bufferView": sparse["indices"]["bufferView"],
-            "byteOffset": sparse["indices"].get("byteOffset", 0),
-            "componentType": sparse["indices"]["componentType"],
-            "count": sparse["count"],
-            "type": "SCALAR",
-        }
-        val_doc = {
-            "bufferView": sparse["values"]["bufferView"],
-            "byteOffset": sparse["values"].get("byteOffset", 0),
-            "componentType": acc["componentType"],
-            "count": sparse["count"],
-            "type": acc["type"],
-        }
-        scratch = Document({**document.json, "accessors": [idx_doc, val_doc]}, document.blob)
-        where = read_accessor(scratch, 0).ravel().astype(np.int64)
-        if where.size and (where.min() < 0 or where.max() >= count):
-            raise InvalidAsset(f"glTF accessor {index} has sparse indices out of range")
-        out = out.copy()
-        out[where] = read_accessor(scratch, 1)
+        out = _apply_sparse(document, index, out)
     if acc.get("normalized") and dtype.kind in "iu":
         return np.maximum(out / np.iinfo(dtype).max, -1.0)
+    return out
+
+
+def _apply_sparse(document: Document, index: int, dense: np.ndarray) -> np.ndarray:
+    """`dense` with accessor `index`'s sparse values put at its sparse indices."""
+    acc = document.json["accessors"][index]
+    sparse = acc["sparse"]
+    if sparse["count"] > acc["count"]:
+        raise InvalidAsset(f"glTF accessor {index} has {sparse['count']} sparse values for {acc['count']} elements")
+    idx_doc = {
+        "bufferView": sparse["indices"]["bufferView"],
+        "byteOffset": sparse["indices"].get("byteOffset", 0),
+        "componentType": sparse["indices"]["componentType"],
+        "count": sparse["count"],
+        "type": "SCALAR",
+    }
+    val_doc = {
+        "bufferView": sparse["values"]["bufferView"],
+        "byteOffset": sparse["values"].get("byteOffset", 0),
+        "componentType": acc["componentType"],
+        "count": sparse["count"],
+        "type": acc["type"],
+    }
+    scratch = Document({**document.json, "accessors": [idx_doc, val_doc]}, document.blob)
+    where = read_accessor(scratch, 0).ravel().astype(np.int64)
+    if where.size and where.max() >= acc["count"]:
+        raise InvalidAsset(f"glTF accessor {index} has sparse indices out of range")
+    out = dense.copy()
+    out[where] = read_accessor(scratch, 1)
     return out
 
 
@@ -278,30 +301,52 @@ def _local_matrix(node: dict[str, Any]) -> np.ndarray:
     return matrix
 
 
-def _hierarchy(doc: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """(N,) parent of each node (-1 for roots) and (N, 4, 4) world matrices."""
+@dataclass(frozen=True)
+class Hierarchy:
+    """The node tree of a document.
+
+    Attributes
+    ----------
+    parent : (N,) int64, -1 for roots
+    depth : (N,) int64, 0 for roots
+    order : (N,) int64, every node after its parent (breadth first)
+    world : (N, 4, 4) float64, node-to-scene matrices
+    """
+
+    parent: np.ndarray
+    depth: np.ndarray
+    order: np.ndarray
+    world: np.ndarray
+
+
+def _hierarchy(doc: dict[str, Any]) -> Hierarchy:
+    """Parents, depths and world matrices of every node, walked without recursion (a 10,000-node
+    chain is as cheap as 10,000 siblings)."""
     nodes = doc.get("nodes", [])
     parent = np.full(len(nodes), -1, dtype=np.int64)
     for i, node in enumerate(nodes):
         for child in node.get("children", []):
-            if not 0 <= child < len(nodes) or parent[child] >= 0 or child == i:
-                raise InvalidAsset(f"glTF node {i} has an invalid child {child}")
+            if parent[child] >= 0 or child == i:
+                raise InvalidAsset(f"glTF node {child} has two parents or is its own child")
             parent[child] = i
+    order = list(np.flatnonzero(parent < 0))
+    for i in order:  # grows while it is walked: breadth first from the roots
+        order.extend(nodes[i].get("children", []))
+    if len(order) < len(nodes):
+        raise InvalidAsset("glTF node hierarchy has a cycle")
+    depth = np.zeros(len(nodes), dtype=np.int64)
     world = np.zeros((len(nodes), 4, 4))
-    done = np.zeros(len(nodes), dtype=bool)
-
-    def resolve(i: int, depth: int = 0) -> np.ndarray:
-        if depth > len(nodes):
-            raise InvalidAsset("glTF node hierarchy has a cycle")
-        if not done[i]:
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused below, once
+        for i in order:
             local = _local_matrix(nodes[i])
-            world[i] = local if parent[i] < 0 else resolve(int(parent[i]), depth + 1) @ local
-            done[i] = True
-        return world[i]
-
-    for i in range(len(nodes)):
-        resolve(i)
-    return parent, world
+            if parent[i] >= 0:
+                depth[i] = depth[parent[i]] + 1
+                world[i] = world[parent[i]] @ local
+            else:
+                world[i] = local
+    if not np.isfinite(world).all():
+        raise InvalidAsset("glTF node transforms overflow: a translation, rotation or scale is too large")
+    return Hierarchy(parent, depth, np.asarray(order, dtype=np.int64), world)
 
 
 def _transform(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
@@ -336,36 +381,61 @@ def _mesh_parts(
     document: Document, mesh_node: int, to_model: np.ndarray, joint_mask: np.ndarray | None
 ) -> list[MeshPart]:
     node = document.json["nodes"][mesh_node]
-    meshes = document.json.get("meshes", [])
-    if not 0 <= node["mesh"] < len(meshes):
-        raise InvalidAsset(f"glTF node {mesh_node} refers to a missing mesh")
+    mesh = document.json["meshes"][node["mesh"]]
+    normal_matrix = _inverse(to_model[:3, :3], f"the transform of glTF node {mesh_node}").T
     parts = []
-    for p, primitive in enumerate(meshes[node["mesh"]].get("primitives", [])):
+    for p, primitive in enumerate(mesh.get("primitives", [])):
         attributes = primitive.get("attributes", {})
         if "POSITION" not in attributes:
             continue
-        positions = read_accessor(document, attributes["POSITION"]).astype(np.float64)
-        if positions.shape[1] != 3 or not np.isfinite(positions).all():
-            raise InvalidAsset(f"glTF mesh {node['mesh']} has invalid positions (not finite VEC3)")
-        normals = read_accessor(document, attributes["NORMAL"]).astype(np.float64) if "NORMAL" in attributes else None
-        uvs = (
-            read_accessor(document, attributes["TEXCOORD_0"]).astype(np.float64) if "TEXCOORD_0" in attributes else None
-        )
+        where = f"glTF mesh {node['mesh']} primitive {p}"
+        positions = _vertex_attribute(document, attributes, "POSITION", 3, None, where)
+        vertices = _transform(positions, to_model)
+        if not np.isfinite(vertices).all():
+            raise InvalidAsset(f"{where} has vertices too far out to place: its coordinates overflow")
+        normals = _vertex_attribute(document, attributes, "NORMAL", 3, len(positions), where)
         parts.append(
             MeshPart(
-                vertices=_transform(positions, to_model),
+                vertices=vertices,
                 faces=_triangles(document, primitive, len(positions)),
                 joint_mask=joint_mask,
-                normals=None if normals is None else normals @ np.linalg.inv(to_model[:3, :3]),
-                uvs=uvs,
+                normals=None if normals is None else normals @ normal_matrix,
+                uvs=_vertex_attribute(document, attributes, "TEXCOORD_0", 2, len(positions), where),
                 source=(mesh_node, node["mesh"], p),
-                name=f"{meshes[node['mesh']].get('name', node['mesh'])}/{p}",
+                name=f"{mesh.get('name', node['mesh'])}/{p}",
             )
         )
     return parts
 
 
-def _skeleton_nodes(doc: dict[str, Any], parent: np.ndarray, joints: list[int]) -> list[int]:
+def _vertex_attribute(
+    document: Document, attributes: dict[str, int], name: str, width: int, count: int | None, where: str
+) -> np.ndarray | None:
+    """(V, width) float64 values of a primitive's attribute (None when absent), finite and as many
+    as the primitive's positions."""
+    if name not in attributes:
+        return None
+    values = read_accessor(document, attributes[name]).astype(np.float64)
+    if values.shape[1] != width or (count is not None and len(values) != count):
+        raise InvalidAsset(
+            f"{where} has {len(values)} {name} values of width {values.shape[1]}; "
+            f"expected {count if count is not None else 'one per vertex'} of width {width}"
+        )
+    if not np.isfinite(values).all():
+        raise InvalidAsset(f"{where} has non-finite {name} values")
+    return values
+
+
+def _inverse(matrices: np.ndarray, what: str) -> np.ndarray:
+    """Inverse of one or more square matrices; InvalidAsset names `what` when one is singular."""
+    with np.errstate(all="ignore"):
+        conditioned = np.linalg.cond(matrices) < 1e12
+    if not np.all(conditioned):
+        raise InvalidAsset(f"{what} cannot be inverted: it collapses space (a zero scale or a degenerate matrix)")
+    return np.linalg.inv(matrices)
+
+
+def _skeleton_nodes(doc: dict[str, Any], tree: Hierarchy, joints: list[int]) -> list[int]:
     """Joints plus their mesh-free child nodes (end sites), parents before children."""
     nodes = doc["nodes"]
     chosen = set(joints)
@@ -373,31 +443,27 @@ def _skeleton_nodes(doc: dict[str, Any], parent: np.ndarray, joints: list[int]) 
         for child in nodes[j].get("children", []):
             if child not in chosen and "mesh" not in nodes[child]:
                 chosen.add(child)
+    return sorted(chosen, key=lambda i: (tree.depth[i], i))
 
-    return sorted(chosen, key=lambda i: (_depth(parent, i), i))
 
-
-def _skinned(document: Document, parent: np.ndarray, world: np.ndarray) -> Asset:
+def _skinned(document: Document, tree: Hierarchy) -> Asset:
     doc = document.json
-    nodes, skins = doc["nodes"], doc.get("skins", [])
+    nodes, skins, world = doc["nodes"], doc.get("skins", []), tree.world
     mesh_nodes = [i for i, n in enumerate(nodes) if "mesh" in n and "skin" in n]
-    for i in mesh_nodes:
-        if not 0 <= nodes[i]["skin"] < len(skins):
-            raise InvalidAsset(f"glTF node {i} refers to a missing skin")
     used = sorted({nodes[i]["skin"] for i in mesh_nodes})
     inverse_bind: dict[int, np.ndarray] = {}
     for s in used:
-        joints = skins[s].get("joints", [])
-        if not joints or any(not 0 <= j < len(nodes) for j in joints):
-            raise InvalidAsset(f"glTF skin {s} has no joints or refers to missing nodes")
+        joints = skins[s]["joints"]
         if "inverseBindMatrices" in skins[s]:
             ibm = read_accessor(document, skins[s]["inverseBindMatrices"])
             if ibm.shape != (len(joints), 16):
                 raise InvalidAsset(f"glTF skin {s} has {len(ibm)} inverse bind matrices for {len(joints)} joints")
             inverse_bind[s] = ibm.astype(np.float64).reshape(-1, 4, 4).transpose(0, 2, 1)
+            if not np.isfinite(inverse_bind[s]).all():
+                raise InvalidAsset(f"glTF skin {s} has non-finite inverse bind matrices")
         else:
             mesh_world = world[next(i for i in mesh_nodes if nodes[i]["skin"] == s)]
-            inverse_bind[s] = np.linalg.inv(world[joints]) @ mesh_world
+            inverse_bind[s] = _inverse(world[joints], f"a joint transform of glTF skin {s}") @ mesh_world
 
     # Model space is the first skin's mesh space; a skin sharing a joint with a placed one
     # is brought into it through that joint's bind pose.
@@ -410,21 +476,23 @@ def _skinned(document: Document, parent: np.ndarray, world: np.ndarray) -> Asset
         joints = skins[s]["joints"]
         shared = next((k for k, j in enumerate(joints) if j in bind_of), None)
         to_model[s] = np.eye(4) if shared is None else bind_of[joints[shared]] @ inverse_bind[s][shared]
+        bind_pose = to_model[s] @ _inverse(inverse_bind[s], f"an inverse bind matrix of glTF skin {s}")
         for k, j in enumerate(joints):
-            bind_of.setdefault(j, to_model[s] @ np.linalg.inv(inverse_bind[s][k]))
+            bind_of.setdefault(j, bind_pose[k])
 
-    skin_joints = list(bind_of)
-    order = _skeleton_nodes(doc, parent, skin_joints)
+    order = _skeleton_nodes(doc, tree, list(bind_of))
     position = {node: k for k, node in enumerate(order)}
     bind = np.zeros((len(order), 4, 4))
     for k, node in enumerate(order):
         if node in bind_of:
             bind[k] = bind_of[node]
         else:
-            bind[k] = bind[position[int(parent[node])]] @ _local_matrix(nodes[node])
+            bind[k] = bind[position[int(tree.parent[node])]] @ _local_matrix(nodes[node])
+    if not np.isfinite(bind).all():
+        raise InvalidAsset("the glTF's bind pose overflows: a joint lies too far out to place")
     skeleton = Skeleton(
         names=tuple(nodes[n].get("name", f"node{n}") for n in order),
-        parents=np.array([position.get(int(parent[n]), -1) for n in order], dtype=np.int64),
+        parents=np.array([position.get(int(tree.parent[n]), -1) for n in order], dtype=np.int64),
         bind=bind,
         deform=np.array([n in bind_of for n in order]),
     )
@@ -439,30 +507,33 @@ def _skinned(document: Document, parent: np.ndarray, world: np.ndarray) -> Asset
     )
 
 
-def _largest_free_tree(doc: dict[str, Any], parent: np.ndarray) -> int:
+def _largest_free_tree(doc: dict[str, Any], tree: Hierarchy) -> int:
     nodes = doc["nodes"]
-    has_mesh = np.array(["mesh" in n for n in nodes])
     size = np.ones(len(nodes), dtype=np.int64)
-    tainted = has_mesh.copy()
-    for i in sorted(range(len(nodes)), key=lambda i: -_depth(parent, i)):
-        if parent[i] >= 0:
-            size[parent[i]] += size[i]
-            tainted[parent[i]] |= tainted[i]
+    tainted = np.array(["mesh" in n for n in nodes], dtype=bool)
+    for i in tree.order[::-1]:  # children before parents
+        if tree.parent[i] >= 0:
+            size[tree.parent[i]] += size[i]
+            tainted[tree.parent[i]] |= tainted[i]
+    parent = tree.parent
     candidates = [i for i in range(len(nodes)) if not tainted[i] and (parent[i] < 0 or tainted[parent[i]])]
     if not candidates:
         raise InvalidAsset("no skeleton found: the glTF has no skin and no node tree without meshes")
     return max(candidates, key=lambda i: (size[i], -i))
 
 
-def _depth(parent: np.ndarray, i: int) -> int:
-    d = 0
-    while parent[i] >= 0:
-        i, d = int(parent[i]), d + 1
-    return d
+def _subtree(tree: Hierarchy, root: int) -> np.ndarray:
+    """(N,) bool: `root` and every node below it."""
+    inside = np.zeros(len(tree.parent), dtype=bool)
+    inside[root] = True
+    for i in tree.order:
+        if tree.parent[i] >= 0 and inside[tree.parent[i]]:
+            inside[i] = True
+    return inside
 
 
 def _unskinned(
-    document: Document, parent: np.ndarray, world: np.ndarray, skeleton: Skeleton | None, root_name: str | None
+    document: Document, tree: Hierarchy, skeleton: Skeleton | None, root_name: str | None, limits: Limits
 ) -> Asset:
     doc = document.json
     nodes = doc.get("nodes", [])
@@ -473,23 +544,22 @@ def _unskinned(
                 raise InvalidAsset(f"skeleton_root {root_name!r} is not a node of this glTF")
             root = matches[0]
         else:
-            root = _largest_free_tree(doc, parent)
-        members = [root]
-        for i in range(len(nodes)):
-            j = i
-            while parent[j] >= 0 and j != root:
-                j = int(parent[j])
-            if j == root and i != root and "mesh" not in nodes[i]:
-                members.append(i)
-        order = sorted(members, key=lambda i: (_depth(parent, i), i))
+            root = _largest_free_tree(doc, tree)
+        members = [i for i in np.flatnonzero(_subtree(tree, root)) if i == root or "mesh" not in nodes[i]]
+        limits.check("joints", len(members), "max_joints")
+        order = sorted(members, key=lambda i: (tree.depth[i], i))
         position = {n: k for k, n in enumerate(order)}
+        bind = tree.world[order]
+        _inverse(bind, "a joint transform of the skeleton")  # the writer inverts them for the new skin
         skeleton = Skeleton(
             names=tuple(nodes[n].get("name", f"node{n}") for n in order),
-            parents=np.array([position.get(int(parent[n]), -1) if n != root else -1 for n in order], dtype=np.int64),
-            bind=world[order],
+            parents=np.array(
+                [position.get(int(tree.parent[n]), -1) if n != root else -1 for n in order], dtype=np.int64
+            ),
+            bind=bind,
             deform=np.ones(len(order), dtype=bool),
         )
-        joint_nodes = tuple(order)
+        joint_nodes = tuple(int(n) for n in order)
     else:
         joint_nodes = tuple([-1] * len(skeleton))
     chosen = set(joint_nodes)
@@ -503,10 +573,59 @@ def _unskinned(
                 )
                 continue
             seen_meshes.add(node["mesh"])
-            parts += _mesh_parts(document, i, world[i], None)
+            parts += _mesh_parts(document, i, tree.world[i], None)
     return Asset(
         tuple(parts), skeleton, "gltf", (document, Binding(joint_nodes, created=True)), tuple(document.warnings)
     )
+
+
+def check_size(document: Document, limits: Limits) -> None:
+    """Refuse a document over `limits` from its JSON alone, before any array is decoded.
+
+    Counts every node that places a mesh: a mesh placed by many nodes is skinned many times.
+    """
+    doc = document.json
+    nodes, accessors = doc.get("nodes", []), doc.get("accessors", [])
+    limits.check("nodes", len(nodes), "max_nodes")
+    for skin in doc.get("skins", []):
+        limits.check("joints in one skin", len(skin["joints"]), "max_joints")
+    vertices = triangles = 0
+    for node in nodes:
+        for primitive in doc["meshes"][node["mesh"]].get("primitives", []) if "mesh" in node else []:
+            if "POSITION" not in primitive["attributes"]:
+                continue
+            count = accessors[primitive["attributes"]["POSITION"]]["count"]
+            corners = accessors[primitive["indices"]]["count"] if "indices" in primitive else count
+            vertices += count
+            triangles += corners // 3 if primitive.get("mode", _TRIANGLES) == _TRIANGLES else max(corners - 2, 0)
+    limits.check("vertices", vertices, "max_vertices")
+    limits.check("triangles", triangles, "max_triangles")
+
+
+def unsupported_extensions(doc: dict[str, Any]) -> list[str]:
+    """Extensions the file says a reader must know, which this one does not."""
+    return [name for name in doc.get("extensionsRequired", []) if name not in KNOWN_REQUIRED_EXTENSIONS]
+
+
+def check(data: bytes, resources: Mapping[str, bytes] | None = None, limits: Limits | None = None) -> Document:
+    """The checks a glTF upload passes before it is queued, without decoding any array.
+
+    Its JSON is well formed, it asks for no extension this reader lacks, it is within
+    `limits`, and every accessor's elements lie inside its bufferView.
+    """
+    document = load_document(data, resources)
+    missing = unsupported_extensions(document.json)
+    if missing:
+        raise UnsupportedFormat(
+            f"the glTF requires the extension {', '.join(missing)}, which Heatskin cannot read; "
+            "export it without that compression or extension"
+        )
+    check_size(document, limits or Limits())
+    blob = buffers.byte_array(document.blob)
+    for index, accessor in enumerate(document.json.get("accessors", [])):
+        if "bufferView" in accessor:
+            _accessor_window(blob, document.json, index)
+    return document
 
 
 def read(
@@ -514,6 +633,7 @@ def read(
     resources: Mapping[str, bytes] | None = None,
     skeleton: Skeleton | None = None,
     skeleton_root: str | None = None,
+    limits: Limits | None = None,
 ) -> Asset:
     """Read a glTF into an Asset.
 
@@ -521,14 +641,13 @@ def read(
     bind matrices. Without one, the skeleton is `skeleton` (from a separate file), or the node
     tree under `skeleton_root`, or the largest node tree that holds no mesh.
     """
-    document = load_document(data, resources)
-    parent, world = _hierarchy(document.json)
+    limits = limits or Limits()
+    document = check(data, resources, limits)
+    tree = _hierarchy(document.json)
     has_skin = any("mesh" in n and "skin" in n for n in document.json.get("nodes", []))
     if has_skin and skeleton is not None:
         raise InvalidAsset("this glTF already has a skin; a separate skeleton file is only for unskinned meshes")
-    asset = (
-        _skinned(document, parent, world) if has_skin else _unskinned(document, parent, world, skeleton, skeleton_root)
-    )
+    asset = _skinned(document, tree) if has_skin else _unskinned(document, tree, skeleton, skeleton_root, limits)
     if not asset.parts:
         raise InvalidAsset("the glTF has no mesh with triangles to skin")
     return asset
@@ -549,7 +668,7 @@ def _weight_accessors(
     w = weights.weights
     # As many sets as the old weights had, where their places can be reused: a file re-skinned
     # with fewer influences keeps its JOINTS_1/WEIGHTS_1, zeroed, rather than orphaning them.
-    old_sets = max((int(name.split("_")[1]) + 1 for name in reuse if name.startswith("JOINTS_")), default=0)
+    old_sets = max((int(m[1]) + 1 for name in reuse if (m := _KEPT_WEIGHT_SET.fullmatch(name))), default=0)
     width = 4 * max(int(np.ceil(w.shape[1] / 4)), old_sets)
     joints = np.pad(np.where(w > 0, joints, 0), ((0, 0), (0, width - w.shape[1])))
     w = np.pad(w, ((0, 0), (0, width - w.shape[1]))).astype(np.float32)
@@ -580,7 +699,7 @@ def _weight_accessors(
 def _overwrite_accessor(document: Document, index: int, array: np.ndarray) -> int:
     """Write a (V, 4) array over an old accessor's own bytes, so re-skinning leaves nothing stale."""
     old = document.json["accessors"][index]
-    window = _accessor_window(np.frombuffer(document.blob, dtype=np.uint8), document.json, index)
+    window = _accessor_window(buffers.byte_array(document.blob), document.json, index)
     window[:] = np.ascontiguousarray(array).view(np.uint8).reshape(len(array), -1)
     kept = {k: old[k] for k in ("name", "byteOffset") if k in old}
     document.json["accessors"][index] = kept | {
@@ -722,7 +841,7 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
     joint_nodes = list(binding.joint_nodes)
     if binding.created and -1 in joint_nodes:
         joint_nodes = _create_joint_nodes(document, asset.skeleton)
-    _, world = _hierarchy(doc)
+    world = _hierarchy(doc).world
     if binding.created:
         deforming = [j for j in range(len(asset.skeleton)) if asset.skeleton.deform[j]]
         for mesh_node in sorted({part.source[0] for part in asset.parts}):
