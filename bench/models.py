@@ -8,12 +8,28 @@ from worker.asset import Asset, PartWeights
 from worker.formats import gltf
 
 MODELS_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "models"
-"""`../shared/models` beside the repository."""
+"""`../shared/models` beside the repository: the seven artist-rigged characters."""
+ZOO_DIR = MODELS_DIR / "zoo"
+"""`../shared/models/zoo`: 28 game rigs of other kinds (robots, tanks, props, animals)."""
+MODEL_SETS = {"shared": (MODELS_DIR,), "zoo": (ZOO_DIR,), "all": (MODELS_DIR, ZOO_DIR)}
+WEIGHT_SUM_TOLERANCE = 0.01
+"""An artist's vertex counts as a reference when its weights sum to 1 within this."""
 
 
-def model_paths() -> list[Path]:
-    """Every .glb in the shared models folder, smallest first."""
-    return sorted(MODELS_DIR.glob("*.glb"), key=lambda p: p.stat().st_size)
+def model_paths(model_set: str = "shared") -> list[Path]:
+    """Every .glb of a model set ("shared", "zoo" or "all"), smallest first within each folder."""
+    return [
+        path
+        for folder in MODEL_SETS[model_set]
+        for path in sorted(folder.glob("*.glb"), key=lambda p: p.stat().st_size)
+    ]
+
+
+def scored_vertices(truth: np.ndarray) -> np.ndarray:
+    """(V,) bool: vertices whose (V, J) artist weights are finite and sum to 1 (some files carry
+    NaN or empty rows, which are no reference)."""
+    finite = np.isfinite(truth).all(axis=1)
+    return finite & (np.abs(np.where(finite[:, None], truth, 0).sum(axis=1) - 1) <= WEIGHT_SUM_TOLERANCE)
 
 
 def artist_weights(asset: Asset) -> list[np.ndarray]:

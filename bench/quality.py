@@ -1,6 +1,6 @@
-"""Quality against the artists' weights: `python -m bench.quality [--resolution N] [--json FILE]`.
+"""Quality against the artists' weights: `python -m bench.quality [--set shared|zoo|all] [--resolution N...]`.
 
-For each model in ../shared/models: strip the weights, skin it, compare with the artist's
+For each model in ../shared/models (or its zoo/ of other rigs): strip the weights, skin it, compare with the artist's
 (influence precision and recall, mean L1 error, strongest-bone agreement) and measure the
 linear-blend-skinning deformation error under the model's own animation frames and under
 random poses, in % of the bounding-box diagonal. The nearest-bone-by-distance baseline is
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench.models import artist_weights, densify, model_paths
+from bench.models import MODEL_SETS, artist_weights, densify, model_paths, scored_vertices
 from worker import filaments, pipeline, weights
 from worker.asset import Asset
 from worker.formats import gltf
@@ -115,7 +115,7 @@ def nearest_bone(asset: Asset) -> list[np.ndarray]:
 
 def artist_references(truth: list[np.ndarray]) -> dict[str, list[np.ndarray]]:
     """Weights derived from the artist's own (V, J) per part: the strongest bone alone, and squared."""
-    strongest = [np.eye(t.shape[1])[t.argmax(axis=1)] for t in truth]
+    strongest = [np.eye(t.shape[1])[np.nan_to_num(t).argmax(axis=1)] for t in truth]
     squared = [t**2 / (t**2).sum(axis=1, keepdims=True) for t in truth]
     return {"artist_strongest_only": strongest, "artist_squared": squared}
 
@@ -130,6 +130,8 @@ def compare(asset: Asset, ours: list[np.ndarray], truth: list[np.ndarray], poses
     """Weight and deformation metrics of `ours` against `truth` (lists of (V, J) per part)."""
     w, t = np.concatenate(ours), np.concatenate(truth)
     vertices = np.concatenate([p.vertices for p in asset.parts])
+    scored = scored_vertices(t)
+    w, t, vertices = w[scored], t[scored], vertices[scored]
     ours_on, truth_on = w > INFLUENCE_THRESHOLD, t > INFLUENCE_THRESHOLD
     both = (ours_on & truth_on).sum()
     result = {
@@ -138,6 +140,7 @@ def compare(asset: Asset, ours: list[np.ndarray], truth: list[np.ndarray], poses
         "l1": float(np.abs(w - t).sum(axis=1).mean()),
         "dominant_agreement": float(strongest_bone_agrees(w, t).mean()),
         "unweighted_vertices": int((w.sum(axis=1) < 0.999).sum()),
+        "scored_vertices": int(scored.sum()),
     }
     for name, pose_list in poses.items():
         errors = []
@@ -173,7 +176,7 @@ def evaluate(path: Path, params: SkinParams) -> dict:
 def _print_table(rows: list[dict]) -> None:
     """One line per model; sets each row's random_ratio_to_nearest_bone."""
     print(
-        f"{'model':<16}{'prec':>6}{'rec':>6}{'L1':>6}{'dom%':>6}{'rand%':>7}{'max%':>7}{'anim%':>7}"
+        f"{'model':<40}{'prec':>6}{'rec':>6}{'L1':>6}{'dom%':>6}{'rand%':>7}{'max%':>7}{'anim%':>7}"
         f"{'NB rand%':>9}{'NB anim%':>9}{'ratio':>7}"
     )
     for r in rows:
@@ -181,7 +184,7 @@ def _print_table(rows: list[dict]) -> None:
         ratio = h["random_mean_pct"] / nb["random_mean_pct"]
         r["random_ratio_to_nearest_bone"] = ratio
         print(
-            f"{r['model']:<16}{h['precision']:6.2f}{h['recall']:6.2f}{h['l1']:6.2f}{100 * h['dominant_agreement']:6.1f}"
+            f"{r['model']:<40}{h['precision']:6.2f}{h['recall']:6.2f}{h['l1']:6.2f}{100 * h['dominant_agreement']:6.1f}"
             f"{h['random_mean_pct']:7.2f}{h['random_max_pct']:7.1f}{h.get('anim_mean_pct', float('nan')):7.2f}"
             f"{nb['random_mean_pct']:9.2f}{nb.get('anim_mean_pct', float('nan')):9.2f}{ratio:7.2f}"
         )
@@ -201,6 +204,43 @@ def _summary(rows: list[dict]) -> dict:
     }
 
 
+def run_set(model_set: str, resolutions: list[int], params: SkinParams, stems: list[str]) -> dict:
+    """Every model of one set at each resolution: a table per resolution, and the means over them."""
+    runs = []
+    for resolution in resolutions:
+        params_here = params.model_copy(update={"resolution": resolution})
+        rows = [evaluate(p, params_here) for p in model_paths(model_set) if not stems or p.stem in stems]
+        if not rows:
+            continue
+        print(f"{model_set} models, resolution {resolution}")
+        _print_table(rows)
+        summary = _summary(rows)
+        references = summary["reference_mean_random_ratios"]
+        print(
+            f"mean random-pose error ratio to nearest bone: {summary['mean_random_ratio']:.2f}; "
+            f"mean strongest-bone agreement: {100 * summary['mean_dominant_agreement']:.1f}%; "
+            f"the artist's own weights score {references['artist_strongest_only']:.2f} "
+            f"(strongest bone alone) and {references['artist_squared']:.2f} (squared)\n"
+        )
+        runs.append({"params": params_here.model_dump(), "models": rows, **summary})
+    if not runs:
+        return {"runs": []}
+    overall = {
+        "mean_random_ratio": float(np.mean([run["mean_random_ratio"] for run in runs])),
+        "mean_dominant_agreement": float(np.mean([run["mean_dominant_agreement"] for run in runs])),
+    }
+    if len(runs) > 1:
+        print(
+            f"{model_set} models over resolutions {', '.join(map(str, resolutions))}: "
+            f"ratio {overall['mean_random_ratio']:.3f}, "
+            f"strongest-bone agreement {100 * overall['mean_dominant_agreement']:.1f}%"
+        )
+        for i, row in enumerate(runs[0]["models"]):
+            ratios = [run["models"][i]["random_ratio_to_nearest_bone"] for run in runs]
+            print(f"  {row['model']:<40} ratio {np.mean(ratios):.2f} (from {min(ratios):.2f} to {max(ratios):.2f})")
+    return {"runs": runs, **overall}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
@@ -211,40 +251,23 @@ def main() -> None:
         help="one or more; several (say 120 124 128 132 136) average out where the voxel grid happens to fall, "
         "which moves one model's ratio by 0.2 or more",
     )
+    parser.add_argument(
+        "--set",
+        dest="model_set",
+        choices=MODEL_SETS,
+        default="shared",
+        help="shared: the seven characters; zoo: the 28 game rigs of other kinds; all: both, a table each",
+    )
     parser.add_argument("--sharpness", type=float, default=SkinParams().sharpness)
     parser.add_argument("--min-weight", type=float, default=SkinParams().min_weight)
     parser.add_argument("--json", type=Path, default=Path("bench/results/quality.json"))
-    parser.add_argument("models", nargs="*", help="model stems to run (default: all)")
+    parser.add_argument("models", nargs="*", help="model stems to run (default: all of the set)")
     args = parser.parse_args()
-    runs = []
-    for resolution in args.resolution:
-        params = SkinParams(resolution=resolution, sharpness=args.sharpness, min_weight=args.min_weight)
-        rows = [evaluate(p, params) for p in model_paths() if not args.models or p.stem in args.models]
-        print(f"resolution {resolution}")
-        _print_table(rows)
-        summary = _summary(rows)
-        references = summary["reference_mean_random_ratios"]
-        print(
-            f"mean random-pose error ratio to nearest bone: {summary['mean_random_ratio']:.2f}; "
-            f"mean strongest-bone agreement: {100 * summary['mean_dominant_agreement']:.1f}%; "
-            f"the artist's own weights score {references['artist_strongest_only']:.2f} "
-            f"(strongest bone alone) and {references['artist_squared']:.2f} (squared)"
-        )
-        runs.append({"params": params.model_dump(), "models": rows, **summary})
-    overall = {
-        "mean_random_ratio": float(np.mean([run["mean_random_ratio"] for run in runs])),
-        "mean_dominant_agreement": float(np.mean([run["mean_dominant_agreement"] for run in runs])),
-    }
-    if len(runs) > 1:
-        print(
-            f"over resolutions {', '.join(map(str, args.resolution))}: ratio {overall['mean_random_ratio']:.3f}, "
-            f"strongest-bone agreement {100 * overall['mean_dominant_agreement']:.1f}%"
-        )
-        for i, row in enumerate(runs[0]["models"]):
-            ratios = [run["models"][i]["random_ratio_to_nearest_bone"] for run in runs]
-            print(f"  {row['model']:<16} ratio {np.mean(ratios):.2f} (from {min(ratios):.2f} to {max(ratios):.2f})")
+    params = SkinParams(sharpness=args.sharpness, min_weight=args.min_weight)
+    sets = ["shared", "zoo"] if args.model_set == "all" else [args.model_set]
+    results = {name: run_set(name, args.resolution, params, args.models) for name in sets}
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"runs": runs, **overall}, indent=2))
+    args.json.write_text(json.dumps(results, indent=2))
 
 
 if __name__ == "__main__":
