@@ -156,6 +156,27 @@ def test_ground_root_and_ik_target_take_no_weight():
     assert (dense.argmax(axis=1) == rig.names.index("hips")).any()
 
 
+def test_a_root_just_below_the_body_that_carries_it_is_no_ground_bone():
+    """A tank's root sits just below its hull: dropping it gave the whole hull to the turret."""
+    hull = trimesh.creation.box(extents=(2.0, 1.0, 0.4)).subdivide_to_size(0.1)
+    hull.apply_translation((0, 0, 0.4))
+    turret = trimesh.creation.box(extents=(0.6, 0.6, 0.3)).subdivide_to_size(0.1)
+    turret.apply_translation((0, 0, 0.75))
+    wheels = [
+        (f"wheel{i}", 0, (x, y, 0.3)) for i, (x, y) in enumerate([(-0.9, -0.4), (-0.9, 0.4), (0.9, -0.4), (0.9, 0.4)])
+    ]
+    rig = synthetic.skeleton(
+        [("root", -1, (0.0, 0.0, 0.15)), ("turret", 0, (0.0, 0.0, 0.65)), ("turret_end", 1, (0.0, 0.0, 0.9)), *wheels],
+        [True, True, False, True, True, True, True],
+    )
+    asset = synthetic.as_asset([hull, turret], rig)
+    result = pipeline.skin(asset, PARAMS)
+    assert not any("ground" in w for w in result.report["warnings"])
+    hull_weights = _dense(asset, result)[0]
+    middle = (np.abs(hull.vertices[:, 0]) < 0.5) & (hull.vertices[:, 2] < 0.5)
+    assert (hull_weights[middle].argmax(axis=1) == 0).mean() > 0.8
+
+
 def test_a_skeleton_wholly_off_the_mesh_still_binds_it():
     meshes, skel = synthetic.two_legged_figure()
     away = synthetic.skeleton(

@@ -14,6 +14,15 @@ ATTACH_SLACK_VOXELS = 1.0
 LEAF_REACH = 4.0
 """How far beyond its head a leaf looks for its body part, in multiples of its parent's length
 (a head bone is often a fifth of the head's height)."""
+NEEDED_SAMPLES = 20_000
+"""Solid voxels sampled to tell whether a ground or control bone covers part of the body."""
+NEEDED_RATIO = 2.0
+NEEDED_GAP_VOXELS = 3.0
+NEEDED_SHARE = 0.12
+"""A ground or control bone stays when this share of the solid is NEEDED_RATIO times nearer to it
+than to every other bone, and NEEDED_GAP_VOXELS or more from them. Measured at resolution 128: the
+tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and pole target the
+artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
@@ -81,6 +90,45 @@ def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -
     for joint in np.flatnonzero(parents >= 0):
         ground[joint] &= ground[parents[joint]]
     return ground
+
+
+def needed_controls(segments: np.ndarray, owner: np.ndarray, candidates: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """Ground or control candidates that part of the body needs: dropping them would leave it far from
+    every other bone.
+
+    A tank's root sits just below its hull and its track bones on the floor, and they carry the hull
+    and the tracks; a game rig's root between the feet and the pole targets in front of the knees
+    carry nothing the legs do not cover. A candidate is needed when some share of the solid
+    (NEEDED_SHARE) is more than NEEDED_RATIO times nearer to it than to any bone that stays, and at
+    least NEEDED_GAP_VOXELS from those.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units, of every candidate and every other heat source
+    owner : (S,) int64
+    candidates : (J,) bool
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    (J,) bool, the candidates to keep as heat sources
+    """
+    needed = np.zeros(len(candidates), dtype=bool)
+    stays = ~candidates[owner]
+    if not stays.any() or not candidates[owner].any():
+        return needed
+    cells = np.flatnonzero(solid)
+    sample = np.unravel_index(cells[:: max(1, len(cells) // NEEDED_SAMPLES)], solid.shape)
+    points = np.stack(sample, axis=1) + 0.5
+    kept = np.full(len(points), np.inf)
+    for chunk in np.array_split(np.flatnonzero(stays), max(1, stays.sum() // 64)):
+        kept = np.minimum(kept, _distance_to_segments(points[:, None], segments[chunk, 0], segments[chunk, 1]).min(1))
+    for joint in np.unique(owner[~stays]):
+        mine = owner == joint
+        near = _distance_to_segments(points[:, None], segments[mine, 0], segments[mine, 1]).min(axis=1)
+        alone = (kept > NEEDED_RATIO * near) & (kept > NEEDED_GAP_VOXELS)
+        needed[joint] = alone.mean() > NEEDED_SHARE
+    return needed
 
 
 def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

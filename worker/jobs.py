@@ -5,7 +5,9 @@ Progress and the outcome travel in the RQ job's meta: ``stage``, ``progress`` (0
 finished job with an error, not an exception, so RQ does not retry what cannot succeed.
 """
 
+import contextlib
 import logging
+import resource
 from pathlib import Path
 from typing import Any
 
@@ -21,8 +23,25 @@ from worker.params import SkinParams
 STAGE_SECONDS_KEY = "heatskin:metrics:stage_seconds"
 """Redis hash: stage name -> total seconds spent in it by succeeded jobs."""
 STAGE_COUNT_KEY = "heatskin:metrics:stage_count"
+ADDRESS_SPACE_FACTOR = 1.5
+"""Address space a job may reserve per MiB of its memory limit: the estimate is no exact science."""
+ADDRESS_SPACE_BASE_MB = 2048
+"""Address space of the interpreter with numpy, scipy and pyamg loaded (0.5 GiB measured), with room."""
 OUT_OF_MEMORY = "the job ran out of memory; ask for a lower resolution or send a smaller mesh"
 log = logging.getLogger("heatskin.worker")
+
+
+def _cap_address_space(limits: Limits) -> None:
+    """Make an allocation past the job's memory limit (with room for the interpreter) a MemoryError,
+    which fails this job with its reason, rather than an out-of-memory kill of the whole worker.
+
+    run_job runs in the work horse RQ forks for each job, so the cap ends with the job.
+    """
+    cap = int((limits.max_job_memory_mb * ADDRESS_SPACE_FACTOR + ADDRESS_SPACE_BASE_MB) * 2**20)
+    with contextlib.suppress(ValueError, OSError, AttributeError):  # not Linux, or a lower hard limit
+        soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+        if soft == resource.RLIM_INFINITY or soft > cap:
+            resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
 
 
 def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str, Any], limits: dict[str, int]) -> str:
@@ -38,6 +57,7 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
     try:
         skin_params = SkinParams.model_validate(params)
         job_limits = Limits.model_validate(limits)
+        _cap_address_space(job_limits)
         skeleton = (inputs["skeleton"], store.get(upload_key(job_id, "skeleton"))) if "skeleton" in inputs else None
         progress("load", 0.0)
         asset = formats.read_asset(

@@ -168,6 +168,10 @@ def skin(
 
     with stages.run("filaments"):
         ground = filaments.ground_controls(grid.to_voxel(skeleton.heads), skeleton.parents, solid) & sources
+        if ground.any():
+            segments, owner = filaments.bone_segments(skeleton, sources)
+            in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
+            ground &= ~filaments.needed_controls(in_voxels, owner, ground, solid)
         if ground.any() and (sources & ~ground).any():  # a skeleton wholly off the mesh keeps every bone
             sources = sources & ~ground
             report["warnings"].append(
