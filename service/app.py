@@ -13,6 +13,7 @@ from redis import Redis
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import queue
+from service.cleanup import sweep_expired
 from service.errors import RateLimited
 from service.limits import BodySizeLimit, too_large_error
 from service.routes import batches, health, jobs, page
@@ -33,8 +34,7 @@ async def _janitor(app: FastAPI) -> None:
     while True:
         try:
             await asyncio.to_thread(queue.sweep_dead_workers, app.state.redis)
-            for prefix in ("results", "uploads"):
-                await asyncio.to_thread(app.state.store.remove_older_than, prefix, settings.result_ttl_s)
+            await asyncio.to_thread(sweep_expired, app.state.redis, app.state.store, settings.result_ttl_s)
         except Exception:  # the sweep must outlive a passing Redis or disk error
             log.exception("cleanup sweep failed")
         await asyncio.sleep(settings.cleanup_interval_s)

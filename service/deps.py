@@ -1,5 +1,6 @@
 """What routes need, as Annotated dependencies built from the app's state (no globals)."""
 
+import asyncio
 from typing import Annotated
 
 from fastapi import Depends, Header, Request
@@ -11,15 +12,16 @@ from service.settings import Settings
 from service.storage import BlobStore
 
 
-def _settings(request: Request) -> Settings:
+# async without awaiting: FastAPI runs a plain `def` dependency in its thread pool, a hop per request.
+async def _settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def _redis(request: Request) -> Redis:
+async def _redis(request: Request) -> Redis:
     return request.app.state.redis
 
 
-def _store(request: Request) -> BlobStore:
+async def _store(request: Request) -> BlobStore:
     return request.app.state.store
 
 
@@ -28,35 +30,35 @@ RedisDep = Annotated[Redis, Depends(_redis)]
 StoreDep = Annotated[BlobStore, Depends(_store)]
 
 
-def _key_name(
-    request: Request, redis: RedisDep, settings: SettingsDep, x_api_key: Annotated[str | None, Header()] = None
+async def _owner(
+    redis: RedisDep, settings: SettingsDep, x_api_key: Annotated[str | None, Header()] = None
 ) -> str | None:
     if x_api_key is None:
         return None
-    name = keys.identify(redis, x_api_key, settings.api_key_hashes)
-    if name is None:
+    owner = await asyncio.to_thread(keys.identify, redis, x_api_key, settings.api_key_hashes)
+    if owner is None:
         raise Unauthorized("the X-API-Key header holds no valid key")
-    return name
+    return owner
 
 
-def _client(request: Request, settings: SettingsDep, key_name: Annotated[str | None, Depends(_key_name)]) -> str:
-    """Who is calling: "key:NAME", or "ip:ADDRESS" when no key is sent and none is required."""
-    if key_name is not None:
-        return f"key:{key_name}"
+async def _client(request: Request, settings: SettingsDep, owner: Annotated[str | None, Depends(_owner)]) -> str:
+    """Who is calling: "key:OWNER_ID", or "ip:ADDRESS" when no key is sent and none is required."""
+    if owner is not None:
+        return f"key:{owner}"
     if settings.require_api_key:
         raise Unauthorized("this service requires an X-API-Key header")
     return f"ip:{request.client.host if request.client else 'unknown'}"
 
 
-def _keyed_client(key_name: Annotated[str | None, Depends(_key_name)]) -> str:
-    if key_name is None:
+async def _keyed_client(owner: Annotated[str | None, Depends(_owner)]) -> str:
+    if owner is None:
         raise Unauthorized("the batch API requires an X-API-Key header")
-    return f"key:{key_name}"
+    return f"key:{owner}"
 
 
 ClientDep = Annotated[str, Depends(_client)]
-KeyNameDep = Annotated[str | None, Depends(_key_name)]
-"""The name of the caller's API key, None without one: jobs made with a key belong to it."""
+OwnerDep = Annotated[str | None, Depends(_owner)]
+"""The owner id of the caller's API key (see keys.owner_id), None without one: jobs made with a key belong to it."""
 AUTHENTICATED = Depends(_client)
 """For routes that only need the caller checked: `dependencies=[AUTHENTICATED]`."""
 KeyedClientDep = Annotated[str, Depends(_keyed_client)]

@@ -7,6 +7,7 @@ storage can also implement. The layout (shared with the worker):
 
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -17,7 +18,7 @@ class BlobStore(Protocol):
     def exists(self, key: str) -> bool: ...
     def delete_prefix(self, prefix: str) -> None: ...
     def copy_prefix(self, source: str, target: str) -> None: ...
-    def remove_older_than(self, prefix: str, age_s: float) -> list[str]: ...
+    def remove_older_than(self, prefix: str, age_s: float, keep: Callable[[str], bool] | None = None) -> list[str]: ...
 
 
 def upload_key(job_id: str, role: str) -> str:
@@ -59,13 +60,14 @@ class LocalStore:
     def copy_prefix(self, source: str, target: str) -> None:
         shutil.copytree(self._path(source), self._path(target), dirs_exist_ok=True)
 
-    def remove_older_than(self, prefix: str, age_s: float) -> list[str]:
-        """Delete the entries directly under `prefix` last written more than `age_s` ago."""
+    def remove_older_than(self, prefix: str, age_s: float, keep: Callable[[str], bool] | None = None) -> list[str]:
+        """Delete the entries directly under `prefix` last written more than `age_s` ago,
+        except those whose name `keep` says to keep."""
         base = self._path(prefix)
         cutoff = time.time() - age_s
         removed = []
         for entry in base.iterdir() if base.is_dir() else []:
-            if entry.stat().st_mtime < cutoff:
+            if entry.stat().st_mtime < cutoff and not (keep and keep(entry.name)):
                 shutil.rmtree(entry, ignore_errors=True)
                 removed.append(entry.name)
         return removed

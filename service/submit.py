@@ -15,7 +15,10 @@ from worker import formats
 from worker.errors import first_error
 from worker.params import SkinParams
 
-CACHE_KEY = "heatskin:cache:{}"
+CACHE_KEY = "heatskin:cache:{}:{}"
+"""Redis string per (owner, content hash) -> the job id that made that result."""
+ANONYMOUS_OWNER = "anonymous"
+"""Cache scope of jobs made without a key (those jobs are open to whoever holds their id)."""
 IDEMPOTENCY_KEY = "heatskin:idempotency:{}:{}"
 IDEMPOTENCY_TTL_S = 24 * 3600
 
@@ -50,7 +53,9 @@ def create_job(
 ) -> dict[str, Any]:
     """Store and queue one skinning job (or copy a cached result); returns its record.
 
-    A job with an `owner` (an API key's name) is visible to that key only.
+    A job with an `owner` (an API key's owner id) is visible to that key only, and the content
+    cache answers an owner only with its own results: otherwise a hit would tell one key that
+    another had already processed that exact file.
     """
     formats.check_upload(*mesh, role="mesh")
     if skeleton is not None:
@@ -68,7 +73,8 @@ def create_job(
         "owner": owner,
         "content_hash": content_hash(mesh, skeleton, params),
     }
-    cached_id = redis.get(CACHE_KEY.format(record["content_hash"]))
+    cache_key = CACHE_KEY.format(owner or ANONYMOUS_OWNER, record["content_hash"])
+    cached_id = redis.get(cache_key)
     cached = queue.load_record(redis, cached_id.decode()) if cached_id else None
     if cached is not None:
         view = queue.view(redis, cached)
@@ -88,7 +94,7 @@ def create_job(
         store.put(upload_key(record["id"], "skeleton"), skeleton[1])
     queue.save_record(redis, record)
     queue.enqueue(redis, settings, record, batch=batch_id is not None)
-    redis.set(CACHE_KEY.format(record["content_hash"]), record["id"], ex=settings.result_ttl_s)
+    redis.set(cache_key, record["id"], ex=settings.result_ttl_s)
     return record
 
 

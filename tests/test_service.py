@@ -102,7 +102,9 @@ def test_every_shared_model_as_multipart_and_raw_body(client, worker, shared_mod
             assert job["report"]["island_vertices"] >= 0 and "diffuse" in job["report"]["stages"]
             download = client.get(f"/v1/jobs/{job['id']}/result")
             assert download.status_code == 200
-            assert download.headers["content-disposition"] == f'attachment; filename="{path.stem}.skinned.glb"'
+            name = f"{path.stem}.skinned.glb"
+            disposition = f"attachment; filename=\"{name}\"; filename*=UTF-8''{name}"
+            assert download.headers["content-disposition"] == disposition
             validator(download.content)
         json_result = client.get(f"/v1/jobs/{multipart.json()['id']}/result?format=json")
         assert json_result.status_code == 200 and "parts" in json_result.json()
@@ -238,6 +240,20 @@ def test_expired_results_answer_410(redis_url, tmp_path, shared_models):
         time.sleep(2.5)
         answer = client.get(f"/v1/jobs/{job['id']}/result")
         assert answer.status_code == 410 and "expired" in answer.json()["error"]["message"]
+
+
+def test_a_queued_upload_outlives_the_result_ttl_until_its_job_ends(redis_url, tmp_path, shared_models):
+    with service(redis_url, tmp_path, with_worker=False, result_ttl_hours=1 / 3600) as client:
+        job = client.post(
+            "/v1/jobs", files={"mesh": ("r.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
+        ).json()
+        time.sleep(3)  # past the TTL, and several sweeps (every 0.5 s) while no worker is running
+        assert (tmp_path / "blobs" / "uploads" / job["id"] / "mesh").exists()
+        late_worker = start_worker(client.app.state.settings)
+        try:
+            assert wait(client, job["id"])["status"] == "succeeded"
+        finally:
+            embedded.stop([late_worker])
 
 
 def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, validator):
@@ -419,7 +435,7 @@ def test_keys_command_adds_lists_and_revokes(settings):
     key = added.stdout.strip()
     assert added.returncode == 0 and key.startswith("hsk_")
     redis = Redis.from_url(settings.redis_url)
-    assert keys.identify(redis, key, []) == "modder"
+    assert keys.identify(redis, key, []) == keys.owner_id(keys.digest(key))
     assert run("list").stdout.split() == ["modder"]
     assert run("revoke", "modder").returncode == 0
     assert keys.identify(redis, key, []) is None
@@ -450,4 +466,4 @@ def test_result_in_a_format_the_asset_cannot_take_is_422(client, worker, shared_
     assert wait(client, job["id"])["status"] == "succeeded"
     answer = client.get(f"/v1/jobs/{job['id']}/result?format=glb")
     assert answer.status_code == 422 and "smd, json" in answer.json()["error"]["message"]
-    assert client.get(f"/v1/jobs/{job['id']}/result").headers["content-disposition"].endswith('simple.skinned.smd"')
+    assert client.get(f"/v1/jobs/{job['id']}/result").headers["content-disposition"].endswith("''simple.skinned.smd")

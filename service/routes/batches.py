@@ -1,5 +1,6 @@
 """/v1/batches: many assets with shared parameters, for studios (an API key is required)."""
 
+import asyncio
 import io
 import json
 import time
@@ -12,9 +13,10 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.datastructures import UploadFile
 
-from service import queue
-from service.deps import KeyedClientDep, KeyNameDep, RedisDep, SettingsDep, StoreDep
+from service import archive, queue
+from service.deps import KeyedClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, NotFound
+from service.filenames import clean_upload_name, content_disposition, unique_names
 from service.limits import check_rate
 from service.storage import result_key
 from service.submit import create_job, parse_params
@@ -23,7 +25,6 @@ from worker.errors import HeatskinError
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 BATCH_KEY = "heatskin:batch:{}"
-MAX_ZIP_ENTRIES = 1000
 
 
 def _pair_inputs(files: list[tuple[str, bytes]]) -> list[tuple[tuple[str, bytes], tuple[str, bytes] | None]]:
@@ -34,17 +35,6 @@ def _pair_inputs(files: list[tuple[str, bytes]]) -> list[tuple[tuple[str, bytes]
     if not meshes:
         raise BadRequest("the batch holds no mesh files")
     return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes]
-
-
-def _unzip(data: bytes) -> list[tuple[str, bytes]]:
-    try:
-        archive = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile as exc:
-        raise BadRequest(f"the .zip cannot be read: {exc}") from exc
-    entries = [i for i in archive.infolist() if not i.is_dir() and not PurePath(i.filename).name.startswith(".")]
-    if len(entries) > MAX_ZIP_ENTRIES:
-        raise BadRequest(f"the .zip holds {len(entries)} files; at most {MAX_ZIP_ENTRIES}")
-    return [(PurePath(i.filename).name, archive.read(i)) for i in entries]
 
 
 BATCH_BODY = {
@@ -78,14 +68,17 @@ async def submit(
     store: StoreDep,
     settings: SettingsDep,
     client: KeyedClientDep,
-    key_name: KeyNameDep,
+    owner: OwnerDep,
 ) -> JSONResponse:
     check_rate(redis, client, settings.rate_limit_per_minute)
     form = await request.form(max_part_size=settings.max_upload_bytes)
     uploads = [f for key in ("mesh", "skeleton") for f in form.getlist(key) if isinstance(f, UploadFile)]
-    files = [(PurePath(f.filename or "upload").name, await f.read()) for f in uploads]
+    files = [(clean_upload_name(f.filename, "upload"), await f.read()) for f in uploads]
     if len(files) == 1 and files[0][0].lower().endswith(".zip"):
-        files = _unzip(files[0][1])
+        files = await asyncio.to_thread(
+            archive.read_zip, files[0][1], archive.caps_for_upload(settings.max_upload_bytes)
+        )
+    files = list(zip(unique_names([name for name, _ in files]), [data for _, data in files], strict=True))
     if not files:
         raise BadRequest("send 'mesh' file parts, or one .zip of assets")
     params_field = form.get("params")
@@ -94,11 +87,11 @@ async def submit(
     entries = []
     for mesh, skeleton in _pair_inputs(files):
         try:
-            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=key_name)
+            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=owner)
             entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
         except HeatskinError as exc:
             entries.append({"input": mesh[0], "job_id": None, "error": {"code": exc.code, "message": exc.message}})
-    batch = {"id": batch_id, "created_at": time.time(), "owner": key_name, "entries": entries}
+    batch = {"id": batch_id, "created_at": time.time(), "owner": owner, "entries": entries}
     redis.set(BATCH_KEY.format(batch_id), json.dumps(batch))
     body = {
         "id": batch_id,
@@ -108,11 +101,11 @@ async def submit(
     return JSONResponse(body, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
 
 
-def _batch(redis: RedisDep, batch_id: str, key_name: str | None) -> dict:
+def _batch(redis: RedisDep, batch_id: str, owner: str | None) -> dict:
     """The batch, if it was made with the caller's key (others get the answer for a missing one)."""
     raw = redis.get(BATCH_KEY.format(batch_id))
     batch = json.loads(raw) if raw is not None else None
-    if batch is None or batch.get("owner") not in (None, key_name):
+    if batch is None or batch.get("owner") not in (None, owner):
         raise NotFound(f"no batch with id {batch_id!r}")
     return batch
 
@@ -134,24 +127,34 @@ def _statuses(redis: RedisDep, batch: dict) -> list[dict]:
 
 
 @router.get("/{batch_id}", summary="Counts by status and each job's status")
-def get_batch(batch_id: str, redis: RedisDep, client: KeyedClientDep, key_name: KeyNameDep) -> dict:
-    jobs = _statuses(redis, _batch(redis, batch_id, key_name))
+def get_batch(batch_id: str, redis: RedisDep, client: KeyedClientDep, owner: OwnerDep) -> dict:
+    jobs = _statuses(redis, _batch(redis, batch_id, owner))
     return {"id": batch_id, "counts": dict(Counter(j["status"] for j in jobs)), "jobs": jobs}
 
 
+def _output_names(jobs: list[dict], store: StoreDep) -> list[str | None]:
+    """The name in the result zip of each job's result (None where there is none), all distinct."""
+    present = [
+        job["status"] == "succeeded" and store.exists(result_key(job["job_id"], job["formats"][0])) for job in jobs
+    ]
+    names = [
+        clean_upload_name(f"{PurePath(job['input']).stem}.skinned.{job['formats'][0]}", "result")
+        for job, has_result in zip(jobs, present, strict=True)
+        if has_result
+    ]
+    distinct = iter(unique_names(names))
+    return [next(distinct) if has_result else None for has_result in present]
+
+
 @router.get("/{batch_id}/result", summary="A zip of every succeeded result plus manifest.json")
-def batch_result(
-    batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep, key_name: KeyNameDep
-) -> Response:
-    jobs = _statuses(redis, _batch(redis, batch_id, key_name))
+def batch_result(batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep, owner: OwnerDep) -> Response:
+    jobs = _statuses(redis, _batch(redis, batch_id, owner))
     buffer = io.BytesIO()
     manifest = []
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
-        for job in jobs:
-            output = None
-            if job["status"] == "succeeded" and store.exists(result_key(job["job_id"], job["formats"][0])):
-                output = f"{PurePath(job['input']).stem}.skinned.{job['formats'][0]}"
-                archive.writestr(output, store.get(result_key(job["job_id"], job["formats"][0])))
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as bundle:
+        for job, output in zip(jobs, _output_names(jobs, store), strict=True):
+            if output is not None:
+                bundle.writestr(output, store.get(result_key(job["job_id"], job["formats"][0])))
             manifest.append(
                 {
                     "input": job["input"],
@@ -161,9 +164,9 @@ def batch_result(
                     "output": output,
                 }
             )
-        archive.writestr("manifest.json", json.dumps(manifest, indent=2))
+        bundle.writestr("manifest.json", json.dumps(manifest, indent=2))
     return Response(
         buffer.getvalue(),
         media_type="application/zip",
-        headers={"Content-Disposition": f'attachment; filename="batch-{batch_id}.zip"'},
+        headers={"Content-Disposition": content_disposition(f"batch-{batch_id}.zip")},
     )

@@ -10,8 +10,9 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from starlette.datastructures import UploadFile
 
 from service import queue
-from service.deps import AUTHENTICATED, ClientDep, KeyNameDep, RedisDep, SettingsDep, StoreDep
+from service.deps import AUTHENTICATED, ClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
+from service.filenames import clean_upload_name, content_disposition
 from service.limits import check_rate
 from service.storage import result_key
 from service.submit import create_job, describe, idempotent, parse_params
@@ -21,10 +22,10 @@ EVENT_POLL_S = 0.5
 MEDIA_TYPES = {"glb": "model/gltf-binary", "smd": "text/plain", "json": "application/json"}
 
 
-def _record(redis: RedisDep, job_id: str, key_name: str | None) -> dict:
+def _record(redis: RedisDep, job_id: str, owner: str | None) -> dict:
     """The job's record, if the caller may see it: a job made with a key is only that key's."""
     record = queue.load_record(redis, job_id)
-    if record is None or record.get("owner") not in (None, key_name):
+    if record is None or record.get("owner") not in (None, owner):
         raise NotFound(f"no job with id {job_id!r}")  # the same answer, so ids of others' jobs stay unknown
     return record
 
@@ -70,7 +71,7 @@ async def submit(
     store: StoreDep,
     settings: SettingsDep,
     client: ClientDep,
-    key_name: KeyNameDep,
+    owner: OwnerDep,
     idempotency_key: Annotated[str | None, Header()] = None,
     filename: Annotated[str | None, Query(description="name of a raw-body upload, e.g. knight.glb")] = None,
     params_query: Annotated[str | None, Query(alias="params", description="SkinParams as JSON (raw uploads)")] = None,
@@ -88,9 +89,9 @@ async def submit(
             raise BadRequest(f"unknown form fields: {', '.join(sorted(unknown))} (expected mesh, skeleton, params)")
         if not isinstance(mesh, UploadFile):
             raise BadRequest("the form has no 'mesh' file")
-        mesh_file = (PurePath(mesh.filename or "upload").name, await mesh.read())
+        mesh_file = (clean_upload_name(mesh.filename, "upload"), await mesh.read())
         skeleton_file = (
-            (PurePath(skeleton.filename or "skeleton").name, await skeleton.read())
+            (clean_upload_name(skeleton.filename, "skeleton"), await skeleton.read())
             if isinstance(skeleton, UploadFile)
             else None
         )
@@ -98,23 +99,21 @@ async def submit(
     else:
         if not filename:
             raise BadRequest("send multipart/form-data with a 'mesh' file, or a raw body with ?filename=NAME")
-        mesh_file, skeleton_file = (PurePath(filename).name, await request.body()), None
+        mesh_file, skeleton_file = (clean_upload_name(filename, "upload"), await request.body()), None
         params = parse_params(params_query)
-    record = await asyncio.to_thread(
-        create_job, redis, store, settings, mesh_file, skeleton_file, params, owner=key_name
-    )
+    record = await asyncio.to_thread(create_job, redis, store, settings, mesh_file, skeleton_file, params, owner=owner)
     idempotent(redis, client, idempotency_key, record["id"])
     return _accepted(record)
 
 
 @router.get("/{job_id}", response_model=queue.JobView, summary="Status, progress and report of a job")
-def get_job(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> queue.JobView:
-    return queue.view(redis, _record(redis, job_id, key_name))
+def get_job(job_id: str, redis: RedisDep, owner: OwnerDep) -> queue.JobView:
+    return queue.view(redis, _record(redis, job_id, owner))
 
 
 @router.get("/{job_id}/events", summary="Server-Sent Events with status and progress until the job ends")
-async def events(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> StreamingResponse:
-    record = _record(redis, job_id, key_name)
+async def events(job_id: str, redis: RedisDep, owner: OwnerDep) -> StreamingResponse:
+    record = _record(redis, job_id, owner)
 
     async def stream():
         last = None
@@ -137,10 +136,10 @@ def result(
     redis: RedisDep,
     store: StoreDep,
     settings: SettingsDep,
-    key_name: KeyNameDep,
+    owner: OwnerDep,
     format: Annotated[str | None, Query(pattern="^(glb|smd|json)$")] = None,
 ) -> Response:
-    record = _record(redis, job_id, key_name)
+    record = _record(redis, job_id, owner)
     view = queue.view(redis, record)
     if view.error and view.error.code == "expired":
         raise Gone(view.error.message)
@@ -158,14 +157,14 @@ def result(
     return Response(
         store.get(result_key(job_id, fmt)),
         media_type=MEDIA_TYPES[fmt],
-        headers={"Content-Disposition": f'attachment; filename="{stem}.skinned.{fmt}"'},
+        headers={"Content-Disposition": content_disposition(f"{stem}.skinned.{fmt}")},
     )
 
 
 @router.delete("/{job_id}", response_model=queue.JobView, summary="Cancel a queued or running job")
-def delete(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> queue.JobView:
-    record = _record(redis, job_id, key_name)
+def delete(job_id: str, redis: RedisDep, owner: OwnerDep) -> queue.JobView:
+    record = _record(redis, job_id, owner)
     if queue.view(redis, record).status in ("succeeded", "failed", "canceled"):
         return queue.view(redis, record)
     queue.cancel(redis, record)
-    return queue.view(redis, _record(redis, job_id, key_name))
+    return queue.view(redis, _record(redis, job_id, owner))

@@ -1,0 +1,111 @@
+"""Reading an uploaded .zip of assets with bounded memory: every entry is decompressed in chunks
+and refused the moment it passes a cap, whatever sizes the archive declares.
+
+This is blocking CPU work (inflate); routes call it through `asyncio.to_thread`.
+"""
+
+import io
+import zipfile
+import zlib
+from dataclasses import dataclass
+
+from service.errors import BadRequest, TooLarge
+from service.filenames import clean_upload_name
+
+MAX_ZIP_ENTRIES = 1000
+CHUNK_BYTES = 1 << 20
+"""Bytes inflated per read; also the most one read can overshoot a cap by."""
+MAX_RATIO = 100
+"""Largest expanded/compressed size ratio of one entry (meshes deflate 2-10x; zeros ~1000x)."""
+RATIO_FREE_BYTES = 1 << 20
+"""Entries expanding to less than this many bytes are not held to MAX_RATIO (tiny files compress oddly)."""
+
+
+@dataclass(frozen=True)
+class ZipCaps:
+    """Expanded-size caps for one archive, in bytes."""
+
+    entry_bytes: int
+    total_bytes: int
+
+
+def caps_for_upload(max_upload_bytes: int) -> ZipCaps:
+    """An entry may be as large as a single upload; the whole archive expands to at most four."""
+    return ZipCaps(entry_bytes=max_upload_bytes, total_bytes=4 * max_upload_bytes)
+
+
+def _mib(size: int) -> str:
+    return f"{size / 2**20:g} MiB"
+
+
+def _read_entry(archive: zipfile.ZipFile, info: zipfile.ZipInfo, caps: ZipCaps, expanded_before: int) -> bytes:
+    """One entry's bytes, inflated chunk by chunk and stopped at the first cap it passes.
+
+    `expanded_before` is what the entries before it expanded to, in bytes.
+    """
+    chunks, size = [], 0
+    with archive.open(info) as stream:
+        while chunk := stream.read(CHUNK_BYTES):
+            size += len(chunk)
+            if size > caps.entry_bytes:
+                raise TooLarge(
+                    f"zip entry {info.filename!r} expands past the {_mib(caps.entry_bytes)} cap for one file"
+                )
+            if expanded_before + size > caps.total_bytes:
+                raise TooLarge(
+                    f"zip entry {info.filename!r} takes the archive past the {_mib(caps.total_bytes)} cap "
+                    "for all its files expanded"
+                )
+            if size > RATIO_FREE_BYTES and size > MAX_RATIO * max(info.compress_size, 1):
+                raise TooLarge(
+                    f"zip entry {info.filename!r} expands more than {MAX_RATIO}x its compressed size "
+                    f"({info.compress_size} bytes): refused as a zip bomb"
+                )
+            chunks.append(chunk)
+    return b"".join(chunks)
+
+
+def _asset_entries(archive: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
+    """The entries that are files, without folders and hidden files (macOS `._x`, `.DS_Store`)."""
+    entries = [
+        info
+        for info in archive.infolist()
+        if not info.is_dir() and not info.filename.replace("\\", "/").rsplit("/", 1)[-1].startswith(".")
+    ]
+    if len(entries) > MAX_ZIP_ENTRIES:
+        raise BadRequest(f"the .zip holds {len(entries)} files; at most {MAX_ZIP_ENTRIES}")
+    return entries
+
+
+def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
+    """The files of a .zip as (clean name, bytes), refusing bombs and unreadable entries.
+
+    Parameters
+    ----------
+    data : bytes
+        The uploaded archive.
+    caps : ZipCaps
+        Per-entry and whole-archive limits on expanded size, in bytes.
+
+    Returns
+    -------
+    list of (str, bytes)
+        One pair per file entry, in archive order.
+    """
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(data))
+    except zipfile.BadZipFile as exc:
+        raise BadRequest(f"the .zip cannot be read: {exc}") from exc
+    with archive:
+        entries = _asset_entries(archive)
+        files, total = [], 0
+        for info in entries:
+            try:
+                content = _read_entry(archive, info, caps, total)
+            except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
+                raise BadRequest(f"zip entry {info.filename!r} is corrupt: {exc}") from exc
+            except (RuntimeError, NotImplementedError) as exc:  # encrypted, or a compression zipfile lacks
+                raise BadRequest(f"zip entry {info.filename!r} cannot be read: {exc}") from exc
+            total += len(content)
+            files.append((clean_upload_name(info.filename, "upload"), content))
+    return files

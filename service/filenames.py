@@ -1,0 +1,82 @@
+"""Names of uploaded files: cleaned once where they enter, quoted safely where they leave.
+
+An upload's name comes from the client (a multipart filename, `?filename=`, a zip entry) and
+later goes back out in a Content-Disposition header and as a name inside a result zip, so it
+may hold anything: non-Latin-1 letters, quotes, CR/LF, path parts, a megabyte of text.
+"""
+
+import unicodedata
+from pathlib import PurePosixPath
+from urllib.parse import quote
+
+MAX_NAME_BYTES = 255
+"""Longest cleaned name, in UTF-8 bytes (the common file-system limit)."""
+MAX_SUFFIX_CHARS = 16
+"""A longer "extension" is not one: it is cut with the stem rather than kept whole."""
+UNSAFE_CATEGORIES = ("Cc", "Cf", "Cs", "Co", "Cn", "Zl", "Zp")
+"""Unicode categories dropped from names: controls, format marks, surrogates, unassigned, line breaks."""
+HEADER_UNSAFE = '"\\'
+"""Characters a quoted-string header parameter would need escaped; the ASCII fallback drops them."""
+
+
+def _truncate(name: str, max_bytes: int) -> str:
+    """`name` cut to `max_bytes` of UTF-8 on a character boundary."""
+    return name.encode()[:max_bytes].decode(errors="ignore")
+
+
+def clean_upload_name(raw: str | None, fallback: str) -> str:
+    """The name an upload is known by: its last path part, without controls, at most 255 bytes.
+
+    Parameters
+    ----------
+    raw : str or None
+        The name the client sent (any path, any characters).
+    fallback : str
+        The name to use when nothing is left of `raw` (e.g. "upload").
+
+    Returns
+    -------
+    str
+        NFC-normalised, without control or line-break characters, without directories (either
+        slash) or leading dots and spaces, its extension kept when it must be shortened.
+    """
+    text = unicodedata.normalize("NFC", raw or "")
+    text = "".join(c for c in text if unicodedata.category(c) not in UNSAFE_CATEGORIES)
+    name = text.replace("\\", "/").rsplit("/", 1)[-1].strip().lstrip(". ")
+    if not name:
+        return fallback
+    if len(name.encode()) <= MAX_NAME_BYTES:
+        return name
+    path = PurePosixPath(name)
+    suffix = path.suffix if len(path.suffix) <= MAX_SUFFIX_CHARS else ""
+    stem = name[: len(name) - len(suffix)]
+    return _truncate(stem, MAX_NAME_BYTES - len(suffix.encode())) + suffix
+
+
+def ascii_fallback(name: str) -> str:
+    """`name` with every character outside printable ASCII, and quotes and backslashes, as "_"."""
+    return "".join(c if " " <= c <= "~" and c not in HEADER_UNSAFE else "_" for c in name)
+
+
+def content_disposition(name: str) -> str:
+    """An RFC 6266 `attachment` header value for downloading a file called `name`.
+
+    Old clients read the ASCII `filename="..."`; every current browser and HTTP library reads
+    `filename*=UTF-8''...` (RFC 8187 percent-encoding), which carries the name exactly.
+    """
+    return f"attachment; filename=\"{ascii_fallback(name)}\"; filename*=UTF-8''{quote(name, safe='')}"
+
+
+def unique_names(names: list[str]) -> list[str]:
+    """`names` with repeats made distinct ("a.glb", "a-2.glb", ...), for entries of one zip."""
+    seen: set[str] = set()
+    out = []
+    for name in names:
+        path = PurePosixPath(name)
+        candidate, n = name, 1
+        while candidate in seen:
+            n += 1
+            candidate = f"{path.stem}-{n}{path.suffix}"
+        seen.add(candidate)
+        out.append(candidate)
+    return out
