@@ -1,0 +1,95 @@
+"""Submission throughput under concurrent clients: `python -m bench.concurrency [--clients N]`.
+
+Starts `heatskin serve` on its embedded defaults with no workers (so only the API is measured)
+in a temporary data dir, on loopback, then sends N tiny uploads (SimpleSkin.glb, 2 KB) at once,
+each with distinct params so the content cache cannot answer, and prints how long each took to
+be answered and the requests per second over the whole burst.
+"""
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from bench.models import model_paths
+
+PORT = 18790
+BASE = f"http://127.0.0.1:{PORT}"
+READY_TIMEOUT_S = 60
+REQUEST_TIMEOUT_S = 120
+
+
+async def _submit(client: httpx.AsyncClient, data: bytes, index: int) -> tuple[float, int]:
+    """One upload; returns (seconds until answered, HTTP status)."""
+    params = json.dumps({"resolution": 64, "min_weight": 0.01 + index * 1e-5})
+    start = time.perf_counter()
+    answer = await client.post("/v1/jobs", files={"mesh": ("simple.glb", data)}, data={"params": params})
+    return time.perf_counter() - start, answer.status_code
+
+
+async def burst(clients: int, data: bytes) -> dict:
+    """Send `clients` uploads at once; returns latency figures and requests/s."""
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    async with httpx.AsyncClient(base_url=BASE, timeout=REQUEST_TIMEOUT_S, limits=limits) as client:
+        start = time.perf_counter()
+        answers = await asyncio.gather(*(_submit(client, data, i) for i in range(clients)))
+        elapsed = time.perf_counter() - start
+    seconds = [s for s, _ in answers]
+    return {
+        "clients": clients,
+        "statuses": sorted({status for _, status in answers}),
+        "median_s": statistics.median(seconds),
+        "max_s": max(seconds),
+        "total_s": elapsed,
+        "requests_per_s": clients / elapsed,
+    }
+
+
+def _wait_ready(process: subprocess.Popen) -> None:
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while time.monotonic() < deadline and process.poll() is None:
+        try:
+            if httpx.get(f"{BASE}/healthz").status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit("heatskin serve did not come up")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--clients", type=int, default=200)
+    args = parser.parse_args()
+    data = next(p for p in model_paths() if p.stem == "SimpleSkin").read_bytes()
+    with tempfile.TemporaryDirectory() as data_dir:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")}
+        env |= {"HEATSKIN_DATA_DIR": data_dir, "HEATSKIN_RATE_LIMIT_PER_MINUTE": "1000000"}
+        command = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(PORT)]
+        server = subprocess.Popen([*command, "--workers", "0"], env=env)
+        try:
+            _wait_ready(server)
+            asyncio.run(burst(8, data))  # warm imports and connections before measuring
+            result = asyncio.run(burst(args.clients, data))
+        finally:
+            server.send_signal(signal.SIGINT)
+            server.wait(timeout=60)
+    print(
+        f"{result['clients']} concurrent submissions: median {result['median_s']:.2f} s, "
+        f"max {result['max_s']:.2f} s, {result['requests_per_s']:.1f} requests/s, statuses {result['statuses']}"
+    )
+    Path("bench/results").mkdir(parents=True, exist_ok=True)
+    Path("bench/results/concurrency.json").write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
