@@ -1,9 +1,10 @@
-"""Submission throughput under concurrent clients: `python -m bench.concurrency [--clients N]`.
+"""Submission throughput under concurrent clients: `python -m bench.concurrency [--clients N] [--workers W]`.
 
-Starts `heatskin serve` on its embedded defaults with no workers (so only the API is measured)
-in a temporary data dir, on loopback, then sends N tiny uploads (SimpleSkin.glb, 2 KB) at once,
+Starts `heatskin serve` on its embedded defaults, with no workers unless asked (so only the API
+is measured), in a temporary data dir, on loopback, then sends N tiny uploads (SimpleSkin.glb, 2 KB) at once,
 each with distinct params so the content cache cannot answer, and prints how long each took to
-be answered and the requests per second over the whole burst.
+be answered, the requests per second over the whole burst, and the API process's CPU time per
+request (the client shares the machine, so requests/s also moves with the client's own cost).
 """
 
 import argparse
@@ -54,6 +55,12 @@ async def burst(clients: int, data: bytes) -> dict:
     }
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of process `pid` so far (Linux /proc), in seconds."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _wait_ready(process: subprocess.Popen) -> None:
     deadline = time.monotonic() + READY_TIMEOUT_S
     while time.monotonic() < deadline and process.poll() is None:
@@ -69,23 +76,27 @@ def _wait_ready(process: subprocess.Popen) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=200)
+    parser.add_argument("--workers", type=int, default=0, help="workers running the jobs meanwhile (default none)")
     args = parser.parse_args()
     data = next(p for p in model_paths() if p.stem == "SimpleSkin").read_bytes()
     with tempfile.TemporaryDirectory() as data_dir:
         env = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")}
         env |= {"HEATSKIN_DATA_DIR": data_dir, "HEATSKIN_RATE_LIMIT_PER_MINUTE": "1000000"}
         command = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(PORT)]
-        server = subprocess.Popen([*command, "--workers", "0"], env=env)
+        server = subprocess.Popen([*command, "--workers", str(args.workers)], env=env)
         try:
             _wait_ready(server)
             asyncio.run(burst(8, data))  # warm imports and connections before measuring
+            cpu_before = cpu_seconds(server.pid)
             result = asyncio.run(burst(args.clients, data))
+            result["server_cpu_ms_per_request"] = 1000 * (cpu_seconds(server.pid) - cpu_before) / args.clients
         finally:
             server.send_signal(signal.SIGINT)
             server.wait(timeout=60)
     print(
         f"{result['clients']} concurrent submissions: median {result['median_s']:.2f} s, "
-        f"max {result['max_s']:.2f} s, {result['requests_per_s']:.1f} requests/s, statuses {result['statuses']}"
+        f"max {result['max_s']:.2f} s, {result['requests_per_s']:.1f} requests/s, "
+        f"API process CPU {result['server_cpu_ms_per_request']:.1f} ms per request, statuses {result['statuses']}"
     )
     Path("bench/results").mkdir(parents=True, exist_ok=True)
     Path("bench/results/concurrency.json").write_text(json.dumps(result, indent=2))

@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 from redis import Redis
+from redis.client import Pipeline
 from rq import Queue, Retry
 from rq.command import send_stop_job_command
 from rq.exceptions import InvalidJobOperation, NoSuchJobError
@@ -80,8 +81,10 @@ def load_record(redis: Redis, job_id: str) -> dict[str, Any] | None:
     return json.loads(raw) if raw else None
 
 
-def enqueue(redis: Redis, settings: Settings, record: dict[str, Any], batch: bool = False) -> None:
-    """Queue the skinning of a stored upload."""
+def enqueue(
+    redis: Redis, settings: Settings, record: dict[str, Any], batch: bool = False, pipeline: Pipeline | None = None
+) -> None:
+    """Queue the skinning of a stored upload (as part of `pipeline`, when given, which the caller executes)."""
     limits = {
         "max_vertices": settings.max_vertices,
         "max_triangles": settings.max_triangles,
@@ -98,6 +101,7 @@ def enqueue(redis: Redis, settings: Settings, record: dict[str, Any], batch: boo
         result_ttl=settings.result_ttl_s + STATUS_GRACE_S,
         failure_ttl=settings.result_ttl_s + STATUS_GRACE_S,
         retry=Retry(max=RETRIES_AFTER_WORKER_DEATH),
+        pipeline=pipeline,
     )
 
 

@@ -92,9 +92,12 @@ def create_job(
     store.put(upload_key(record["id"], "mesh"), mesh[1])
     if skeleton is not None:
         store.put(upload_key(record["id"], "skeleton"), skeleton[1])
-    queue.save_record(redis, record)
-    queue.enqueue(redis, settings, record, batch=batch_id is not None)
-    redis.set(cache_key, record["id"], ex=settings.result_ttl_s)
+    with redis.pipeline() as transaction:  # one round trip, and never a record without its queued job
+        transaction.multi()  # explicitly, as RQ expects of a pipeline it is given
+        queue.save_record(transaction, record)
+        queue.enqueue(redis, settings, record, batch=batch_id is not None, pipeline=transaction)
+        transaction.set(cache_key, record["id"], ex=settings.result_ttl_s)
+        transaction.execute()
     return record
 
 
