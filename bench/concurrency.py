@@ -37,12 +37,12 @@ async def _submit(client: httpx.AsyncClient, data: bytes, index: int) -> tuple[f
     return time.perf_counter() - start, answer.status_code
 
 
-async def burst(clients: int, data: bytes) -> dict:
-    """Send `clients` uploads at once; returns latency figures and requests/s."""
+async def burst(clients: int, data: bytes, first_index: int = 0) -> dict:
+    """Send `clients` uploads at once (params numbered from `first_index`); returns latency figures and requests/s."""
     limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     async with httpx.AsyncClient(base_url=BASE, timeout=REQUEST_TIMEOUT_S, limits=limits) as client:
         start = time.perf_counter()
-        answers = await asyncio.gather(*(_submit(client, data, i) for i in range(clients)))
+        answers = await asyncio.gather(*(_submit(client, data, first_index + i) for i in range(clients)))
         elapsed = time.perf_counter() - start
     seconds = [s for s, _ in answers]
     return {
@@ -61,6 +61,16 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def measured_burst(server_pid: int, clients: int, data: bytes, first_index: int) -> dict:
+    """`burst`, plus the CPU milliseconds per request spent by the API process and by this client."""
+    pids = {"server": server_pid, "client": os.getpid()}
+    before = {role: cpu_seconds(pid) for role, pid in pids.items()}
+    result = asyncio.run(burst(clients, data, first_index))
+    return result | {
+        f"{role}_cpu_ms_per_request": 1000 * (cpu_seconds(pid) - before[role]) / clients for role, pid in pids.items()
+    }
+
+
 def _wait_ready(process: subprocess.Popen) -> None:
     deadline = time.monotonic() + READY_TIMEOUT_S
     while time.monotonic() < deadline and process.poll() is None:
@@ -77,6 +87,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=200)
     parser.add_argument("--workers", type=int, default=0, help="workers running the jobs meanwhile (default none)")
+    parser.add_argument("--rounds", type=int, default=3, help="bursts to send; the median round is reported")
     args = parser.parse_args()
     data = next(p for p in model_paths() if p.stem == "SimpleSkin").read_bytes()
     with tempfile.TemporaryDirectory() as data_dir:
@@ -86,17 +97,17 @@ def main() -> None:
         server = subprocess.Popen([*command, "--workers", str(args.workers)], env=env)
         try:
             _wait_ready(server)
-            asyncio.run(burst(8, data))  # warm imports and connections before measuring
-            cpu_before = cpu_seconds(server.pid)
-            result = asyncio.run(burst(args.clients, data))
-            result["server_cpu_ms_per_request"] = 1000 * (cpu_seconds(server.pid) - cpu_before) / args.clients
+            asyncio.run(burst(8, data, first_index=-8))  # warm imports and connections before measuring
+            rounds = [measured_burst(server.pid, args.clients, data, i * args.clients) for i in range(args.rounds)]
+            result = sorted(rounds, key=lambda r: r["requests_per_s"])[len(rounds) // 2]
         finally:
             server.send_signal(signal.SIGINT)
             server.wait(timeout=60)
     print(
-        f"{result['clients']} concurrent submissions: median {result['median_s']:.2f} s, "
-        f"max {result['max_s']:.2f} s, {result['requests_per_s']:.1f} requests/s, "
-        f"API process CPU {result['server_cpu_ms_per_request']:.1f} ms per request, statuses {result['statuses']}"
+        f"{result['clients']} concurrent submissions (median of {args.rounds} rounds): "
+        f"median {result['median_s']:.2f} s, max {result['max_s']:.2f} s, {result['requests_per_s']:.1f} requests/s, "
+        f"CPU per request: API process {result['server_cpu_ms_per_request']:.1f} ms, "
+        f"this client {result['client_cpu_ms_per_request']:.1f} ms; statuses {result['statuses']}"
     )
     Path("bench/results").mkdir(parents=True, exist_ok=True)
     Path("bench/results/concurrency.json").write_text(json.dumps(result, indent=2))
