@@ -3,11 +3,13 @@
 import io
 import json
 import os
+import re
 import time
 import zipfile
 from collections.abc import Callable
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Any
+from urllib.parse import unquote
 
 import httpx
 
@@ -32,6 +34,16 @@ def _raise_for_error(response: httpx.Response) -> None:
     except (ValueError, KeyError, TypeError):
         message = response.text[:200] or response.reason_phrase
     raise JobFailed(f"{response.status_code}: {message}")
+
+
+def download_name(disposition: str) -> str:
+    """The file name a Content-Disposition header gives: its exact UTF-8 `filename*` (RFC 8187)
+    when there is one, else the quoted `filename`; only the last path part, never a directory."""
+    exact = re.search(r"filename\*=UTF-8''([^;\s]+)", disposition, re.IGNORECASE)
+    fallback = re.search(r'filename="([^"]*)"', disposition)
+    name = unquote(exact.group(1)) if exact else fallback.group(1) if fallback else ""
+    last_part = PurePath(name.replace("\\", "/")).name
+    return last_part if last_part not in ("", "..") else "result"
 
 
 class Client:
@@ -84,8 +96,7 @@ class Client:
         _raise_for_error(response)
         target = Path(target)
         if target.is_dir():
-            name = response.headers["content-disposition"].split("filename=")[-1].strip('"')
-            target = target / name
+            target = target / download_name(response.headers["content-disposition"])
         target.write_bytes(response.content)
         return target
 

@@ -10,6 +10,7 @@ from urllib.parse import unquote
 import numpy as np
 import pytest
 
+from heatskin.client import download_name
 from service import archive, keys
 from service.errors import BadRequest, TooLarge
 from service.filenames import MAX_NAME_BYTES, clean_upload_name, content_disposition, unique_names
@@ -78,6 +79,17 @@ def test_content_disposition_has_an_ascii_fallback_and_the_exact_utf8_name(name)
     header = content_disposition(name)
     assert header.startswith('attachment; filename="') and "\r" not in header and "\n" not in header
     assert downloaded_name(header) == name
+
+
+@pytest.mark.parametrize("name", ["骑士.skinned.glb", 'a;b "c".glb', "50% x.smd"])
+def test_the_python_client_saves_a_download_under_the_exact_name(name):
+    assert download_name(content_disposition(name)) == name
+    assert download_name('attachment; filename="older.skinned.glb"') == "older.skinned.glb"
+    for hostile in ("../../.bashrc", "..", "/etc/passwd", "a\\..\\b.glb"):
+        assert (
+            "/" not in download_name(content_disposition(hostile))
+            and download_name(content_disposition(hostile)) != ".."
+        )
 
 
 def test_repeated_names_become_distinct():
