@@ -19,6 +19,9 @@ MAX_RATIO = 100
 """Largest expanded/compressed size ratio of one entry (meshes deflate 2-10x; zeros ~1000x)."""
 RATIO_FREE_BYTES = 1 << 20
 """Entries expanding to less than this many bytes are not held to MAX_RATIO (tiny files compress oddly)."""
+COMPRESSIONS = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflated"}
+"""The methods every zip tool writes by default. zipfile inflates these in bounded steps; bzip2 and
+LZMA it decompresses a whole compressed read at once, which a bomb can make gigabytes."""
 
 
 @dataclass(frozen=True)
@@ -38,11 +41,20 @@ def _mib(size: int) -> str:
     return f"{size / 2**20:g} MiB"
 
 
-def _read_entry(archive: zipfile.ZipFile, info: zipfile.ZipInfo, caps: ZipCaps, expanded_before: int) -> bytes:
+def _read_entry(
+    archive: zipfile.ZipFile, info: zipfile.ZipInfo, caps: ZipCaps, expanded_before: int, archive_bytes: int
+) -> bytes:
     """One entry's bytes, inflated chunk by chunk and stopped at the first cap it passes.
 
-    `expanded_before` is what the entries before it expanded to, in bytes.
+    `expanded_before` is what the entries before it expanded to, in bytes; `archive_bytes` the
+    size of the whole archive, which bounds the compressed size an entry may claim.
     """
+    if info.compress_type not in COMPRESSIONS:
+        raise BadRequest(
+            f"zip entry {info.filename!r} uses compression method {info.compress_type}; "
+            f"only {' and '.join(COMPRESSIONS.values())} entries are accepted"
+        )
+    compressed = min(max(info.compress_size, 1), archive_bytes)
     chunks, size = [], 0
     with archive.open(info) as stream:
         while chunk := stream.read(CHUNK_BYTES):
@@ -56,10 +68,10 @@ def _read_entry(archive: zipfile.ZipFile, info: zipfile.ZipInfo, caps: ZipCaps, 
                     f"zip entry {info.filename!r} takes the archive past the {_mib(caps.total_bytes)} cap "
                     "for all its files expanded"
                 )
-            if size > RATIO_FREE_BYTES and size > MAX_RATIO * max(info.compress_size, 1):
+            if size > RATIO_FREE_BYTES and size > MAX_RATIO * compressed:
                 raise TooLarge(
                     f"zip entry {info.filename!r} expands more than {MAX_RATIO}x its compressed size "
-                    f"({info.compress_size} bytes): refused as a zip bomb"
+                    f"({compressed} bytes): refused as a zip bomb"
                 )
             chunks.append(chunk)
     return b"".join(chunks)
@@ -101,7 +113,7 @@ def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
         files, total = [], 0
         for info in entries:
             try:
-                content = _read_entry(archive, info, caps, total)
+                content = _read_entry(archive, info, caps, total, len(data))
             except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
                 raise BadRequest(f"zip entry {info.filename!r} is corrupt: {exc}") from exc
             except (RuntimeError, NotImplementedError) as exc:  # encrypted, or a compression zipfile lacks

@@ -22,9 +22,9 @@ from worker.local import skin_files
 from worker.params import SkinParams
 
 
-def zip_of(entries: dict[str, bytes]) -> bytes:
+def zip_of(entries: dict[str, bytes], compression: int = zipfile.ZIP_DEFLATED) -> bytes:
     buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as z:
+    with zipfile.ZipFile(buffer, "w", compression) as z:
         for name, data in entries.items():
             z.writestr(name, data)
     return buffer.getvalue()
@@ -175,6 +175,10 @@ def test_read_zip_stops_at_the_ratio_cap_and_names_unreadable_entries():
     lying[lying.rindex(b"PK\x01\x02") + 24 : lying.rindex(b"PK\x01\x02") + 28] = (100).to_bytes(4, "little")
     with pytest.raises(BadRequest, match=r"'m\.obj'"):  # a declared size of 100 bytes is not believed either
         archive.read_zip(bytes(lying), caps)
+    for method in (zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA):  # zipfile would expand a whole read of these at once
+        with pytest.raises(BadRequest, match=r"'b\.glb' uses compression method \d+; only stored and deflated"):
+            archive.read_zip(zip_of({"b.glb": bytes(2**20)}, method), caps)
+    assert archive.read_zip(zip_of({"s.obj": b"v 0 0 0\n"}, zipfile.ZIP_STORED), caps) == [("s.obj", b"v 0 0 0\n")]
 
 
 def test_each_key_is_its_own_owner_and_the_cache_answers_only_its_owner(redis_url, tmp_path, shared_models):  # noqa: F811
