@@ -5,6 +5,7 @@ This is blocking CPU work (inflate); routes call it through `asyncio.to_thread`.
 """
 
 import io
+import struct
 import zipfile
 import zlib
 from dataclasses import dataclass
@@ -22,6 +23,21 @@ RATIO_FREE_BYTES = 1 << 20
 COMPRESSIONS = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflated"}
 """The methods every zip tool writes by default. zipfile inflates these in bounded steps; bzip2 and
 LZMA it decompresses a whole compressed read at once, which a bomb can make gigabytes."""
+
+MALFORMED = (
+    zipfile.BadZipFile,
+    zipfile.LargeZipFile,
+    zlib.error,
+    struct.error,
+    EOFError,
+    OSError,
+    ValueError,  # also UnicodeDecodeError for a name flagged UTF-8 that is not
+    IndexError,
+    OverflowError,
+    NotImplementedError,  # a zip version or compression zipfile lacks
+    RuntimeError,  # encrypted
+)
+"""What zipfile raises on damaged archives (each seen in mutation runs of a real zip)."""
 
 
 @dataclass(frozen=True)
@@ -79,11 +95,8 @@ def _read_entry(
 
 def _asset_entries(archive: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
     """The entries that are files, without folders and hidden files (macOS `._x`, `.DS_Store`)."""
-    entries = [
-        info
-        for info in archive.infolist()
-        if not info.is_dir() and not info.filename.replace("\\", "/").rsplit("/", 1)[-1].startswith(".")
-    ]
+    base_names = [info.filename.replace("\\", "/").rsplit("/", 1)[-1] for info in archive.infolist()]
+    entries = [info for info, base in zip(archive.infolist(), base_names, strict=True) if base[:1] not in ("", ".")]
     if len(entries) > MAX_ZIP_ENTRIES:
         raise BadRequest(f"the .zip holds {len(entries)} files; at most {MAX_ZIP_ENTRIES}")
     return entries
@@ -106,7 +119,7 @@ def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
     """
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
-    except zipfile.BadZipFile as exc:
+    except MALFORMED as exc:
         raise BadRequest(f"the .zip cannot be read: {exc}") from exc
     with archive:
         entries = _asset_entries(archive)
@@ -114,9 +127,7 @@ def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
         for info in entries:
             try:
                 content = _read_entry(archive, info, caps, total, len(data))
-            except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
-                raise BadRequest(f"zip entry {info.filename!r} is corrupt: {exc}") from exc
-            except (RuntimeError, NotImplementedError) as exc:  # encrypted, or a compression zipfile lacks
+            except MALFORMED as exc:
                 raise BadRequest(f"zip entry {info.filename!r} cannot be read: {exc}") from exc
             total += len(content)
             files.append((clean_upload_name(info.filename, "upload"), content))

@@ -1,8 +1,10 @@
 """Hostile uploads over real requests: file names, zip bombs, keys that must not share jobs,
 and plain meshes that need trimesh's optional imports."""
 
+import contextlib
 import io
 import json
+import random
 import re
 import zipfile
 from urllib.parse import unquote
@@ -179,6 +181,29 @@ def test_read_zip_stops_at_the_ratio_cap_and_names_unreadable_entries():
         with pytest.raises(BadRequest, match=r"'b\.glb' uses compression method \d+; only stored and deflated"):
             archive.read_zip(zip_of({"b.glb": bytes(2**20)}, method), caps)
     assert archive.read_zip(zip_of({"s.obj": b"v 0 0 0\n"}, zipfile.ZIP_STORED), caps) == [("s.obj", b"v 0 0 0\n")]
+
+
+def mutated(seed: bytes, rng: random.Random) -> bytes:
+    """`seed` with a few bytes overwritten, cut out, or widened to extreme 32-bit values."""
+    data = bytearray(seed)
+    for _ in range(rng.randint(1, 8)):
+        at, choice = rng.randrange(len(data)), rng.random()
+        if choice < 0.6:
+            data[at] = rng.randrange(256)
+        elif choice < 0.8:
+            data[at : at + 4] = rng.choice([b"\xff\xff\xff\xff", bytes(4), b"\xff\xff\xff\x7f", b"\x00\x00\x00\x80"])
+        else:
+            del data[at : at + rng.randint(1, 50)]
+    return bytes(data)
+
+
+def test_damaged_zips_are_always_a_4xx_error(shared_models):
+    seed = zip_of({"a/骑士.glb": shared_model(shared_models, "SimpleSkin").read_bytes(), "b.obj": b"v 0 0 0\n" * 300})
+    caps = archive.ZipCaps(entry_bytes=2**20, total_bytes=4 * 2**20)
+    rng = random.Random(10)
+    for _ in range(3000):
+        with contextlib.suppress(BadRequest, TooLarge):
+            archive.read_zip(mutated(seed, rng), caps)
 
 
 def test_each_key_is_its_own_owner_and_the_cache_answers_only_its_owner(redis_url, tmp_path, shared_models):  # noqa: F811
