@@ -14,6 +14,9 @@ from service.errors import BadRequest, TooLarge
 from service.filenames import clean_upload_name
 
 MAX_ZIP_ENTRIES = 1000
+MAX_DIRECTORY_BYTES = MAX_ZIP_ENTRIES * 1024
+"""Largest central directory read, in bytes: zipfile builds an object for every entry in it before
+any can be counted, and a 64 MiB upload can list a million empty entries (seconds, 400+ MiB)."""
 CHUNK_BYTES = 1 << 20
 """Bytes inflated per read; also the most one read can overshoot a cap by."""
 MAX_RATIO = 100
@@ -93,6 +96,20 @@ def _read_entry(
     return b"".join(chunks)
 
 
+def _check_directory(data: bytes) -> None:
+    """Refuse an archive whose central directory is too long, before zipfile parses it."""
+    # zipfile's own lookup of the end record (zip64 included), so these are the sizes it will trust
+    end = zipfile._EndRecData(io.BytesIO(data))
+    if end is None:
+        raise BadRequest("the .zip cannot be read: it has no end of central directory record")
+    entries, directory_bytes = end[zipfile._ECD_ENTRIES_TOTAL], end[zipfile._ECD_SIZE]
+    if entries > MAX_ZIP_ENTRIES or directory_bytes > MAX_DIRECTORY_BYTES:
+        raise BadRequest(
+            f"the .zip lists {entries} entries in a {directory_bytes}-byte directory; "
+            f"at most {MAX_ZIP_ENTRIES} entries and {MAX_DIRECTORY_BYTES // 1024} KiB of directory are read"
+        )
+
+
 def _asset_entries(archive: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
     """The entries that are files, without folders and hidden files (macOS `._x`, `.DS_Store`)."""
     base_names = [info.filename.replace("\\", "/").rsplit("/", 1)[-1] for info in archive.infolist()]
@@ -118,6 +135,7 @@ def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
         One pair per file entry, in archive order.
     """
     try:
+        _check_directory(data)
         archive = zipfile.ZipFile(io.BytesIO(data))
     except MALFORMED as exc:
         raise BadRequest(f"the .zip cannot be read: {exc}") from exc

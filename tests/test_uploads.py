@@ -183,6 +183,17 @@ def test_read_zip_stops_at_the_ratio_cap_and_names_unreadable_entries():
     assert archive.read_zip(zip_of({"s.obj": b"v 0 0 0\n"}, zipfile.ZIP_STORED), caps) == [("s.obj", b"v 0 0 0\n")]
 
 
+def test_a_zip_listing_too_many_entries_is_refused_before_they_are_parsed():
+    caps = archive.ZipCaps(entry_bytes=2**20, total_bytes=4 * 2**20)
+    with pytest.raises(BadRequest, match=r"lists 1001 entries .* at most 1000 entries"):
+        archive.read_zip(zip_of({f"{i}.obj": b"" for i in range(1001)}), caps)
+    many = bytearray(zip_of({f"{i:05}-{'x' * 40}.obj": b"" for i in range(12_000)}))
+    end = many.rindex(b"PK\x05\x06")
+    many[end + 8 : end + 12] = (5).to_bytes(2, "little") * 2  # claims 5 entries; the directory says otherwise
+    with pytest.raises(BadRequest, match=r"lists 5 entries in a \d+-byte directory"):
+        archive.read_zip(bytes(many), caps)
+
+
 def mutated(seed: bytes, rng: random.Random) -> bytes:
     """`seed` with a few bytes overwritten, cut out, or widened to extreme 32-bit values."""
     data = bytearray(seed)
