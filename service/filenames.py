@@ -68,15 +68,19 @@ def content_disposition(name: str) -> str:
 
 
 def unique_names(names: list[str]) -> list[str]:
-    """`names` with repeats made distinct ("a.glb", "a-2.glb", ...), for entries of one zip."""
+    """`names` with repeats made distinct ("a.glb", "a-2.glb", ...), for entries of one zip.
+
+    Names differing only in case count as repeats: they would overwrite each other when the zip
+    is extracted on Windows or macOS.
+    """
     seen: set[str] = set()
     out = []
     for name in names:
         path = PurePosixPath(name)
         candidate, n = name, 1
-        while candidate in seen:
+        while candidate.casefold() in seen:
             n += 1
             candidate = f"{path.stem}-{n}{path.suffix}"
-        seen.add(candidate)
+        seen.add(candidate.casefold())
         out.append(candidate)
     return out

@@ -97,6 +97,13 @@ def test_the_python_client_saves_a_download_under_the_exact_name(name):
 def test_repeated_names_become_distinct():
     assert unique_names(["a.glb", "a.glb", "b.glb", "a.glb"]) == ["a.glb", "a-2.glb", "b.glb", "a-3.glb"]
     assert unique_names(["x", "x"]) == ["x", "x-2"]
+    assert unique_names(["Knight.glb", "knight.GLB", "a-2.glb", "a.glb", "a.glb"]) == [
+        "Knight.glb",
+        "knight-2.GLB",
+        "a-2.glb",
+        "a.glb",
+        "a-3.glb",
+    ]
 
 
 def test_names_that_broke_downloads_get_rfc_6266_headers(redis_url, tmp_path, shared_models):  # noqa: F811
