@@ -18,7 +18,7 @@ from service.deps import KeyedClientDep, OwnerDep, RedisDep, SettingsDep, StoreD
 from service.errors import BadRequest, NotFound
 from service.filenames import clean_upload_name, content_disposition, unique_names
 from service.limits import check_rate
-from service.storage import result_key
+from service.storage import BlobStore, result_key
 from service.submit import create_job, parse_params
 from worker import formats
 from worker.errors import HeatskinError
@@ -132,7 +132,7 @@ def get_batch(batch_id: str, redis: RedisDep, client: KeyedClientDep, owner: Own
     return {"id": batch_id, "counts": dict(Counter(j["status"] for j in jobs)), "jobs": jobs}
 
 
-def _output_names(jobs: list[dict], store: StoreDep) -> list[str | None]:
+def _output_names(jobs: list[dict], store: BlobStore) -> list[str | None]:
     """The name in the result zip of each job's result (None where there is none), all distinct."""
     present = [
         job["status"] == "succeeded" and store.exists(result_key(job["job_id"], job["formats"][0])) for job in jobs
