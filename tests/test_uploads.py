@@ -87,11 +87,8 @@ def test_content_disposition_has_an_ascii_fallback_and_the_exact_utf8_name(name)
 def test_the_python_client_saves_a_download_under_the_exact_name(name):
     assert download_name(content_disposition(name)) == name
     assert download_name('attachment; filename="older.skinned.glb"') == "older.skinned.glb"
-    for hostile in ("../../.bashrc", "..", "/etc/passwd", "a\\..\\b.glb"):
-        assert (
-            "/" not in download_name(content_disposition(hostile))
-            and download_name(content_disposition(hostile)) != ".."
-        )
+    hostile = ("../../.bashrc", "..", "/etc/passwd", "a\\..\\b.glb")
+    assert [download_name(content_disposition(name)) for name in hostile] == [".bashrc", "result", "passwd", "b.glb"]
 
 
 def test_repeated_names_become_distinct():
@@ -122,14 +119,13 @@ def test_names_that_broke_downloads_get_rfc_6266_headers(redis_url, tmp_path, sh
         expected = {
             first.json()["id"]: "骑士.skinned.glb",
             raw.json()["id"]: 'evilSet-Cookie: x=1 "q".skinned.glb',
-            long_name.json()["id"]: None,
+            long_name.json()["id"]: "l" * (MAX_NAME_BYTES - len(".glb")) + ".skinned.glb",
         }
         for job_id, name in expected.items():
             assert wait(client, job_id)["status"] == "succeeded"
             download = client.get(f"/v1/jobs/{job_id}/result")
             assert download.status_code == 200 and download.content[:4] == b"glTF"
-            served = downloaded_name(download.headers["content-disposition"])
-            assert served == name if name else served.endswith(".skinned.glb") and len(served.encode()) < 300
+            assert downloaded_name(download.headers["content-disposition"]) == name
             assert client.get(f"/v1/jobs/{job_id}/result").status_code == 200  # not only the first time
 
 
