@@ -85,13 +85,7 @@ def enqueue(
     redis: Redis, settings: Settings, record: dict[str, Any], batch: bool = False, pipeline: Pipeline | None = None
 ) -> None:
     """Queue the skinning of a stored upload (as part of `pipeline`, when given, which the caller executes)."""
-    limits = {
-        "max_vertices": settings.max_vertices,
-        "max_triangles": settings.max_triangles,
-        "max_joints": settings.max_joints,
-        "max_resolution": settings.max_resolution,
-        "max_job_memory_mb": settings.max_job_memory_mb,
-    }
+    limits = settings.limits.model_dump()
     queue = queues(redis)[1 if batch else 0]
     queue.enqueue(
         "worker.jobs.run_job",

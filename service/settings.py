@@ -5,6 +5,7 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from worker.limits import Limits
 from worker.params import MAX_RESOLUTION
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
@@ -46,6 +47,17 @@ class Settings(BaseSettings):
             if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest.lower()):
                 raise ValueError("api_key_hashes must be SHA-256 hex digests (64 hex characters), not keys")
         return [d.lower() for d in value]
+
+    @property
+    def limits(self) -> Limits:
+        """The caps one job may reach, as the engine checks them."""
+        return Limits(
+            max_vertices=self.max_vertices,
+            max_triangles=self.max_triangles,
+            max_joints=self.max_joints,
+            max_resolution=self.max_resolution,
+            max_job_memory_mb=self.max_job_memory_mb,
+        )
 
     @property
     def max_upload_bytes(self) -> int:

@@ -57,9 +57,9 @@ def create_job(
     cache answers an owner only with its own results: otherwise a hit would tell one key that
     another had already processed that exact file.
     """
-    formats.check_upload(*mesh, role="mesh")
+    formats.check_upload(*mesh, role="mesh", limits=settings.limits)
     if skeleton is not None:
-        formats.check_upload(*skeleton, role="skeleton")
+        formats.check_upload(*skeleton, role="skeleton", limits=settings.limits)
     if params.resolution > settings.max_resolution:
         raise Unprocessable(
             f"params.resolution: at most {settings.max_resolution} on this service, got {params.resolution}"

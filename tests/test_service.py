@@ -323,14 +323,21 @@ def test_jobs_and_batches_made_with_a_key_are_that_keys_alone(redis_url, tmp_pat
         assert client.get(f"/v1/batches/{batch}/result", headers=other).status_code == 404
 
 
-def test_caps_fail_the_job_in_the_worker_with_a_clear_message(redis_url, tmp_path, shared_models):
+def test_caps_refuse_a_gltf_at_upload_and_fail_other_meshes_in_the_worker(redis_url, tmp_path, shared_models):
     with service(redis_url, tmp_path, max_vertices=100) as client:
-        job = client.post(
+        answer = client.post(
             "/v1/jobs", files={"mesh": ("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())}
-        ).json()
-        failed = wait(client, job["id"])
+        )
+        assert answer.status_code == 413 and answer.json()["error"]["code"] == "limit_exceeded"
+        assert "3,273 vertices" in answer.json()["error"]["message"] and "at most 100" in answer.text
+        meshes, skel = synthetic.two_legged_figure()
+        files = {
+            "mesh": ("fig.obj", meshes[0].export(file_type="obj").encode()),
+            "skeleton": ("fig.json", json.dumps(synthetic.skeleton_json(skel)).encode()),
+        }
+        failed = wait(client, client.post("/v1/jobs", files=files).json()["id"])
         assert failed["status"] == "failed" and failed["error"]["code"] == "limit_exceeded"
-        assert "3,273 vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
+        assert "vertices" in failed["error"]["message"] and "at most 100" in failed["error"]["message"]
 
 
 def test_a_job_too_big_for_memory_fails_at_once_naming_a_resolution_that_fits(redis_url, tmp_path, shared_models):
