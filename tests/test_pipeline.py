@@ -177,6 +177,21 @@ def test_a_root_just_below_the_body_that_carries_it_is_no_ground_bone():
     assert (hull_weights[middle].argmax(axis=1) == 0).mean() > 0.8
 
 
+def test_a_point_bone_under_a_lever_at_its_pivot_carries_the_base():
+    """A prop's root at the very point where its lever starts heated a single voxel and got nothing."""
+    base = trimesh.creation.box(extents=(0.6, 0.6, 0.1)).subdivide_to_size(0.05)
+    base.apply_translation((0, 0, 0.05))
+    handle = synthetic.capsule((0, 0, 0.1), (0.0, 0.2, 0.5), 0.04)
+    rig = synthetic.skeleton(
+        [("root", -1, (0.0, 0.0, 0.1)), ("lever", 0, (0.0, 0.0, 0.1)), ("lever_end", 1, (0.0, 0.2, 0.5))],
+        [True, True, False],
+    )
+    asset = synthetic.as_asset([base, handle], rig)
+    base_weights, handle_weights = _dense(asset, pipeline.skin(asset, PARAMS))
+    assert (base_weights.argmax(axis=1) == 0).mean() > 0.8
+    assert (handle_weights[handle.vertices[:, 2] > 0.2].argmax(axis=1) == 1).mean() > 0.9
+
+
 def test_a_skeleton_wholly_off_the_mesh_still_binds_it():
     meshes, skel = synthetic.two_legged_figure()
     away = synthetic.skeleton(

@@ -23,6 +23,8 @@ NEEDED_SHARE = 0.12
 than to every other bone, and NEEDED_GAP_VOXELS or more from them. Measured at resolution 128: the
 tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and pole target the
 artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
+POINT_BONE_VOXELS = 0.5
+"""A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
@@ -166,7 +168,40 @@ def _body_part_beyond(head: np.ndarray, reach: float, others: np.ndarray, solid:
     return points[np.linalg.norm(points - head, axis=1) <= nearest_other + 1e-6]
 
 
-def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.ndarray:
+def segments_to_aim(segments: np.ndarray, owner: np.ndarray, parents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which segments `aim_leaves` turns, and the length that bounds where each one looks.
+
+    A leaf's segment looks within LEAF_REACH of its own length. So does a point bone, whose
+    children all start at its head (a lever's root under the lever at the pivot): with no length
+    of its own it would heat a single voxel, so it looks within LEAF_REACH of its children's
+    longest segment and spans the part of the body beyond its head that is theirs no more.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    owner : (S,) int64
+    parents : (J,) int64
+
+    Returns
+    -------
+    aim : (S,) bool
+    lengths : (S,) float64, voxel units
+    """
+    lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
+    aim = ~np.isin(owner, parents)
+    longest = np.zeros(len(parents))
+    np.maximum.at(longest, owner, lengths)
+    for joint in np.unique(owner[np.isin(owner, parents)]):
+        below = np.isin(owner, np.flatnonzero(parents == joint))
+        if longest[joint] < POINT_BONE_VOXELS and below.any():
+            aim[owner == joint] = True
+            lengths[owner == joint] = lengths[below].max()
+    return aim, lengths
+
+
+def aim_leaves(
+    segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray, lengths: np.ndarray | None = None
+) -> np.ndarray:
     """Turn each leaf's segment toward the part of the body beyond its head, and span it.
 
     Continuing the parent's direction can leave the body at once: a toe bone that continues the
@@ -180,17 +215,19 @@ def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.
     Parameters
     ----------
     segments : (S, 2, 3) float64, voxel units
-    leaf : (S,) bool, segments of joints with no children
+    leaf : (S,) bool, segments of joints with no children (and point bones, see `segments_to_aim`)
     solid : (X, Y, Z) bool
+    lengths : (S,) float64, voxel units, bounding where each segment looks (default: its length)
 
     Returns
     -------
     (S, 2, 3) float64, leaf tails moved
     """
     aimed = segments.copy()
+    lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1) if lengths is None else lengths
     for i in np.flatnonzero(leaf):
-        head, tail = segments[i]
-        length = float(np.linalg.norm(tail - head))
+        head = segments[i, 0]
+        length = float(lengths[i])
         if length == 0 or not _in_solid(head[None], solid)[0]:
             continue  # a leaf outside the body stays as it is, to be clipped or attached
         reach = max(LEAF_REACH * length, 2.0)

@@ -180,7 +180,8 @@ def skin(
             )
         segments, owner = filaments.bone_segments(skeleton, sources)
         in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
-        in_voxels = filaments.aim_leaves(in_voxels, ~np.isin(owner, skeleton.parents), solid)
+        aim, reach_lengths = filaments.segments_to_aim(in_voxels, owner, skeleton.parents)
+        in_voxels = filaments.aim_leaves(in_voxels, aim, solid, reach_lengths)
         seeds, attached = filaments.seed_voxels(in_voxels, owner, solid)
     report["seed_voxels"] = int((seeds >= 0).sum())
     if len(attached):
