@@ -192,6 +192,21 @@ def test_a_point_bone_under_a_lever_at_its_pivot_carries_the_base():
     assert (handle_weights[handle.vertices[:, 2] > 0.2].argmax(axis=1) == 1).mean() > 0.9
 
 
+def test_rigid_parts_bind_a_plate_to_one_bone_and_keep_a_sleeve_over_a_joint_blended():
+    meshes, skel = synthetic.two_legged_figure()
+    x = meshes[2].vertices[:, 0].mean()
+    plate = trimesh.creation.box(extents=(0.1, 0.3, 0.15)).subdivide_to_size(0.04)
+    plate.apply_translation((x, -0.12, 0.75))  # on the front of the left thigh, apart from it
+    sleeve = synthetic.capsule((x, 0, 0.3), (x, 0, 0.7), 0.14)  # over the left knee
+    asset = synthetic.as_asset([*meshes, plate, sleeve], skel)
+    result = pipeline.skin(asset, PARAMS)
+    plate_weights, sleeve_weights = _dense(asset, result)[4:]
+    assert np.allclose(plate_weights.max(axis=1), 1) and len(set(plate_weights.argmax(axis=1))) == 1
+    assert (sleeve_weights.max(axis=1) < 0.9).mean() > 0.1
+    blended = _dense(asset, pipeline.skin(asset, PARAMS.model_copy(update={"rigid_parts": "off"})))[4]
+    assert (blended.max(axis=1) < 0.99).any()
+
+
 def test_a_skeleton_wholly_off_the_mesh_still_binds_it():
     meshes, skel = synthetic.two_legged_figure()
     away = synthetic.skeleton(

@@ -15,4 +15,7 @@ def test_parameter_table_matches_skinparams():
         value = getattr(defaults, name)
         if value in (None, [], {}):
             continue
-        assert float(shown) == float(value), name
+        if isinstance(value, str):
+            assert shown == f"`{value}`", name
+        else:
+            assert float(shown) == float(value), name

@@ -5,7 +5,7 @@ defaults live here and nowhere else.
 """
 
 from fnmatch import fnmatchcase
-from typing import Annotated
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -55,6 +55,12 @@ class SkinParams(BaseModel):
         None,
         description="For a glTF with no skin: the node whose subtree is the skeleton. "
         "Default: the largest node tree that holds no mesh.",
+    )
+    rigid_parts: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Bind each loose piece of the mesh to one bone: 'on' for every piece, 'auto' for pieces "
+        "that lie within one bone's heat (a robot's plates, separate joint caps) while clothing and hair that "
+        "span a joint keep blended weights, 'off' to blend everything.",
     )
     tolerance: float = Field(
         1e-3,

@@ -27,6 +27,9 @@ Progress = Callable[[str, float], None]
 SOLVE_BYTES_PER_SOLID_VOXEL = 1600
 """Peak memory of the heat solve per solid voxel, measured at resolutions 256 and 512: 1260
 (Soldier) to 1520 (Fox, whose cells have more neighbours), plus some margin."""
+RIGID_AGREEMENT = 0.9
+"""With rigid_parts "auto", a loose piece follows one bone when that bone is strongest at this share
+of its vertices."""
 STAGES = ("voxelize", "filaments", "diffuse", "weights")
 _STAGE_SHARE = {"voxelize": 0.1, "filaments": 0.05, "diffuse": 0.75, "weights": 0.1}
 
@@ -197,13 +200,23 @@ def skin(
     with stages.run("weights"):
         power = np.array([_sharpness_of(n, params) for n in skeleton.names])
         heat_at_vertices = weights.sampling_matrix(grid, index, vertices) @ fields  # one pass: parts can be many
-        results, islands = [], 0
-        for part, offset in zip(asset.parts, offsets, strict=True):
-            allowed = sources if part.joint_mask is None else sources & part.joint_mask
+        allowed_of = [sources if p.joint_mask is None else sources & p.joint_mask for p in asset.parts]
+        for part, allowed in zip(asset.parts, allowed_of, strict=True):
             if not allowed.any():
                 raise InvalidAsset(f"mesh part {part.name!r} may bind to no deforming bone")
+        spans = [slice(o, o + len(p.vertices)) for p, o in zip(asset.parts, offsets, strict=True)]
+        rigid = None
+        if params.rigid_parts != "off":
+            dominant = np.concatenate(
+                [weights.dominant_bone(heat_at_vertices[s], power, a) for s, a in zip(spans, allowed_of, strict=True)]
+            )
+            agreement = RIGID_AGREEMENT if params.rigid_parts == "auto" else 0.0
+            rigid = weights.rigid_bones(dominant, weights.loose_pieces(vertices, faces), agreement)
+            report["rigid_vertices"] = int((rigid >= 0).sum())
+        results, islands = [], 0
+        for part, span, allowed in zip(asset.parts, spans, allowed_of, strict=True):
             part_weights, cold = weights.vertex_weights(
-                heat_at_vertices[offset : offset + len(part.vertices)],
+                heat_at_vertices[span],
                 power,
                 allowed,
                 part.vertices,
@@ -211,6 +224,7 @@ def skin(
                 owner,
                 params.max_influences,
                 params.min_weight,
+                None if rigid is None else rigid[span],
             )
             results.append(part_weights)
             islands += cold

@@ -2,6 +2,7 @@
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse import csgraph
 
 from worker.asset import PartWeights
 from worker.voxelize import Grid
@@ -126,6 +127,65 @@ def select(scores: sp.csr_matrix | np.ndarray, max_influences: int, min_weight: 
     return PartWeights(joints=np.where(picked > 0, top, 0).astype(np.int64), weights=picked)
 
 
+def loose_pieces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The connected piece of each vertex, after welding vertices at the same position.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float64
+    faces : (F, 3) int64
+
+    Returns
+    -------
+    (V,) int64 piece label
+    """
+    _, welded = np.unique(vertices, axis=0, return_inverse=True)
+    welded = welded.ravel()
+    ends = welded[faces]
+    rows = np.concatenate([ends[:, 0], ends[:, 1]])
+    cols = np.concatenate([ends[:, 1], ends[:, 2]])
+    n = int(welded.max(initial=-1)) + 1
+    graph = sp.csr_matrix((np.ones(len(rows), dtype=np.int8), (rows, cols)), shape=(n, n))
+    return csgraph.connected_components(graph, directed=False)[1][welded]
+
+
+def rigid_bones(dominant: np.ndarray, pieces: np.ndarray, agreement: float) -> np.ndarray:
+    """The bone each vertex of a rigid piece follows alone, -1 where weights stay blended.
+
+    A piece is rigid when at least `agreement` of its vertices have the same strongest bone: a
+    robot's plate or a separate joint cap sits within one bone's heat, while a sleeve or a skirt
+    that spans a joint has vertices whose strongest bones differ, and keeps its blend.
+
+    Parameters
+    ----------
+    dominant : (V,) int64, strongest bone of each vertex, -1 where no heat arrives
+    pieces : (V,) int64, loose piece of each vertex
+    agreement : float in [0, 1]; 0 binds every piece rigidly
+
+    Returns
+    -------
+    (V,) int64
+    """
+    heated = dominant >= 0
+    n_bones = int(dominant.max(initial=-1)) + 1
+    if not heated.any():
+        return np.full(len(dominant), -1, dtype=np.int64)
+    votes = sp.csr_matrix(
+        (np.ones(heated.sum()), (pieces[heated], dominant[heated])), shape=(int(pieces.max()) + 1, n_bones)
+    ).toarray()
+    size = np.bincount(pieces, minlength=len(votes))
+    choice = votes.argmax(axis=1)
+    rigid = votes.max(axis=1) >= agreement * size
+    return np.where(rigid[pieces], choice[pieces], -1)
+
+
+def dominant_bone(heat: sp.csr_matrix, sharpness: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """(V,) int64: the allowed bone whose sharpened heat is strongest at each vertex, -1 where none."""
+    scores = sharpen(heat @ sp.diags(allowed.astype(np.float64)), sharpness)
+    strongest = np.asarray(scores.argmax(axis=1)).ravel()
+    return np.where(np.diff(scores.indptr) > 0, strongest, -1)
+
+
 def vertex_weights(
     heat: sp.csr_matrix,
     sharpness: np.ndarray,
@@ -135,6 +195,7 @@ def vertex_weights(
     owner: np.ndarray,
     max_influences: int,
     min_weight: float,
+    rigid: np.ndarray | None = None,
 ) -> tuple[PartWeights, int]:
     """Heat at a part's vertices -> its weights.
 
@@ -146,6 +207,7 @@ def vertex_weights(
     vertices : (V, 3) float64, for the nearest-bone fallback of vertices no heat reaches
     segments : (S, 2, 3) float64 and owner : (S,) int64, the bone segments
     max_influences, min_weight : as in SkinParams
+    rigid : (V,) int64 or None, the one bone of each vertex of a rigid piece (-1 elsewhere)
 
     Returns
     -------
@@ -157,4 +219,8 @@ def vertex_weights(
         near = allowed[owner]
         bone = nearest_segment_bone(vertices[cold], segments[near], owner[near])
         scores = scores + sp.csr_matrix((np.ones(len(cold)), (cold, bone)), shape=scores.shape)
+    if rigid is not None and (rigid >= 0).any():
+        blended = sp.diags((rigid < 0).astype(np.float64)) @ scores
+        alone = np.flatnonzero(rigid >= 0)
+        scores = blended + sp.csr_matrix((np.ones(len(alone)), (alone, rigid[alone])), shape=scores.shape)
     return select(scores, max_influences, min_weight), len(cold)
