@@ -10,11 +10,12 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from redis import Redis
+from redis.exceptions import RedisError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import queue
 from service.errors import RateLimited
-from service.limits import BodySizeLimit, too_large_error
+from service.limits import BodySizeLimit
 from service.routes import batches, health, jobs, page
 from service.settings import Settings
 from service.storage import LocalStore
@@ -25,6 +26,12 @@ log = logging.getLogger("heatskin")
 
 def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
     return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+def heatskin_error_response(exc: HeatskinError) -> JSONResponse:
+    headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, RateLimited) else None
+    status = exc.http_status if 400 <= exc.http_status < 500 else 422
+    return error_response(status, exc.code, exc.message, headers)
 
 
 async def _janitor(app: FastAPI) -> None:
@@ -56,7 +63,7 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
         description="Automatic skin weights by volumetric heat diffusion.",
     )
     app.state.settings = settings
-    app.state.redis = redis or Redis.from_url(settings.redis_url or "redis://127.0.0.1:6379/0")
+    app.state.redis = redis or queue.connect(settings)
     app.state.store = LocalStore(settings.data_dir / "blobs")
     for router in (jobs.router, batches.router, health.router, page.router):
         app.include_router(router)
@@ -70,9 +77,17 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
 
     @app.exception_handler(HeatskinError)
     async def heatskin_error(request: Request, exc: HeatskinError) -> JSONResponse:
-        headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, RateLimited) else None
-        status = exc.http_status if 400 <= exc.http_status < 500 else 422
-        return error_response(status, exc.code, exc.message, headers)
+        return heatskin_error_response(exc)
+
+    @app.exception_handler(RedisError)
+    async def redis_unavailable(request: Request, exc: RedisError) -> JSONResponse:
+        log.warning("Redis unavailable: %s", exc)
+        return error_response(
+            503,
+            "redis_unavailable",
+            "the job queue (Redis) is unavailable for a moment; retry shortly",
+            {"Retry-After": str(settings.redis_retry_after_s)},
+        )
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -82,9 +97,10 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         return error_response(exc.status_code, "http_error", str(exc.detail))
 
-    async def too_large(scope, receive, send) -> None:
-        error = too_large_error(scope["heatskin.too_large"])
-        await error_response(413, error.code, error.message)(scope, receive, send)
-
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_upload_bytes, on_too_large=too_large)
+    app.add_middleware(
+        BodySizeLimit,
+        max_bytes=settings.max_upload_bytes,
+        stall_timeout_s=settings.body_stall_timeout_s,
+        refuse=heatskin_error_response,
+    )
     return app

@@ -84,47 +84,50 @@ def cmd_schema(args: argparse.Namespace) -> int:
 
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
-    from redis import Redis
 
     from service import embedded
     from service.app import create_app
+    from service.limits import header_timeout_protocol
     from service.settings import Settings
 
     settings = Settings()
-    redis_process = None
-    if settings.redis_url is None:
-        redis_process, url = embedded.start_redis(settings.data_dir / "redis")
-        settings = settings.model_copy(update={"redis_url": url})
-    count = args.workers if args.workers is not None else (os.cpu_count() or 1) if redis_process else 0
-    workers = embedded.start_workers(count, embedded.worker_env(settings))
+    embedded_mode = settings.redis_url is None
+    count = args.workers if args.workers is not None else (os.cpu_count() or 1) if embedded_mode else 0
+    supervisor = embedded.Supervisor(settings, count)
     try:
+        settings = supervisor.start()
         print(
             f"heatskin: http://{args.host}:{args.port} with {count} worker(s), data in {settings.data_dir}",
             file=sys.stderr,
         )
         uvicorn.run(
-            create_app(settings, Redis.from_url(settings.redis_url)),
+            create_app(settings),
             host=args.host,
             port=args.port,
             log_level="warning",
+            http=header_timeout_protocol(settings.header_timeout_s),
         )
     finally:
-        embedded.stop(workers)
-        if redis_process is not None:
-            embedded.stop([redis_process])
+        supervisor.close()
     return 0
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
     from redis import Redis
-    from rq import Worker
 
     from service import queue
+    from service.embedded import SupervisedWorker
     from service.settings import Settings
 
     settings = Settings()
-    redis = Redis.from_url(settings.redis_url or "redis://127.0.0.1:6379/0")
-    worker = Worker(queue.queues(redis), connection=redis, serializer=queue.JSONSerializer, job_monitoring_interval=5)
+    redis = Redis.from_url(settings.redis_url or queue.DEFAULT_REDIS_URL)
+    worker = SupervisedWorker(
+        queue.queues(redis),
+        connection=redis,
+        serializer=queue.JSONSerializer,
+        job_monitoring_interval=5,
+        worker_ttl=settings.worker_heartbeat_ttl_s,
+    )
     worker.work(burst=args.burst, logging_level="WARNING")
     return 0
 

@@ -28,6 +28,11 @@ class TooLarge(HeatskinError):
     http_status = 413
 
 
+class BodyStalled(HeatskinError):
+    code = "request_timeout"
+    http_status = 408
+
+
 class BadRequest(HeatskinError):
     code = "bad_request"
     http_status = 400

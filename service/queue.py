@@ -7,18 +7,25 @@ ids and file names, never mesh bytes.
 
 import contextlib
 import json
+import os
+import socket
 import time
 import uuid
+from datetime import timedelta
+from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel
 from redis import Redis
-from rq import Queue, Retry
+from redis.backoff import ExponentialBackoff
+from redis.retry import Retry as RedisRetry
+from rq import Queue, Retry, Worker
 from rq.command import send_stop_job_command
 from rq.exceptions import InvalidJobOperation, NoSuchJobError
 from rq.job import Job, JobStatus
 from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
+from rq.utils import now
 
 from service.settings import Settings
 
@@ -29,6 +36,10 @@ RETRIES_AFTER_WORKER_DEATH = 1
 RECORD_KEY = "heatskin:job:{}"
 STATUS_GRACE_S = 7 * 24 * 3600
 """RQ keeps a job's status this long after its result expired, so clients get 410, not 404."""
+
+DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
+API_REDIS_RETRIES = 1
+"""Retries of one API call to Redis: enough for a pooled connection that a Redis restart closed."""
 
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
 
@@ -60,6 +71,19 @@ def links(job_id: str) -> dict[str, str]:
     """Where a client finds a job, follows it and downloads its result."""
     base = f"/v1/jobs/{job_id}"
     return {"self": base, "events": f"{base}/events", "result": f"{base}/result"}
+
+
+def connect(settings: Settings, retries: int = API_REDIS_RETRIES) -> Redis:
+    """A client of settings.redis_url whose every call gives up after the configured timeouts.
+
+    Redis being away must cost a request seconds, not the event loop or a thread forever.
+    """
+    return Redis.from_url(
+        settings.redis_url or DEFAULT_REDIS_URL,
+        socket_timeout=settings.redis_socket_timeout_s,
+        socket_connect_timeout=settings.redis_connect_timeout_s,
+        retry=RedisRetry(ExponentialBackoff(cap=1.0, base=0.1), retries),
+    )
 
 
 def new_id() -> str:
@@ -180,7 +204,55 @@ def sweep_dead_workers(redis: Redis) -> None:
         StartedJobRegistry(queue=queue).cleanup()
 
 
-def live_workers(redis: Redis) -> int:
-    from rq import Worker
+def pid_alive(pid: int) -> bool:
+    """Whether process `pid` of this machine runs (a zombie waiting to be reaped does not)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    with contextlib.suppress(OSError, IndexError):
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        return state not in ("Z", "X")
+    return True
 
-    return len(Worker.all(connection=redis))
+
+def _alive(worker: Worker, heartbeat_ttl_s: float) -> bool:
+    """Fresh heartbeat, and a running process when the worker is on this machine.
+
+    RQ keeps the registration of a killed worker until it expires, minutes later.
+    """
+    fresh = worker.last_heartbeat is not None and now() - worker.last_heartbeat < timedelta(seconds=heartbeat_ttl_s)
+    return fresh and (worker.hostname != socket.gethostname() or not worker.pid or pid_alive(worker.pid))
+
+
+def live_workers(redis: Redis, heartbeat_ttl_s: float) -> int:
+    return sum(_alive(worker, heartbeat_ttl_s) for worker in Worker.all(connection=redis, serializer=JSONSerializer))
+
+
+def _abandon(redis: Redis, job_id: str) -> None:
+    """Mark the executions of `job_id` as expired, so the next sweep retries or fails the job now."""
+    for queue in queues(redis):
+        registry = StartedJobRegistry(queue=queue)
+        for member in redis.zrange(registry.key, 0, -1):
+            if member.decode().startswith(f"{job_id}:"):
+                redis.zadd(registry.key, {member: 0}, xx=True)
+
+
+def bury_dead_local_workers(redis: Redis) -> int:
+    """Unregister workers of this machine whose process is gone, and retry or fail their jobs.
+
+    Without this a killed worker's job waits for its heartbeat to expire (over a minute).
+    Returns how many workers were buried.
+    """
+    buried = 0
+    for worker in Worker.all(connection=redis, serializer=JSONSerializer):
+        if worker.hostname == socket.gethostname() and worker.pid and not pid_alive(worker.pid):
+            job_id = worker.get_current_job_id()
+            if job_id:
+                _abandon(redis, job_id)
+            worker.register_death()
+            buried += 1
+    sweep_dead_workers(redis)
+    return buried

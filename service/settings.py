@@ -38,6 +38,23 @@ class Settings(BaseSettings):
         PROJECT_ROOT / "node_modules" / "three", description="three.js from npm, served to the page (no CDN)."
     )
     cleanup_interval_s: float = Field(10, gt=0, description="How often expired results and dead jobs are swept.")
+    redis_socket_timeout_s: float = Field(
+        2.0, gt=0, le=60, description="The API's longest wait for one Redis reply; then it answers 503."
+    )
+    redis_connect_timeout_s: float = Field(2.0, gt=0, le=60, description="The longest wait to connect to Redis.")
+    redis_retry_after_s: int = Field(5, ge=1, description="Retry-After of a 503 answered while Redis is away.")
+    header_timeout_s: float = Field(
+        10.0, gt=0, le=300, description="A connection whose request headers take longer is closed."
+    )
+    body_stall_timeout_s: float = Field(
+        10.0, gt=0, le=300, description="A request body that sends nothing for this long is refused with 408."
+    )
+    worker_heartbeat_ttl_s: int = Field(
+        30, ge=16, le=3600, description="A worker that has not heartbeaten for this long is counted dead."
+    )
+    supervise_interval_s: float = Field(
+        0.5, gt=0, le=60, description="How often `heatskin serve` checks its Redis and workers and restarts the dead."
+    )
 
     @field_validator("api_key_hashes")
     @classmethod

@@ -1,5 +1,6 @@
 """/v1/batches: many assets with shared parameters, for studios (an API key is required)."""
 
+import asyncio
 import io
 import json
 import time
@@ -10,16 +11,19 @@ from pathlib import PurePath
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
+from redis import Redis
 from starlette.datastructures import UploadFile
 
 from service import queue
 from service.deps import KeyedClientDep, KeyNameDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, NotFound
 from service.limits import check_rate
-from service.storage import result_key
+from service.settings import Settings
+from service.storage import BlobStore, result_key
 from service.submit import create_job, parse_params
 from worker import formats
 from worker.errors import HeatskinError
+from worker.params import SkinParams
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 BATCH_KEY = "heatskin:batch:{}"
@@ -34,6 +38,28 @@ def _pair_inputs(files: list[tuple[str, bytes]]) -> list[tuple[tuple[str, bytes]
     if not meshes:
         raise BadRequest("the batch holds no mesh files")
     return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes]
+
+
+def _create_batch(
+    redis: Redis,
+    store: BlobStore,
+    settings: Settings,
+    files: list[tuple[str, bytes]],
+    params: SkinParams,
+    key_name: str | None,
+) -> tuple[str, list[dict]]:
+    """Store and queue a job per mesh, and the batch that lists them; returns its id and entries."""
+    batch_id = uuid.uuid4().hex
+    entries = []
+    for mesh, skeleton in _pair_inputs(files):
+        try:
+            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=key_name)
+            entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
+        except HeatskinError as exc:
+            entries.append({"input": mesh[0], "job_id": None, "error": {"code": exc.code, "message": exc.message}})
+    batch = {"id": batch_id, "created_at": time.time(), "owner": key_name, "entries": entries}
+    redis.set(BATCH_KEY.format(batch_id), json.dumps(batch))
+    return batch_id, entries
 
 
 def _unzip(data: bytes) -> list[tuple[str, bytes]]:
@@ -80,7 +106,7 @@ async def submit(
     client: KeyedClientDep,
     key_name: KeyNameDep,
 ) -> JSONResponse:
-    check_rate(redis, client, settings.rate_limit_per_minute)
+    await asyncio.to_thread(check_rate, redis, client, settings.rate_limit_per_minute)
     form = await request.form(max_part_size=settings.max_upload_bytes)
     uploads = [f for key in ("mesh", "skeleton") for f in form.getlist(key) if isinstance(f, UploadFile)]
     files = [(PurePath(f.filename or "upload").name, await f.read()) for f in uploads]
@@ -90,16 +116,7 @@ async def submit(
         raise BadRequest("send 'mesh' file parts, or one .zip of assets")
     params_field = form.get("params")
     params = parse_params(params_field if isinstance(params_field, str) else None)
-    batch_id = uuid.uuid4().hex
-    entries = []
-    for mesh, skeleton in _pair_inputs(files):
-        try:
-            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=key_name)
-            entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
-        except HeatskinError as exc:
-            entries.append({"input": mesh[0], "job_id": None, "error": {"code": exc.code, "message": exc.message}})
-    batch = {"id": batch_id, "created_at": time.time(), "owner": key_name, "entries": entries}
-    redis.set(BATCH_KEY.format(batch_id), json.dumps(batch))
+    batch_id, entries = await asyncio.to_thread(_create_batch, redis, store, settings, files, params, key_name)
     body = {
         "id": batch_id,
         "jobs": entries,

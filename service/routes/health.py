@@ -6,24 +6,24 @@ from redis.exceptions import RedisError
 from rq.registry import CanceledJobRegistry, FailedJobRegistry, FinishedJobRegistry, StartedJobRegistry
 
 from service import queue
-from service.deps import RedisDep
+from service.deps import RedisDep, SettingsDep
 from worker.jobs import STAGE_COUNT_KEY, STAGE_SECONDS_KEY
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", summary="API up, Redis reachable, live workers")
-def healthz(redis: RedisDep) -> JSONResponse:
+@router.get("/healthz", summary="API up, Redis reachable, live workers (fresh heartbeat, running process)")
+def healthz(redis: RedisDep, settings: SettingsDep) -> JSONResponse:
     try:
         redis.ping()
-        workers = queue.live_workers(redis)
+        workers = queue.live_workers(redis, settings.worker_heartbeat_ttl_s)
     except RedisError as exc:
         return JSONResponse({"status": "degraded", "redis": False, "workers": 0, "detail": str(exc)}, status_code=503)
     return JSONResponse({"status": "ok", "redis": True, "workers": workers})
 
 
 @router.get("/metrics", response_class=PlainTextResponse, summary="Prometheus text format")
-def metrics(redis: RedisDep) -> str:
+def metrics(redis: RedisDep, settings: SettingsDep) -> str:
     lines = ["# HELP heatskin_jobs Jobs by state, per queue.", "# TYPE heatskin_jobs gauge"]
     for q in queue.queues(redis):
         counts = {
@@ -42,5 +42,5 @@ def metrics(redis: RedisDep) -> str:
         name = stage.decode()
         lines.append(f'heatskin_stage_seconds_sum{{stage="{name}"}} {float(seconds[stage]):.4f}')
         lines.append(f'heatskin_stage_seconds_count{{stage="{name}"}} {int(counts.get(stage, 0))}')
-    lines.append(f"heatskin_workers {queue.live_workers(redis)}")
+    lines.append(f"heatskin_workers {queue.live_workers(redis, settings.worker_heartbeat_ttl_s)}")
     return "\n".join(lines) + "\n"

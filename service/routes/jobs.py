@@ -7,14 +7,18 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
+from redis import Redis
+from redis.exceptions import RedisError
 from starlette.datastructures import UploadFile
 
 from service import queue
 from service.deps import AUTHENTICATED, ClientDep, KeyNameDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.limits import check_rate
-from service.storage import result_key
+from service.settings import Settings
+from service.storage import BlobStore, result_key
 from service.submit import create_job, describe, idempotent, parse_params
+from worker.params import SkinParams
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
@@ -31,6 +35,30 @@ def _record(redis: RedisDep, job_id: str, key_name: str | None) -> dict:
 
 def _accepted(record: dict) -> JSONResponse:
     return JSONResponse(describe(record), status_code=202, headers={"Location": f"/v1/jobs/{record['id']}"})
+
+
+def _admit(redis: Redis, settings: Settings, client: str, idempotency_key: str | None) -> dict | None:
+    """Count the submission against the rate limit; the job already made under this key, if any."""
+    check_rate(redis, client, settings.rate_limit_per_minute)
+    existing = idempotent(redis, client, idempotency_key)
+    return queue.load_record(redis, existing) if existing else None
+
+
+def _create(
+    redis: Redis,
+    store: BlobStore,
+    settings: Settings,
+    mesh_file: tuple[str, bytes],
+    skeleton_file: tuple[str, bytes] | None,
+    params: SkinParams,
+    key_name: str | None,
+    client: str,
+    idempotency_key: str | None,
+) -> dict:
+    """Store and queue the job, and remember it under the idempotency key."""
+    record = create_job(redis, store, settings, mesh_file, skeleton_file, params, owner=key_name)
+    idempotent(redis, client, idempotency_key, record["id"])
+    return record
 
 
 UPLOAD_BODY = {
@@ -75,10 +103,9 @@ async def submit(
     filename: Annotated[str | None, Query(description="name of a raw-body upload, e.g. knight.glb")] = None,
     params_query: Annotated[str | None, Query(alias="params", description="SkinParams as JSON (raw uploads)")] = None,
 ) -> JSONResponse:
-    check_rate(redis, client, settings.rate_limit_per_minute)
-    existing = idempotent(redis, client, idempotency_key)
-    if existing and (record := queue.load_record(redis, existing)):
-        return _accepted(record)
+    replayed = await asyncio.to_thread(_admit, redis, settings, client, idempotency_key)
+    if replayed is not None:
+        return _accepted(replayed)
     content_type = request.headers.get("content-type", "")
     if content_type.startswith("multipart/form-data"):
         form = await request.form(max_part_size=settings.max_upload_bytes)
@@ -101,9 +128,8 @@ async def submit(
         mesh_file, skeleton_file = (PurePath(filename).name, await request.body()), None
         params = parse_params(params_query)
     record = await asyncio.to_thread(
-        create_job, redis, store, settings, mesh_file, skeleton_file, params, owner=key_name
+        _create, redis, store, settings, mesh_file, skeleton_file, params, key_name, client, idempotency_key
     )
-    idempotent(redis, client, idempotency_key, record["id"])
     return _accepted(record)
 
 
@@ -114,12 +140,20 @@ def get_job(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> queue.JobView
 
 @router.get("/{job_id}/events", summary="Server-Sent Events with status and progress until the job ends")
 async def events(job_id: str, redis: RedisDep, key_name: KeyNameDep) -> StreamingResponse:
-    record = _record(redis, job_id, key_name)
+    record = await asyncio.to_thread(_record, redis, job_id, key_name)
+
+    def current() -> queue.JobView:
+        return queue.view(redis, queue.load_record(redis, job_id) or record)
 
     async def stream():
         last = None
         while True:
-            view = queue.view(redis, queue.load_record(redis, job_id) or record)
+            try:
+                view = await asyncio.to_thread(current)
+            except RedisError:  # the status goes on once Redis is back; a comment keeps the stream open
+                yield ": the job queue is unavailable for a moment\n\n"
+                await asyncio.sleep(EVENT_POLL_S)
+                continue
             payload = view.model_dump_json(include={"id", "status", "progress", "stage", "queue_position", "error"})
             if payload != last:
                 yield f"event: status\ndata: {payload}\n\n"
