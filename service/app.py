@@ -37,12 +37,17 @@ def heatskin_error_response(exc: HeatskinError) -> JSONResponse:
 async def _janitor(app: FastAPI) -> None:
     """Retry or fail jobs of dead workers, and remove expired uploads and results."""
     settings: Settings = app.state.settings
+    interrupted = False
     while True:
         try:
-            await asyncio.to_thread(queue.sweep_dead_workers, app.state.redis)
+            await asyncio.to_thread(queue.sweep_dead_workers, app.state.redis, interrupted)
+            interrupted = False
             for prefix in ("results", "uploads"):
                 await asyncio.to_thread(app.state.store.remove_older_than, prefix, settings.result_ttl_s)
-        except Exception:  # the sweep must outlive a passing Redis or disk error
+        except RedisError as exc:  # the sweep must outlive Redis going away and coming back
+            log.warning("cleanup sweep skipped: Redis unavailable (%s)", exc)
+            interrupted = True
+        except Exception:  # and a passing disk error
             log.exception("cleanup sweep failed")
         await asyncio.sleep(settings.cleanup_interval_s)
 

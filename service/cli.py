@@ -113,14 +113,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_worker(args: argparse.Namespace) -> int:
-    from redis import Redis
-
     from service import queue
     from service.embedded import SupervisedWorker
     from service.settings import Settings
 
     settings = Settings()
-    redis = Redis.from_url(settings.redis_url or queue.DEFAULT_REDIS_URL)
+    redis = queue.connect(settings, retries=queue.WORKER_REDIS_RETRIES)
     worker = SupervisedWorker(
         queue.queues(redis),
         connection=redis,

@@ -35,6 +35,7 @@ log = logging.getLogger("heatskin")
 
 REDIS_START_TIMEOUT_S = 10.0
 WORKER_STOP_TIMEOUT_S = 30.0
+PUBSUB_STOP_TIMEOUT_S = 1.0
 LOCK_FILE = "heatskin.lock"
 PR_SET_PDEATHSIG = 1
 """prctl(2) option: the signal a process gets when the thread that forked it ends."""
@@ -61,14 +62,24 @@ def _child_of_this_process(signal_number: int) -> Callable[[], None]:
 
 
 class SupervisedWorker(Worker):
-    """An RQ worker whose per-job process (work horse) is killed when the worker dies.
-
-    RQ puts the horse in its own process group, so a kill of the worker's group misses it.
-    """
+    """An RQ worker whose per-job process (work horse) is killed when the worker dies, and
+    that stops within a second of SIGTERM when idle."""
 
     def main_work_horse(self, *args: Any, **kwargs: Any) -> None:
+        # RQ puts the horse in its own process group, so a kill of the worker's group misses it
         die_with_parent(signal.SIGKILL, self.pid or os.getppid())
         super().main_work_horse(*args, **kwargs)
+
+    def unsubscribe(self) -> None:
+        """RQ's, but waiting at most PUBSUB_STOP_TIMEOUT_S for the command thread.
+
+        Once unsubscribed, that thread may sleep 60 s before it sees the stop, and RQ joins it
+        with no timeout; it is a daemon thread, so it ends with the process anyway.
+        """
+        if self.pubsub_thread:
+            self.pubsub.unsubscribe()
+            self.pubsub_thread.stop(timeout=PUBSUB_STOP_TIMEOUT_S)
+            self.pubsub.close()
 
 
 class DataDirInUse(HeatskinError):
@@ -273,7 +284,7 @@ class Supervisor:
         from service import queue
 
         redis = queue.connect(self.settings)
-        burial_due = False
+        burial_due = True  # workers of a serve that was killed may still be registered
         try:
             while not self._stopping.wait(self.settings.supervise_interval_s):
                 burial_due = self._restart_dead() or burial_due

@@ -43,7 +43,9 @@ class BodySizeLimit:
         try:
             body = await self._read_body(scope, receive)
         except HeatskinError as exc:
-            await self.refuse(exc)(scope, receive, send)
+            refusal = self.refuse(exc)
+            refusal.headers["connection"] = "close"  # the rest of the body is not worth reading
+            await refusal(scope, receive, send)
             return
         if body is None:
             return

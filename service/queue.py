@@ -40,6 +40,8 @@ STATUS_GRACE_S = 7 * 24 * 3600
 DEFAULT_REDIS_URL = "redis://127.0.0.1:6379/0"
 API_REDIS_RETRIES = 1
 """Retries of one API call to Redis: enough for a pooled connection that a Redis restart closed."""
+WORKER_REDIS_RETRIES = 10
+"""Retries of a worker's call to Redis, about 13 s in all: a running job outlasts a Redis restart."""
 
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
 
@@ -82,7 +84,7 @@ def connect(settings: Settings, retries: int = API_REDIS_RETRIES) -> Redis:
         settings.redis_url or DEFAULT_REDIS_URL,
         socket_timeout=settings.redis_socket_timeout_s,
         socket_connect_timeout=settings.redis_connect_timeout_s,
-        retry=RedisRetry(ExponentialBackoff(cap=1.0, base=0.1), retries),
+        retry=RedisRetry(ExponentialBackoff(cap=2.0, base=0.1), retries),
     )
 
 
@@ -198,10 +200,18 @@ def cancel(redis: Redis, record: dict[str, Any]) -> None:
     save_record(redis, record | {"status": "canceled", "finished_at": time.time()})
 
 
-def sweep_dead_workers(redis: Redis) -> None:
-    """Retry or fail jobs whose worker stopped heartbeating (killed, out of memory)."""
+def sweep_dead_workers(redis: Redis, after_interrupted_sweep: bool = False) -> None:
+    """Retry or fail jobs whose worker stopped heartbeating (killed, out of memory).
+
+    RQ's sweep holds a lock that expires only after 5 minutes; a sweep cut off by a Redis error
+    can leave it behind. `after_interrupted_sweep` removes it first (at worst this lets a
+    concurrent sweep of another process run twice, which skips jobs already handled).
+    """
     for queue in queues(redis):
-        StartedJobRegistry(queue=queue).cleanup()
+        registry = StartedJobRegistry(queue=queue)
+        if after_interrupted_sweep:
+            redis.delete(registry.cleanup_lock_key)
+        registry.cleanup()
 
 
 def pid_alive(pid: int) -> bool:
@@ -218,6 +228,17 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+class WorkerRecord(Worker):
+    """A worker's registration, read with the caller's Redis client left as it is.
+
+    RQ's Worker raises the socket timeout of its client's pool to outlast a blocking dequeue
+    (minutes); on the API's client that would let a stalled Redis hold a request that long.
+    """
+
+    def _set_connection(self, connection: Redis) -> Redis:
+        return connection
+
+
 def _alive(worker: Worker, heartbeat_ttl_s: float) -> bool:
     """Fresh heartbeat, and a running process when the worker is on this machine.
 
@@ -228,7 +249,8 @@ def _alive(worker: Worker, heartbeat_ttl_s: float) -> bool:
 
 
 def live_workers(redis: Redis, heartbeat_ttl_s: float) -> int:
-    return sum(_alive(worker, heartbeat_ttl_s) for worker in Worker.all(connection=redis, serializer=JSONSerializer))
+    workers = WorkerRecord.all(connection=redis, serializer=JSONSerializer)
+    return sum(_alive(worker, heartbeat_ttl_s) for worker in workers)
 
 
 def _abandon(redis: Redis, job_id: str) -> None:
@@ -241,18 +263,18 @@ def _abandon(redis: Redis, job_id: str) -> None:
 
 
 def bury_dead_local_workers(redis: Redis) -> int:
-    """Unregister workers of this machine whose process is gone, and retry or fail their jobs.
+    """Unregister workers of this machine whose process is gone; the next sweep retries or fails
+    their jobs.
 
     Without this a killed worker's job waits for its heartbeat to expire (over a minute).
     Returns how many workers were buried.
     """
     buried = 0
-    for worker in Worker.all(connection=redis, serializer=JSONSerializer):
+    for worker in WorkerRecord.all(connection=redis, serializer=JSONSerializer):
         if worker.hostname == socket.gethostname() and worker.pid and not pid_alive(worker.pid):
             job_id = worker.get_current_job_id()
             if job_id:
                 _abandon(redis, job_id)
             worker.register_death()
             buried += 1
-    sweep_dead_workers(redis)
     return buried

@@ -53,25 +53,34 @@ def shared_models() -> list[Path]:
     return paths
 
 
-@contextlib.contextmanager
-def serving(data_dir: Path, port: int, workers: int = 1, env: dict[str, str] | None = None) -> Iterator[str]:
-    """`heatskin serve` on its embedded defaults in `data_dir`; yields its URL once a worker is up."""
+def start_serving(
+    data_dir: Path, port: int, workers: int = 1, env: dict[str, str] | None = None
+) -> tuple[subprocess.Popen, str]:
+    """Start `heatskin serve` on its embedded defaults in `data_dir`; returns it and its URL once
+    `workers` workers are up."""
     clean = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")}
     clean |= {"HEATSKIN_DATA_DIR": str(data_dir)} | (env or {})
     command = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", str(workers)]
     process = subprocess.Popen(command, env=clean)
     base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            if httpx.get(f"{base}/healthz").json()["workers"] >= workers:
+                return process, base
+        except (httpx.HTTPError, KeyError, ValueError):
+            pass
+        if time.monotonic() > deadline or process.poll() is not None:
+            process.kill()
+            raise AssertionError("heatskin serve did not become healthy")
+        time.sleep(0.2)
+
+
+@contextlib.contextmanager
+def serving(data_dir: Path, port: int, workers: int = 1, env: dict[str, str] | None = None) -> Iterator[str]:
+    """`heatskin serve` on its embedded defaults in `data_dir`; yields its URL once a worker is up."""
+    process, base = start_serving(data_dir, port, workers, env)
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                if httpx.get(f"{base}/healthz").json()["workers"] >= workers:
-                    break
-            except (httpx.HTTPError, KeyError, ValueError):
-                pass
-            if time.monotonic() > deadline or process.poll() is not None:
-                raise AssertionError("heatskin serve did not become healthy")
-            time.sleep(0.2)
         yield base
     finally:
         process.send_signal(signal.SIGINT)
