@@ -239,10 +239,11 @@ def connection(settings: "Settings") -> Iterator[Redis]:
 
 
 class Supervisor:
-    """The children of `heatskin serve`: the embedded Redis (when `redis_dir`) and workers.
+    """The children of `heatskin serve`: the embedded Redis (with no settings.redis_url) and workers.
 
-    A thread restarts whichever dies, and unregisters a dead worker at once so its job is retried
-    now and /healthz does not count it. Children die with this process (see die_with_parent).
+    A thread restarts whichever dies, and unregisters a dead worker at once, so the API's next
+    sweep retries its job and /healthz does not count it. Children die with this process (see
+    die_with_parent).
     """
 
     def __init__(self, settings: "Settings", worker_count: int) -> None:
@@ -287,13 +288,15 @@ class Supervisor:
         burial_due = True  # workers of a serve that was killed may still be registered
         try:
             while not self._stopping.wait(self.settings.supervise_interval_s):
-                burial_due = self._restart_dead() or burial_due
-                if burial_due:
-                    try:
+                try:
+                    burial_due = self._restart_dead() or burial_due
+                    if burial_due:
                         queue.bury_dead_local_workers(redis)
                         burial_due = False
-                    except RedisError as exc:
-                        log.warning("could not unregister dead workers yet: %s", exc)
+                except RedisError as exc:
+                    log.warning("could not unregister dead workers yet: %s", exc)
+                except Exception:  # a failed start (no memory, no processes) is tried again next round
+                    log.exception("supervision round failed")
         finally:
             self._stop_children()
 
