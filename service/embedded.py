@@ -39,6 +39,8 @@ PUBSUB_STOP_TIMEOUT_S = 1.0
 LOCK_FILE = "heatskin.lock"
 PR_SET_PDEATHSIG = 1
 """prctl(2) option: the signal a process gets when the thread that forked it ends."""
+LIBC = ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
+"""Loaded before any fork: a child of a threaded parent must not load libraries."""
 
 
 def die_with_parent(signal_number: int, parent_pid: int) -> None:
@@ -46,10 +48,9 @@ def die_with_parent(signal_number: int, parent_pid: int) -> None:
 
     Called in the child; if the parent is already gone, the child exits at once.
     """
-    if not sys.platform.startswith("linux"):
+    if LIBC is None:
         return
-    libc = ctypes.CDLL(None, use_errno=True)
-    if libc.prctl(PR_SET_PDEATHSIG, signal_number, 0, 0, 0) != 0:
+    if LIBC.prctl(PR_SET_PDEATHSIG, signal_number, 0, 0, 0) != 0:
         raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
     if os.getppid() != parent_pid:
         os._exit(1)
