@@ -200,8 +200,8 @@ def test_redis_killed_is_restarted_and_every_job_finishes(healthy):
     job_ids = [submit(healthy.base, "CesiumMan", resolution) for resolution in (96, 64, 48)]
     (redis_pid,) = pids(healthy.data_dir, "redis-server")
     os.kill(redis_pid, signal.SIGKILL)
-    wait_until(lambda: len(pids(healthy.data_dir, "redis-server")) == 1, "a new redis-server")
-    assert pids(healthy.data_dir, "redis-server") != [redis_pid]
+    wait_until(lambda: pids(healthy.data_dir, "redis-server") not in ([], [redis_pid]), "a new redis-server")
+    assert len(pids(healthy.data_dir, "redis-server")) == 1
     wait_finished(healthy.base, job_ids)  # their records survived in the append-only file
     assert status(healthy.base, submit(healthy.base)) is not None
 
