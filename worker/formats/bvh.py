@@ -1,60 +1,109 @@
 """BVH motion-capture skeleton: hierarchy and offsets give the rest pose; motion is ignored."""
 
+import re
+from collections.abc import Iterator
+
 import numpy as np
 
 from worker.asset import Skeleton
 from worker.errors import InvalidAsset
+from worker.formats.limits import MAX_DEPTH, MAX_JOINTS, check_coordinates, check_count
+
+_TOKEN = re.compile(rb"\S+")
+CHANNEL_NAMES = frozenset(f"{axis}{kind}" for axis in "XYZ" for kind in ("position", "rotation"))
+"""The channels a BVH joint may animate; a joint has at most these six."""
+
+
+def _words(data: bytes) -> Iterator[str]:
+    """The whitespace-separated words of the hierarchy, lazily, so a huge file is never split at once."""
+    for match in _TOKEN.finditer(data):
+        yield match.group().decode("utf-8", errors="replace")
+
+
+def _next(words: Iterator[str], after: str) -> str:
+    word = next(words, None)
+    if word is None:
+        raise InvalidAsset(f"BVH hierarchy ends right after {after!r}")
+    return word
+
+
+def _number(word: str, what: str) -> float:
+    try:
+        return float(word)
+    except ValueError as exc:
+        raise InvalidAsset(f"BVH {what} is {word!r}, not a number") from exc
+
+
+def _channels(words: Iterator[str]) -> None:
+    """Consume `CHANNELS n name...`, checking n before skipping that many words."""
+    count = _next(words, "CHANNELS")
+    if not count.isdigit() or int(count) > len(CHANNEL_NAMES):
+        raise InvalidAsset(f"BVH CHANNELS count is {count!r}; a joint has 0 to {len(CHANNEL_NAMES)} channels")
+    for _ in range(int(count)):
+        name = _next(words, "CHANNELS")
+        if name not in CHANNEL_NAMES:
+            raise InvalidAsset(f"BVH channel {name!r} is not one of {', '.join(sorted(CHANNEL_NAMES))}")
 
 
 def read(data: bytes) -> Skeleton:
-    """Parse the HIERARCHY block into a Skeleton; `End Site` entries become end-site joints."""
-    try:
-        tokens = data.decode("utf-8", errors="replace").split()
-    except AttributeError as exc:
-        raise InvalidAsset("BVH data must be bytes") from exc
-    if not tokens or tokens[0].upper() != "HIERARCHY":
+    """Parse the HIERARCHY block into a Skeleton; `End Site` entries become end-site joints.
+
+    Nesting is followed with an explicit stack (never recursion), bounded by MAX_DEPTH.
+    """
+    if not isinstance(data, bytes | bytearray):
+        raise InvalidAsset("BVH data must be bytes")
+    words = _words(data)
+    if next(words, "").upper() != "HIERARCHY":
         raise InvalidAsset("not a BVH file: it must start with HIERARCHY")
     names: list[str] = []
     parents: list[int] = []
-    offsets: list[np.ndarray] = []
+    offsets: list[tuple[float, float, float]] = []
     deform: list[bool] = []
     stack: list[int] = []
     pending: tuple[str, bool] | None = None
-    i = 1
-    try:
-        while i < len(tokens) and tokens[i].upper() != "MOTION":
-            word = tokens[i].upper()
-            if word in ("ROOT", "JOINT"):
-                pending = (tokens[i + 1], True)
-                i += 2
-            elif word == "END":
-                pending = (f"{names[stack[-1]]}_end", False)
-                i += 2
-            elif word == "{":
-                if pending is None:
-                    raise InvalidAsset("BVH has a '{' with no joint before it")
-                names.append(pending[0])
-                deform.append(pending[1])
-                parents.append(stack[-1] if stack else -1)
-                offsets.append(np.zeros(3))
-                stack.append(len(names) - 1)
-                pending = None
-                i += 1
-            elif word == "}":
-                stack.pop()
-                i += 1
-            elif word == "OFFSET":
-                offsets[stack[-1]] = np.array([float(t) for t in tokens[i + 1 : i + 4]])
-                i += 4
-            elif word == "CHANNELS":
-                i += 2 + int(tokens[i + 1])
-            else:
-                raise InvalidAsset(f"BVH has an unexpected word {tokens[i]!r} in its hierarchy")
-    except (IndexError, ValueError) as exc:
-        raise InvalidAsset(f"BVH hierarchy is malformed near word {i}: {exc}") from exc
-    if not names or stack:
-        raise InvalidAsset("BVH hierarchy is empty or its braces do not balance")
+    for raw in words:
+        word = raw.upper()
+        if word == "MOTION":
+            break
+        if word in ("ROOT", "JOINT"):
+            pending = (_next(words, raw), True)
+        elif word == "END":
+            if not stack:
+                raise InvalidAsset("BVH has an End Site outside any joint")
+            _next(words, raw)  # "Site"
+            pending = (f"{names[stack[-1]]}_end", False)
+        elif word == "{":
+            if pending is None:
+                raise InvalidAsset("BVH has a '{' with no joint before it")
+            check_count(len(names) + 1, MAX_JOINTS, "BVH joints")
+            check_count(len(stack) + 1, MAX_DEPTH, "BVH nesting depth")
+            names.append(pending[0])
+            deform.append(pending[1])
+            parents.append(stack[-1] if stack else -1)
+            offsets.append((0.0, 0.0, 0.0))
+            stack.append(len(names) - 1)
+            pending = None
+        elif word == "}":
+            if not stack:
+                raise InvalidAsset("BVH has a '}' with no '{' open: its braces do not balance")
+            stack.pop()
+        elif word == "OFFSET":
+            if not stack:
+                raise InvalidAsset("BVH has an OFFSET outside any joint")
+            x, y, z = (_number(_next(words, "OFFSET"), "OFFSET") for _ in range(3))
+            offsets[stack[-1]] = (x, y, z)
+        elif word == "CHANNELS":
+            _channels(words)
+        else:
+            raise InvalidAsset(f"BVH has an unexpected word {raw[:40]!r} in its hierarchy")
+    if not names:
+        raise InvalidAsset("BVH hierarchy holds no joints")
+    if stack:
+        raise InvalidAsset(f"BVH hierarchy ends with {len(stack)} '{{' not closed: its braces do not balance")
+    local = np.array(offsets, dtype=np.float64)
+    check_coordinates(local, "BVH OFFSET")
     bind = np.tile(np.eye(4), (len(names), 1, 1))
     for j, parent in enumerate(parents):
-        bind[j, :3, 3] = offsets[j] + (bind[parent, :3, 3] if parent >= 0 else 0)
+        bind[j, :3, 3] = local[j] + (bind[parent, :3, 3] if parent >= 0 else 0)
+    check_coordinates(bind[:, :3, 3], "BVH joint positions")
     return Skeleton(tuple(names), np.array(parents, dtype=np.int64), bind, np.array(deform))

@@ -5,7 +5,6 @@ Coordinates are in the mesh's own units and axes. A joint's `tail`, when given, 
 published as `skeleton.schema.json` beside this module (`heatskin schema skeleton`).
 """
 
-import json
 from pathlib import Path
 from typing import Annotated
 
@@ -14,6 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from worker.asset import Skeleton
 from worker.errors import InvalidAsset, first_error
+from worker.formats.buffers import load_json
+from worker.formats.limits import MAX_JOINTS, check_coordinates, check_count
 
 SCHEMA_PATH = Path(__file__).with_name("skeleton.schema.json")
 
@@ -43,51 +44,68 @@ def schema() -> dict:
     return SkeletonSpec.model_json_schema()
 
 
-def read(data: bytes) -> Skeleton:
-    """Parse and check a JSON skeleton; tails become end-site joints."""
+def _parse(data: bytes) -> SkeletonSpec:
+    """The validated spec; the joint count is checked before pydantic builds a model per joint."""
+    document = load_json(data, "skeleton JSON")
+    if isinstance(document, dict) and isinstance(document.get("joints"), list):
+        check_count(len(document["joints"]), MAX_JOINTS, "skeleton JSON joints")
     try:
-        spec = SkeletonSpec.model_validate(json.loads(data))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InvalidAsset(f"skeleton JSON is not valid JSON: {exc}") from exc
+        return SkeletonSpec.model_validate(document)
     except ValidationError as exc:
         raise InvalidAsset(f"skeleton JSON is invalid at {first_error(exc)}") from exc
-    by_name = {j.name: j for j in spec.joints}
-    if len(by_name) != len(spec.joints):
-        raise InvalidAsset("skeleton JSON has two joints with the same name")
-    # Input order is kept when parents come first; a child listed early waits for its parent.
-    order: list[str] = []
+
+
+def _parents_first(joints: list[JointSpec]) -> list[JointSpec]:
+    """The joints with every parent before its children, in linear time.
+
+    Input order is kept when parents come first; a child listed before its parent is placed
+    right after it (its own waiting children after it, and so on).
+    """
+    waiting: dict[str, list[JointSpec]] = {}
     placed: set[str] = set()
-    remaining = list(spec.joints)
-    while remaining:
-        waiting = []
-        for joint in remaining:
-            if joint.parent is None or joint.parent in placed:
-                order.append(joint.name)
-                placed.add(joint.name)
-            else:
-                waiting.append(joint)
-        if len(waiting) == len(remaining):
-            orphans = [j for j in waiting if j.parent not in by_name]
-            if orphans:
-                raise InvalidAsset(f"skeleton JSON joint {orphans[0].name!r} has unknown parent {orphans[0].parent!r}")
-            raise InvalidAsset("skeleton JSON parents form a cycle")
-        remaining = waiting
-    names, parents, heads, deform = [], [], [], []
-    for name in order:
-        joint = by_name[name]
-        names.append(name)
-        parents.append(names.index(joint.parent) if joint.parent else -1)
-        heads.append(joint.head)
-        deform.append(joint.deform)
-    for j, name in enumerate(order):
-        tail = by_name[name].tail
-        if tail is not None:
-            names.append(f"{name}.tail")
-            parents.append(j)
-            heads.append(tail)
+    order: list[JointSpec] = []
+    for joint in joints:
+        if joint.parent is not None and joint.parent not in placed:
+            waiting.setdefault(joint.parent, []).append(joint)
+            continue
+        ready = [joint]
+        while ready:
+            joint_now = ready.pop()
+            order.append(joint_now)
+            placed.add(joint_now.name)
+            ready.extend(reversed(waiting.pop(joint_now.name, [])))
+    if waiting:
+        names = {j.name for j in joints}
+        orphans = [j for parent, children in waiting.items() if parent not in names for j in children]
+        if orphans:
+            raise InvalidAsset(f"skeleton JSON joint {orphans[0].name!r} has unknown parent {orphans[0].parent!r}")
+        raise InvalidAsset("skeleton JSON parents form a cycle")
+    return order
+
+
+def read(data: bytes) -> Skeleton:
+    """Parse and check a JSON skeleton; tails become end-site joints.
+
+    Coordinates must be finite and within ``limits.MAX_COORDINATE``; nesting deeper than
+    ``buffers.MAX_JSON_DEPTH`` is refused before the JSON is parsed.
+    """
+    spec = _parse(data)
+    if len({j.name for j in spec.joints}) != len(spec.joints):
+        raise InvalidAsset("skeleton JSON has two joints with the same name")
+    order = _parents_first(spec.joints)
+    index = {joint.name: k for k, joint in enumerate(order)}
+    names = [joint.name for joint in order]
+    parents = [index[joint.parent] if joint.parent is not None else -1 for joint in order]
+    heads = [joint.head for joint in order]
+    deform = [joint.deform for joint in order]
+    for k, joint in enumerate(order):
+        if joint.tail is not None:
+            names.append(f"{joint.name}.tail")
+            parents.append(k)
+            heads.append(joint.tail)
             deform.append(False)
+    positions = np.asarray(heads, dtype=np.float64)
+    check_coordinates(positions, "skeleton JSON joint positions")
     bind = np.tile(np.eye(4), (len(names), 1, 1))
-    bind[:, :3, 3] = np.asarray(heads, dtype=np.float64)
-    if not np.isfinite(bind).all():
-        raise InvalidAsset("skeleton JSON has non-finite coordinates")
+    bind[:, :3, 3] = positions
     return Skeleton(tuple(names), np.array(parents, dtype=np.int64), bind, np.array(deform))

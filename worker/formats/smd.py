@@ -3,12 +3,14 @@
 Source's studiomdl takes at most 3 bone links per vertex and 128 bones.
 """
 
+from array import array
 from dataclasses import dataclass
 
 import numpy as np
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
+from worker.formats.limits import MAX_JOINTS, MAX_VERTICES, check_coordinates, check_count
 
 MAX_LINKS = 3
 """Bone links per vertex that studiomdl accepts."""
@@ -62,36 +64,70 @@ def _blocks(text: str) -> dict[str, list[str]]:
     return blocks
 
 
-def _skeleton(blocks: dict[str, list[str]]) -> Skeleton:
+def _node(line: str) -> tuple[int, str, int]:
+    """`id "name" parent` -> (id, name, parent id)."""
     try:
-        nodes = []
-        for line in blocks.get("nodes", []):
-            first, rest = line.split(None, 1)
-            name, parent = rest.rsplit(None, 1)
-            nodes.append((int(first), name.strip('"'), int(parent)))
-        rest_pose: dict[int, np.ndarray] = {}
-        frames_seen = 0
-        for line in blocks.get("skeleton", []):
-            if line.startswith("time"):
-                frames_seen += 1
-            elif frames_seen == 1:
-                values = line.split()
-                rest_pose[int(values[0])] = np.array([float(v) for v in values[1:7]])
+        first, rest = line.split(None, 1)
+        name, parent = rest.rsplit(None, 1)
+        return int(first), name.strip('"'), int(parent)
     except ValueError as exc:
-        raise InvalidAsset(f"SMD nodes or skeleton block is malformed: {exc}") from exc
+        raise InvalidAsset(f'SMD nodes line {line[:60]!r} is not `id "name" parent`') from exc
+
+
+def _nodes(lines: list[str]) -> list[tuple[int, str, int]]:
+    """The nodes block, with unique ids and every parent -1 or a node listed before its child."""
+    check_count(len(lines), MAX_JOINTS, "SMD nodes")
+    nodes = [_node(line) for line in lines]
     if not nodes:
         raise InvalidAsset("SMD has no nodes block: no skeleton found")
-    ids = {node_id: k for k, (node_id, _, _) in enumerate(nodes)}
-    parents = np.array([ids.get(p, -1) for _, _, p in nodes], dtype=np.int64)
+    seen: set[int] = set()
+    for node_id, name, parent in nodes:
+        if node_id in seen:
+            raise InvalidAsset(f"SMD node id {node_id} is listed twice")
+        if parent != -1 and parent not in seen:
+            raise InvalidAsset(
+                f"SMD node {node_id} ({name!r}) has parent {parent}, which is not a node listed before it"
+            )
+        seen.add(node_id)
+    return nodes
+
+
+def _rest_pose(lines: list[str], node_ids: set[int]) -> dict[int, np.ndarray]:
+    """Frame 0 of the skeleton block: node id -> (x, y, z, rx, ry, rz)."""
+    pose: dict[int, np.ndarray] = {}
+    frames_seen = 0
+    for line in lines:
+        if line.startswith("time"):
+            frames_seen += 1
+            if frames_seen > 1:
+                break
+            continue
+        values = line.split()
+        try:
+            node_id, numbers = int(values[0]), np.array([float(v) for v in values[1:]])
+        except ValueError as exc:
+            raise InvalidAsset(f"SMD skeleton line {line[:60]!r} is not `id x y z rx ry rz`") from exc
+        if len(numbers) != 6:
+            raise InvalidAsset(f"SMD skeleton line {line[:60]!r} has {len(numbers)} numbers after the id, not 6")
+        if node_id not in node_ids:
+            raise InvalidAsset(f"SMD skeleton frame 0 poses node {node_id}, which the nodes block does not list")
+        check_coordinates(numbers, f"SMD skeleton pose of node {node_id}")
+        pose[node_id] = numbers
+    return pose
+
+
+def _skeleton(nodes: list[tuple[int, str, int]], blocks: dict[str, list[str]]) -> Skeleton:
+    index = {node_id: k for k, (node_id, _, _) in enumerate(nodes)}
+    rest_pose = _rest_pose(blocks.get("skeleton", []), set(index))
+    parents = np.array([index.get(p, -1) for _, _, p in nodes], dtype=np.int64)
     bind = np.tile(np.eye(4), (len(nodes), 1, 1))
     for k, (node_id, _, _) in enumerate(nodes):
         local = np.eye(4)
         pose = rest_pose.get(node_id, np.zeros(6))
         local[:3, :3] = euler_to_matrix(pose[3:])
         local[:3, 3] = pose[:3]
-        if parents[k] >= k:
-            raise InvalidAsset("SMD nodes must list parents before children")
         bind[k] = local if parents[k] < 0 else bind[parents[k]] @ local
+    check_coordinates(bind, "SMD bind pose")
     return Skeleton(tuple(n for _, n, _ in nodes), parents, bind, np.ones(len(nodes), dtype=bool))
 
 
@@ -104,33 +140,56 @@ def _parse(data: bytes) -> dict[str, list[str]]:
 
 def read_skeleton(data: bytes) -> Skeleton:
     """The skeleton (nodes and frame 0) of any SMD, reference or animation."""
-    return _skeleton(_parse(data))
+    blocks = _parse(data)
+    return _skeleton(_nodes(blocks.get("nodes", [])), blocks)
+
+
+CORNER_FIELDS = 9
+"""parent x y z nx ny nz u v; any links that follow are the old weights, which are not read."""
+
+
+def _triangles(lines: list[str], node_ids: set[int]) -> tuple[list[Corner], np.ndarray]:
+    """The triangles block -> its corners and their (3 * T, 8) position, normal and UV values."""
+    if len(lines) % 4:
+        raise InvalidAsset(f"SMD triangles block has {len(lines)} lines; each triangle takes 4 (material, 3 corners)")
+    check_count(len(lines) // 4 * 3, MAX_VERTICES, "SMD triangle corners")
+    corners: list[Corner] = []
+    values = array("d")
+    for t in range(0, len(lines), 4):
+        material = lines[t]
+        for corner in lines[t + 1 : t + 4]:
+            fields = corner.split()
+            if len(fields) < CORNER_FIELDS:
+                raise InvalidAsset(
+                    f"SMD triangle corner {corner[:60]!r} has {len(fields)} fields; it needs "
+                    f"{CORNER_FIELDS} (parent x y z nx ny nz u v)"
+                )
+            try:
+                parent = int(fields[0])
+                values.extend(float(v) for v in fields[1:CORNER_FIELDS])
+            except ValueError as exc:
+                raise InvalidAsset(f"SMD triangle corner {corner[:60]!r} holds something that is not a number") from exc
+            if parent not in node_ids:
+                raise InvalidAsset(f"SMD triangle corner {corner[:60]!r} names bone {parent}, which is not a node")
+            corners.append(Corner(material, parent))
+    table = np.array(values, dtype=np.float64).reshape(-1, CORNER_FIELDS - 1)
+    check_coordinates(table, "SMD triangle corners")
+    return corners, table
 
 
 def read(data: bytes) -> Asset:
     """Parse a reference SMD with triangles into an Asset (kind "smd")."""
     blocks = _parse(data)
-    skeleton = _skeleton(blocks)
-
-    lines = blocks.get("triangles", [])
-    corners, values = [], []
-    try:
-        for t in range(0, len(lines) - len(lines) % 4, 4):
-            material = lines[t]
-            for corner in lines[t + 1 : t + 4]:
-                fields = corner.split()
-                corners.append(Corner(material, int(fields[0])))
-                values.append([float(v) for v in fields[1:9]])
-    except (ValueError, IndexError) as exc:
-        raise InvalidAsset(f"SMD triangles block is malformed: {exc}") from exc
+    nodes = _nodes(blocks.get("nodes", []))
+    skeleton = _skeleton(nodes, blocks)
+    corners, table = _triangles(blocks.get("triangles", []), {node_id for node_id, _, _ in nodes})
     if not corners:
         raise InvalidAsset("SMD has no triangles: only reference SMDs can be skinned")
-    array = np.array(values)
     part = MeshPart(
-        vertices=array[:, 0:3],
+        vertices=table[:, 0:3].copy(),
         faces=np.arange(len(corners)).reshape(-1, 3),
-        normals=array[:, 3:6],
-        uvs=np.stack([array[:, 6], 1.0 - array[:, 7]], axis=1),
+        normals=table[:, 3:6].copy(),
+        uvs=np.stack([table[:, 6], 1.0 - table[:, 7]], axis=1),
         source=tuple(corners),
         name="triangles",
     )

@@ -1,0 +1,42 @@
+"""Ceilings the plain-text and trimesh readers enforce while parsing a hostile file.
+
+A reader checks every count a file declares (or the number of lines it is about to parse)
+against these before it allocates anything proportional to it, so reading costs time and memory
+bounded by the upload, never by what the file claims. They sit far above what the engine skins
+(``pipeline.MAX_JOINTS``, the service's ``max_vertices``), so an asset over the service's caps
+still gets that precise limit error later; these only bound the reading.
+"""
+
+import numpy as np
+
+from worker.errors import InvalidAsset, LimitExceeded
+
+MAX_JOINTS = 65_536
+"""Joints a skeleton file may declare; the engine skins at most 1024."""
+MAX_VERTICES = 16_000_000
+"""Vertices (or SMD triangle corners) a mesh file may declare; the service caps far lower."""
+MAX_FACES = 32_000_000
+"""Triangles (or polygons) a mesh file may declare."""
+MAX_DEPTH = 4096
+"""Nesting of joints in a hierarchy (BVH braces); real rigs stay under 100."""
+MAX_COORDINATE = 1e9
+"""Largest |coordinate| accepted, in model units. Scale is the engine's business (a model is
+voxelized relative to its own bounds); this only keeps every product of bind matrices finite."""
+
+
+def check_count(value: int, most: int, what: str) -> None:
+    """Raise LimitExceeded if `value` (a count read from a file) is over `most`."""
+    if value > most:
+        raise LimitExceeded(f"{what}: {value:,}; at most {most:,} can be read")
+
+
+def check_coordinates(values: np.ndarray, what: str) -> None:
+    """Raise InvalidAsset unless every entry of `values` is finite and within MAX_COORDINATE."""
+    finite = np.isfinite(values)
+    if not finite.all():
+        raise InvalidAsset(f"{what} holds a value that is not a finite number (NaN or infinity)")
+    largest = float(np.abs(values).max(initial=0.0))
+    if largest > MAX_COORDINATE:
+        raise InvalidAsset(
+            f"{what} holds a coordinate of {largest:.3g} model units; at most {MAX_COORDINATE:g} is read"
+        )
