@@ -3,13 +3,14 @@
 Source's studiomdl takes at most 3 bone links per vertex and 128 bones.
 """
 
+import io
 from array import array
 from dataclasses import dataclass
 
 import numpy as np
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
-from worker.errors import InvalidAsset, UnsupportedFormat
+from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
 from worker.formats.limits import MAX_JOINTS, MAX_VERTICES, check_coordinates, check_count
 
 MAX_LINKS = 3
@@ -45,21 +46,35 @@ def matrix_to_euler(rotation: np.ndarray) -> np.ndarray:
     return np.array([np.arctan2(-rotation[1, 2], rotation[1, 1]), y, 0.0])
 
 
+BLOCK_LINES = {"nodes": MAX_JOINTS, "skeleton": MAX_JOINTS + 1, "triangles": MAX_VERTICES // 3 * 4}
+"""Lines each block may hold (a triangle takes 4, frame 0 of the skeleton a time line and a pose
+per node); any other block is skipped, not stored."""
+
+
 def _blocks(text: str) -> dict[str, list[str]]:
+    """The lines of the nodes, skeleton and triangles blocks, refusing a block over BLOCK_LINES."""
     blocks: dict[str, list[str]] = {}
     current: list[str] | None = None
-    for raw in text.splitlines():
+    name = ""
+    in_block = False
+    for raw in io.StringIO(text):
         line = raw.strip()
         if not line or line.startswith("//"):
             continue
-        if current is None:
-            word = line.split()[0].lower()
-            if word == "version":
+        if not in_block:
+            name = line.split()[0].lower()
+            if name == "version":
                 continue
-            current = blocks.setdefault(word, [])
+            in_block = True
+            current = blocks.setdefault(name, []) if name in BLOCK_LINES else None
         elif line == "end":
-            current = None
-        else:
+            in_block = False
+        elif current is not None:
+            if name == "skeleton" and line.startswith("time") and current:
+                current = None  # frame 0 is the rest pose; the frames after it are animation
+                continue
+            if len(current) == BLOCK_LINES[name]:
+                raise LimitExceeded(f"SMD {name} block has more than {BLOCK_LINES[name]:,} lines")
             current.append(line)
     return blocks
 
@@ -93,14 +108,10 @@ def _nodes(lines: list[str]) -> list[tuple[int, str, int]]:
 
 
 def _rest_pose(lines: list[str], node_ids: set[int]) -> dict[int, np.ndarray]:
-    """Frame 0 of the skeleton block: node id -> (x, y, z, rx, ry, rz)."""
+    """Frame 0 (all `_blocks` keeps of the skeleton block): node id -> (x, y, z, rx, ry, rz)."""
     pose: dict[int, np.ndarray] = {}
-    frames_seen = 0
     for line in lines:
         if line.startswith("time"):
-            frames_seen += 1
-            if frames_seen > 1:
-                break
             continue
         values = line.split()
         try:
