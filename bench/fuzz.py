@@ -4,7 +4,8 @@ The targets are those of `tests/test_fuzz.py` (`tests.fuzzing`, `tests.fuzz_http
 are split evenly between the targets run. Per target it prints the inputs tried, the distinct
 failures (exception type, message prefix and innermost project frame; or a 5xx / non-JSON 4xx
 for the API) and the crash, hang and 5xx counts, and writes them to bench/results/fuzz.json.
-With --save-cases the smallest input of each reader failure is written under tests/fuzz_cases/.
+With --save-cases DIR the smallest input of each reader failure is written to DIR, named as
+tests/fuzz_cases/ expects (target name first) so a case can be moved there as a regression test.
 """
 
 import argparse
@@ -42,7 +43,7 @@ def main() -> None:
     parser.add_argument("--minutes", type=float, default=5.0, help="total, split evenly between the targets")
     parser.add_argument("--target", choices=[*fuzzing.TARGETS, HTTP], action="append", help="default: all")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--save-cases", action="store_true", help="write each failure's input to tests/fuzz_cases/")
+    parser.add_argument("--save-cases", type=Path, metavar="DIR", help="write each reader failure's input there")
     parser.add_argument("--json", type=Path, default=Path("bench/results/fuzz.json"))
     args = parser.parse_args()
     names = args.target or [*fuzzing.TARGETS, HTTP]
@@ -59,7 +60,7 @@ def main() -> None:
         )
         for failure in stats.failures.values():
             keep = args.save_cases and name != HTTP and failure.example[1]
-            saved = f"  -> {fuzzing.save_case(name, failure)}" if keep else ""
+            saved = f"  -> {fuzzing.save_case(name, failure, args.save_cases)}" if keep else ""
             print(f"    {failure.count:>5} x {failure.signature}{saved}")
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(rows, indent=2))
