@@ -49,19 +49,20 @@ def main() -> None:
     names = args.target or [*fuzzing.TARGETS, HTTP]
     budget_s = args.minutes * 60 / len(names)
     rows = []
-    print(f"{'target':<15}{'inputs':>8}{'failures':>10}{'crash/hang':>12}{'5xx':>6}{'seconds':>9}")
+    print(f"{'target':<15}{'inputs':>8}{'failures':>10}{'crash/hang':>12}{'5xx':>6}{'seconds':>9}", flush=True)
     for name in names:
         stats = run_target(name, budget_s, args.seed)
         row = stats.summary() | {"server_errors": server_errors(stats)}
         rows.append(row)
         print(
             f"{name:<15}{stats.tried:>8}{len(stats.failures):>10}{stats.crashes:>12}"
-            f"{row['server_errors']:>6}{stats.seconds:>9.0f}"
+            f"{row['server_errors']:>6}{stats.seconds:>9.0f}",
+            flush=True,
         )
         for failure in stats.failures.values():
             keep = args.save_cases and name != HTTP and failure.example[1]
             saved = f"  -> {fuzzing.save_case(name, failure, args.save_cases)}" if keep else ""
-            print(f"    {failure.count:>5} x {failure.signature}{saved}")
+            print(f"    {failure.count:>5} x {failure.signature}{saved}", flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(rows, indent=2))
 

@@ -12,6 +12,7 @@ by `buffers.strided_window` is recorded as a bypass of the checked window (see `
 
 import contextlib
 import faulthandler
+import functools
 import hashlib
 import io
 import json
@@ -344,7 +345,9 @@ def mutated_glb_json(draw: st.DrawFn, data: bytes) -> bytes:
 Seed = tuple[str, bytes]
 
 
+@functools.cache
 def _figure() -> tuple[trimesh.Trimesh, Any]:
+    """The synthetic biped, built once in the parent (children inherit it at fork)."""
     meshes, skeleton = synthetic.two_legged_figure()
     return trimesh.util.concatenate(meshes), skeleton
 
@@ -354,6 +357,12 @@ def _capsule() -> trimesh.Trimesh:
     return trimesh.creation.capsule(height=1.0, radius=0.3, count=[8, 8])
 
 
+@functools.cache
+def _figure_obj() -> bytes:
+    return _figure()[0].export(file_type="obj").encode()
+
+
+@functools.cache
 def skeleton_json_seed() -> Seed:
     return "figure.json", json.dumps(synthetic.skeleton_json(_figure()[1])).encode()
 
@@ -416,7 +425,7 @@ def zip_seed() -> Seed:
     """A batch upload: a mesh, its JSON skeleton, and a GLB."""
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
-        archive.writestr("figure.obj", _figure()[0].export(file_type="obj"))
+        archive.writestr("figure.obj", _figure_obj())
         archive.writestr("figure.json", skeleton_json_seed()[1])
         archive.writestr("simple.glb", (MODELS_DIR / "SimpleSkin.glb").read_bytes())
     return "batch.zip", buffer.getvalue()
@@ -449,15 +458,16 @@ def read_batch(name: str, data: bytes) -> None:
 
 
 def skin_job(name: str, data: bytes) -> None:
-    """A whole job at resolution 32 on an input that reads: read, check caps, skin, write every format."""
+    """A whole job at resolution 32: read, check the caps, skin, write every format.
+
+    A glTF is skinned on its own; a JSON skeleton with the synthetic figure's mesh as OBJ.
+    """
     from worker import jobs
 
-    mesh_name, skeleton = (name, None) if not name.endswith(".json") else ("figure.obj", (name, data))
-    mesh_data = data if skeleton is None else _figure()[0].export(file_type="obj").encode()
-    try:
-        asset = formats.read_asset(mesh_name, mesh_data, skeleton)
-    except HeatskinError:
-        return  # an input that does not read is the reader targets' business
+    if name.endswith(".json"):
+        asset = formats.read_asset("figure.obj", _figure_obj(), (name, data))
+    else:
+        asset = formats.read_asset(name, data)
     limits = {"max_vertices": 2_000_000, "max_triangles": 4_000_000, "max_joints": 1024, "max_resolution": 512}
     jobs.check_limits(asset, SKIN_PARAMS, limits)
     result = pipeline.skin(asset, SKIN_PARAMS, memory_limit_mib=SKIN_MEMORY_MIB)
