@@ -90,16 +90,17 @@ def _uploads(
     @settings(fuzzing.FUZZ_SETTINGS, max_examples=examples)
     @given(st.data())
     def one(data: st.DataObject) -> None:
-        if time.monotonic() > deadline:
-            raise fuzzing.TimeUp
         name = data.draw(st.sampled_from(UPLOAD_TARGETS))
         filename, base = data.draw(st.sampled_from(seeds[name]))
         mutant = data.draw(targets[name].mutate(base))
+        as_form = data.draw(st.booleans())
+        if time.monotonic() > deadline:
+            raise fuzzing.TimeUp  # after drawing, as in fuzzing.explore
         if name == "zip":
             response = client.post("/v1/batches", files={"mesh": (filename, mutant)}, headers=auth)
         elif name in SKELETON_TARGETS:
             response = client.post("/v1/jobs", files={"mesh": body, "skeleton": (filename, mutant)})
-        elif data.draw(st.booleans()):
+        elif as_form:
             response = client.post("/v1/jobs", files={"mesh": (filename, mutant)})
         else:
             response = client.post("/v1/jobs", params={"filename": filename}, content=mutant)

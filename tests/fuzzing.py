@@ -599,10 +599,10 @@ def explore(target: Target, examples: int, budget_s: float, random_seed: int = 0
     @settings(FUZZ_SETTINGS, max_examples=examples)
     @given(st.data())
     def one(data: st.DataObject) -> None:
-        if time.monotonic() - started > budget_s:
-            raise TimeUp
         name, base = data.draw(st.sampled_from(seeds))
         mutant = data.draw(target.mutate(base))
+        if time.monotonic() - started > budget_s:
+            raise TimeUp  # after drawing: a replay of this example must draw exactly what it drew
         stats.record(name, mutant, run_isolated(lambda: target.check(name, mutant), target.timeout_s))
 
     with strided_guard(), contextlib.suppress(TimeUp):
