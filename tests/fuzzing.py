@@ -193,6 +193,8 @@ INTERESTING_WORDS = (
 )  # fmt: skip
 """Words of the text formats, and numbers in the spellings their parsers see."""
 INTERESTING_U32 = (0, 1, 0xFFFFFFFF, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFC, 12, 20, 84)
+MAX_GROWTH_BYTES = 4 * 2**20
+"""Most bytes one repeat edit adds: a mutant stays well under the 64 MiB upload cap."""
 
 
 def _interesting_value() -> st.SearchStrategy[Any]:
@@ -265,7 +267,7 @@ def mutated_bytes(draw: st.DrawFn, data: bytes, hot: tuple[int, ...] = ()) -> by
             out[at:at] = draw(st.binary(min_size=1, max_size=32))
         elif operation == "repeat":
             piece = bytes(out[at : at + draw(st.integers(1, 32))])
-            out[at:at] = piece * draw(st.integers(1, 2000))
+            out[at:at] = piece * min(draw(st.integers(1, 2000)), MAX_GROWTH_BYTES // len(piece))
         else:
             del out[at:]
     return bytes(out)
@@ -290,7 +292,8 @@ def mutated_text(draw: st.DrawFn, data: bytes) -> bytes:
             out = out[:start] + word + out[end:]
         elif operation == "line_repeat" and lines:
             k = draw(st.integers(0, len(lines) - 1))
-            lines[k:k] = [lines[k]] * draw(st.sampled_from((1, 2, 10, 1000, 100_000)))
+            copies = draw(st.sampled_from((1, 2, 10, 1000, 100_000)))
+            lines[k:k] = [lines[k]] * min(copies, MAX_GROWTH_BYTES // (len(lines[k]) + 1))
             out = b"\n".join(lines)
         elif operation == "line_drop" and lines:
             del lines[draw(st.integers(0, len(lines) - 1))]

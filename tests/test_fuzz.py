@@ -24,13 +24,13 @@ from worker.formats import buffers
 
 SEED = 20261216
 SHORT_RUN = {
-    "glb-json": 60, "glb-binary": 60, "obj": 30, "ply": 30, "stl": 30, "off": 30, "bvh": 60, "smd": 30,
-    "skeleton-json": 60, "zip": 30, "skin": 8,
+    "glb-json": 250, "glb-binary": 200, "obj": 80, "ply": 100, "stl": 100, "off": 100, "bvh": 200, "smd": 100,
+    "skeleton-json": 150, "zip": 100, "skin": 30,
 }  # fmt: skip
 """Mutants per target: about a minute in all on a slow 2-core machine."""
 TARGET_BUDGET_S = 45.0
 """A target stops early past this, so a loaded machine shortens the run instead of stalling it."""
-HTTP_EXAMPLES = 60
+HTTP_EXAMPLES = 200
 """Schemathesis cases, then as many mutated uploads."""
 HTTP_BUDGET_S = 40.0
 
@@ -58,6 +58,12 @@ OPEN_CASES = {
     "glb-json-count-huge.glb": "F6: accessor count 2^31 allocates 24 GiB (MemoryError) before any limit",
     "glb-json-stride-negative.glb": "F5: byteStride -1000000 reads before the buffer (segfault, or a bypass)",
     "glb-json-offset-negative.glb": "F5: bufferView byteOffset -12 reads before the buffer",
+    "glb-json-count-negative.glb": "F1: accessor count -100000 (ValueError: negative dimensions)",
+    "glb-json-no-nodes.glb": "F1: no nodes key (KeyError)",
+    "glb-json-accessors-not-a-list.glb": "F1: accessors: -4 (TypeError in check_upload)",
+    "glb-binary-singular-inverse-bind.glb": "F2: a singular inverse bind matrix (LinAlgError)",
+    "skin-accessor-offset-negative.glb": "F7: accessor byteOffset -172: the weight writer corrupts the heap (SIGABRT)",
+    "skin-repack-view-out-of-range.glb": "F1: bufferView 2^32 and byteStride 16001 (IndexError in the writer)",
     "zip-bad-magic.zip": "F3: a damaged local header escapes as BadZipFile",
     "zip-bad-crc.zip": "F3: a bad CRC escapes as BadZipFile",
 }

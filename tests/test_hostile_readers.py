@@ -155,3 +155,8 @@ def test_well_formed_plain_meshes_still_convert(file_type):
     skeleton = ("s.json", json.dumps(synthetic.skeleton_json(skel)).encode())
     asset = formats.read_asset(f"body.{file_type}", data, skeleton)
     assert sum(len(p.faces) for p in asset.parts) == len(meshes[0].faces)
+
+
+def test_bvh_channel_names_in_any_case_still_read():
+    skeleton = bvh.read(BVH_HEAD.replace(b"Xposition", b"XPOSITION").replace(b"Yrotation", b"yrotation") + b"}")
+    assert skeleton.names == ("hips",)

@@ -10,8 +10,9 @@ from worker.errors import InvalidAsset
 from worker.formats.limits import MAX_DEPTH, MAX_JOINTS, check_coordinates, check_count
 
 _TOKEN = re.compile(rb"\S+")
-CHANNEL_NAMES = frozenset(f"{axis}{kind}" for axis in "XYZ" for kind in ("position", "rotation"))
-"""The channels a BVH joint may animate; a joint has at most these six."""
+CHANNEL_NAMES = tuple(f"{axis}{kind}" for axis in "XYZ" for kind in ("position", "rotation"))
+"""The channels a BVH joint may animate (in any letter case); a joint has at most these six."""
+_CHANNEL_KEYS = frozenset(name.lower() for name in CHANNEL_NAMES)
 
 
 def _words(data: bytes) -> Iterator[str]:
@@ -41,8 +42,8 @@ def _channels(words: Iterator[str]) -> None:
         raise InvalidAsset(f"BVH CHANNELS count is {count!r}; a joint has 0 to {len(CHANNEL_NAMES)} channels")
     for _ in range(int(count)):
         name = _next(words, "CHANNELS")
-        if name not in CHANNEL_NAMES:
-            raise InvalidAsset(f"BVH channel {name!r} is not one of {', '.join(sorted(CHANNEL_NAMES))}")
+        if name.lower() not in _CHANNEL_KEYS:
+            raise InvalidAsset(f"BVH channel {name!r} is not one of {', '.join(CHANNEL_NAMES)}")
 
 
 def read(data: bytes) -> Skeleton:
