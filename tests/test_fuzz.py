@@ -8,16 +8,18 @@ for longer.
 """
 
 import ast
+import json
 import os
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests import fuzz_http, fuzzing
+from tests.conftest import OUTPUT_DIR
 from tests.test_service import redis_url  # noqa: F401 (the session's private redis-server)
 from worker.errors import InvalidAsset
 from worker.formats import buffers
@@ -79,8 +81,9 @@ def _describe(failures: list[fuzzing.Failure]) -> str:
 
 
 @pytest.fixture(scope="module")
-def short_run() -> Callable[[str], fuzzing.TargetStats]:
-    """Each reader target's short run, made once per module and shared by the tests below."""
+def short_run() -> Iterator[Callable[[str], fuzzing.TargetStats]]:
+    """Each target's short run, made once per module and shared by the tests below; the figures
+    are left in test-output/fuzz-short.json."""
     runs: dict[str, fuzzing.TargetStats] = {}
 
     def run(name: str) -> fuzzing.TargetStats:
@@ -88,7 +91,9 @@ def short_run() -> Callable[[str], fuzzing.TargetStats]:
             runs[name] = fuzzing.explore(fuzzing.TARGETS[name], SHORT_RUN[name], TARGET_BUDGET_S, SEED)
         return runs[name]
 
-    return run
+    yield run
+    OUTPUT_DIR.mkdir(exist_ok=True)
+    (OUTPUT_DIR / "fuzz-short.json").write_text(json.dumps([stats.summary() for stats in runs.values()], indent=2))
 
 
 @pytest.mark.parametrize("name", [_open(name, OPEN_TARGETS) for name in fuzzing.TARGETS])
@@ -114,6 +119,8 @@ def test_no_strided_window_bypasses_the_checked_helper(short_run):
 @pytest.mark.xfail(strict=False, reason=OPEN_TARGETS["http"])
 def test_http_api_answers_no_5xx_and_only_json_4xx(redis_url, tmp_path):  # noqa: F811
     stats = fuzz_http.explore_http(redis_url, tmp_path, HTTP_EXAMPLES, HTTP_BUDGET_S, SEED)
+    OUTPUT_DIR.mkdir(exist_ok=True)
+    (OUTPUT_DIR / "fuzz-short-http.json").write_text(json.dumps(stats.summary(), indent=2))
     assert stats.tried > HTTP_EXAMPLES / 2
     assert not stats.failures, _describe(list(stats.failures.values()))
 
