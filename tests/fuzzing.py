@@ -434,6 +434,19 @@ def zip_seed() -> Seed:
     return "batch.zip", buffer.getvalue()
 
 
+def zip_bomb(expanded_bytes: int) -> bytes:
+    """A .zip of one OBJ-named entry of `expanded_bytes` zeros (2.5 GiB deflate to about 2.5 MB)."""
+    chunk = bytes(2**20)
+    buffer = io.BytesIO()
+    with (
+        zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED, compresslevel=9) as archive,
+        archive.open("bomb.obj", "w", force_zip64=True) as entry,
+    ):
+        for _ in range(expanded_bytes // len(chunk)):
+            entry.write(chunk)
+    return buffer.getvalue()
+
+
 # ---------------------------------------------------------------------------------------------
 # Targets
 

@@ -50,6 +50,7 @@ OPEN_TARGETS = {
 }
 OPEN_BYPASS = "F5: gltf._accessor_window still calls as_strided itself instead of buffers.strided_window"
 OPEN_AST_MODULES = {"worker/formats/gltf.py": OPEN_BYPASS}
+OPEN_ZIP_BOMB = "F8: a 2.5 MB zip of one 2.5 GiB entry is expanded in memory (issue item 6)"
 OPEN_CASES = {
     "glb-json-asset-list.glb": "F1: asset is a list (AttributeError)",
     "glb-json-nodes-int.glb": "F1: nodes is a number (TypeError)",
@@ -141,6 +142,13 @@ def test_fuzz_case_regression(case):
         outcome = fuzzing.run_isolated(lambda: target.check(f"case{path.suffix}", data), target.timeout_s)
     assert not outcome.failed, f"{outcome.signature}\n{outcome.detail}"
     assert not outcome.bypasses, f"{fuzzing.BYPASS}: {outcome.bypasses}"
+
+
+@pytest.mark.xfail(strict=False, reason=OPEN_ZIP_BOMB)
+def test_zip_bomb_is_refused_within_the_memory_limit():
+    bomb = fuzzing.zip_bomb(5 * 2**29)
+    outcome = fuzzing.run_isolated(lambda: fuzzing.read_batch("bomb.zip", bomb), fuzzing.READ_TIMEOUT_S)
+    assert outcome.kind == "rejected", f"{outcome.signature}\n{outcome.detail}"
 
 
 # --- the harness itself: it must see what it is there to see --------------------------------
