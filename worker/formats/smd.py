@@ -11,7 +11,7 @@ import numpy as np
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
-from worker.formats.limits import MAX_JOINTS, MAX_VERTICES, check_coordinates, check_count
+from worker.formats.limits import MAX_JOINTS, MAX_VERTICES, check_coordinates
 
 MAX_LINKS = 3
 """Bone links per vertex that studiomdl accepts."""
@@ -91,7 +91,6 @@ def _node(line: str) -> tuple[int, str, int]:
 
 def _nodes(lines: list[str]) -> list[tuple[int, str, int]]:
     """The nodes block, with unique ids and every parent -1 or a node listed before its child."""
-    check_count(len(lines), MAX_JOINTS, "SMD nodes")
     nodes = [_node(line) for line in lines]
     if not nodes:
         raise InvalidAsset("SMD has no nodes block: no skeleton found")
@@ -128,6 +127,7 @@ def _rest_pose(lines: list[str], node_ids: set[int]) -> dict[int, np.ndarray]:
 
 
 def _skeleton(nodes: list[tuple[int, str, int]], blocks: dict[str, list[str]]) -> Skeleton:
+    """Bind matrices from frame 0 of the skeleton block (a node it does not pose sits at its parent)."""
     index = {node_id: k for k, (node_id, _, _) in enumerate(nodes)}
     rest_pose = _rest_pose(blocks.get("skeleton", []), set(index))
     parents = np.array([index.get(p, -1) for _, _, p in nodes], dtype=np.int64)
@@ -163,7 +163,6 @@ def _triangles(lines: list[str], node_ids: set[int]) -> tuple[list[Corner], np.n
     """The triangles block -> its corners and their (3 * T, 8) position, normal and UV values."""
     if len(lines) % 4:
         raise InvalidAsset(f"SMD triangles block has {len(lines)} lines; each triangle takes 4 (material, 3 corners)")
-    check_count(len(lines) // 4 * 3, MAX_VERTICES, "SMD triangle corners")
     corners: list[Corner] = []
     values = array("d")
     for t in range(0, len(lines), 4):
