@@ -160,3 +160,8 @@ def test_well_formed_plain_meshes_still_convert(file_type):
 def test_bvh_channel_names_in_any_case_still_read():
     skeleton = bvh.read(BVH_HEAD.replace(b"Xposition", b"XPOSITION").replace(b"Yrotation", b"yrotation") + b"}")
     assert skeleton.names == ("hips",)
+
+
+def test_off_header_comments_do_not_hide_the_counts():
+    box = synthetic.capsule((0, 0, 0), (0, 0, 1), 0.3).export(file_type="off").encode()
+    mesh.to_glb(box.replace(b"OFF\n", b"OFF\n# counts follow\n", 1), "off")

@@ -20,15 +20,17 @@ PLY_MAX_HEADER = 65_536
 """Bytes a PLY header may take before `end_header`."""
 PLY_TYPE_BYTES = {
     **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
-    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
+    **dict.fromkeys(("short", "ushort", "int16", "uint16", "float16"), 2),
     **dict.fromkeys(("int", "uint", "float", "int32", "uint32", "float32"), 4),
-    **dict.fromkeys(("double", "float64"), 8),
+    **dict.fromkeys(("double", "float64", "int64", "uint64"), 8),
 }
+"""Bytes of each PLY property type trimesh reads."""
 ASCII_VALUE_BYTES = 2
 """Fewest bytes one number takes in a text mesh: a digit and a separator."""
 STL_HEADER_BYTES = 84
 STL_TRIANGLE_BYTES = 50
 _PLY_END = re.compile(rb"end_header\r?\n")
+_OFF_COMMENT = re.compile(rb"#[^\n]*")
 
 
 def _ply_element_bytes(properties: list[list[str]], binary: bool) -> int:
@@ -70,7 +72,7 @@ def check_ply_header(data: bytes) -> None:
 
 def check_off_header(data: bytes) -> None:
     """Refuse an OFF whose vertex and face counts cannot fit in the text that follows them."""
-    words = data[:4096].split(maxsplit=4)
+    words = _OFF_COMMENT.sub(b"", data[:4096]).split(maxsplit=4)
     counts = words[1:4] if len(words) >= 4 else []
     if len(counts) < 3 or not all(c.isdigit() for c in counts):
         raise InvalidAsset("an OFF file needs `OFF` then its vertex, face and edge counts as non-negative integers")
