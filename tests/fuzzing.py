@@ -198,7 +198,10 @@ MAX_GROWTH_BYTES = 4 * 2**20
 
 
 def _interesting_value() -> st.SearchStrategy[Any]:
-    deep = st.integers(20, 300).map(lambda n: json.loads("[" * n + "]" * n))
+    # Past MAX_JSON_DEPTH, yet four of them nested stay far from Python's recursion limit: a
+    # RecursionError while drawing would depend on the stack depth, and hypothesis would call
+    # the run flaky.
+    deep = st.integers(20, 100).map(lambda n: json.loads("[" * n + "]" * n))
     return st.one_of(st.sampled_from(INTERESTING_NUMBERS), st.sampled_from(INTERESTING_VALUES), st.integers(), deep)
 
 
