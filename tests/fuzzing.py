@@ -11,6 +11,7 @@ by `buffers.strided_window` is recorded as a bypass of the checked window (see `
 """
 
 import contextlib
+import copy
 import faulthandler
 import functools
 import hashlib
@@ -243,7 +244,7 @@ def mutated_json(draw: st.DrawFn, document: Any) -> Any:
             factor = draw(st.sampled_from((-1, 2, 1000, 1e6, 0.5)))
             parent[key] = value * factor + draw(st.sampled_from((0, 1, -1, 4)))
         else:
-            parent[key] = draw(_interesting_value())
+            parent[key] = copy.deepcopy(draw(_interesting_value()))  # later edits must not reach the constants
     return document
 
 
