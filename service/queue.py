@@ -13,6 +13,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel
 from redis import Redis
+from redis.client import Pipeline
 from rq import Queue, Retry
 from rq.command import send_stop_job_command
 from rq.exceptions import InvalidJobOperation, NoSuchJobError
@@ -80,15 +81,11 @@ def load_record(redis: Redis, job_id: str) -> dict[str, Any] | None:
     return json.loads(raw) if raw else None
 
 
-def enqueue(redis: Redis, settings: Settings, record: dict[str, Any], batch: bool = False) -> None:
-    """Queue the skinning of a stored upload."""
-    limits = {
-        "max_vertices": settings.max_vertices,
-        "max_triangles": settings.max_triangles,
-        "max_joints": settings.max_joints,
-        "max_resolution": settings.max_resolution,
-        "max_job_memory_mb": settings.max_job_memory_mb,
-    }
+def enqueue(
+    redis: Redis, settings: Settings, record: dict[str, Any], batch: bool = False, pipeline: Pipeline | None = None
+) -> None:
+    """Queue the skinning of a stored upload (as part of `pipeline`, when given, which the caller executes)."""
+    limits = settings.limits.model_dump()
     queue = queues(redis)[1 if batch else 0]
     queue.enqueue(
         "worker.jobs.run_job",
@@ -98,6 +95,7 @@ def enqueue(redis: Redis, settings: Settings, record: dict[str, Any], batch: boo
         result_ttl=settings.result_ttl_s + STATUS_GRACE_S,
         failure_ttl=settings.result_ttl_s + STATUS_GRACE_S,
         retry=Retry(max=RETRIES_AFTER_WORKER_DEATH),
+        pipeline=pipeline,
     )
 
 

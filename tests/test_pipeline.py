@@ -11,6 +11,7 @@ from bench.models import densify
 from tests import synthetic
 from worker import pipeline
 from worker.errors import InvalidAsset, LimitExceeded
+from worker.limits import Limits
 from worker.params import SkinParams
 
 PARAMS = SkinParams(resolution=64)
@@ -155,6 +156,42 @@ def test_ground_root_and_ik_target_take_no_weight():
     assert (dense.argmax(axis=1) == rig.names.index("hips")).any()
 
 
+def test_a_root_just_below_the_body_that_carries_it_is_no_ground_bone():
+    """A tank's root sits just below its hull: dropping it gave the whole hull to the turret."""
+    hull = trimesh.creation.box(extents=(2.0, 1.0, 0.4)).subdivide_to_size(0.1)
+    hull.apply_translation((0, 0, 0.4))
+    turret = trimesh.creation.box(extents=(0.6, 0.6, 0.3)).subdivide_to_size(0.1)
+    turret.apply_translation((0, 0, 0.75))
+    wheels = [
+        (f"wheel{i}", 0, (x, y, 0.3)) for i, (x, y) in enumerate([(-0.9, -0.4), (-0.9, 0.4), (0.9, -0.4), (0.9, 0.4)])
+    ]
+    rig = synthetic.skeleton(
+        [("root", -1, (0.0, 0.0, 0.15)), ("turret", 0, (0.0, 0.0, 0.65)), ("turret_end", 1, (0.0, 0.0, 0.9)), *wheels],
+        [True, True, False, True, True, True, True],
+    )
+    asset = synthetic.as_asset([hull, turret], rig)
+    result = pipeline.skin(asset, PARAMS)
+    assert not any("ground" in w for w in result.report["warnings"])
+    hull_weights = _dense(asset, result)[0]
+    middle = (np.abs(hull.vertices[:, 0]) < 0.5) & (hull.vertices[:, 2] < 0.5)
+    assert (hull_weights[middle].argmax(axis=1) == 0).mean() > 0.8
+
+
+def test_a_point_bone_under_a_lever_at_its_pivot_carries_the_base():
+    """A prop's root at the very point where its lever starts heated a single voxel and got nothing."""
+    base = trimesh.creation.box(extents=(0.6, 0.6, 0.1)).subdivide_to_size(0.05)
+    base.apply_translation((0, 0, 0.05))
+    handle = synthetic.capsule((0, 0, 0.1), (0.0, 0.2, 0.5), 0.04)
+    rig = synthetic.skeleton(
+        [("root", -1, (0.0, 0.0, 0.1)), ("lever", 0, (0.0, 0.0, 0.1)), ("lever_end", 1, (0.0, 0.2, 0.5))],
+        [True, True, False],
+    )
+    asset = synthetic.as_asset([base, handle], rig)
+    base_weights, handle_weights = _dense(asset, pipeline.skin(asset, PARAMS))
+    assert (base_weights.argmax(axis=1) == 0).mean() > 0.8
+    assert (handle_weights[handle.vertices[:, 2] > 0.2].argmax(axis=1) == 1).mean() > 0.9
+
+
 def test_a_skeleton_wholly_off_the_mesh_still_binds_it():
     meshes, skel = synthetic.two_legged_figure()
     away = synthetic.skeleton(
@@ -247,7 +284,7 @@ def test_each_stage_reports_its_own_peak_memory():
 
 
 def test_joint_count_over_the_limit_is_refused_before_any_work():
-    joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.01 * i)) for i in range(pipeline.MAX_JOINTS + 1)]
+    joints = [(f"j{i}", i - 1, (0.0, 0.0, 0.01 * i)) for i in range(Limits().max_joints + 1)]
     meshes, _ = synthetic.two_legged_figure()
     with pytest.raises(LimitExceeded, match="joints"):
         pipeline.skin(synthetic.as_asset(meshes, synthetic.skeleton(joints)), PARAMS)
@@ -255,9 +292,16 @@ def test_joint_count_over_the_limit_is_refused_before_any_work():
 
 def test_memory_refusal_names_a_resolution_or_says_none_fits():
     with pytest.raises(
-        LimitExceeded, match=r"about 1,526 MiB of memory; at most 512 MiB is allowed: ask for resolution 165"
+        LimitExceeded, match=r"would need about 1,526 MiB of memory; at most 512 MiB is allowed: ask for resolution 165"
     ):
-        pipeline.check_memory(1_000_000, 256, 512)
+        pipeline.check_memory(1526, "the solve", 256, 2.5, 512)
     with pytest.raises(LimitExceeded, match="split the model"):
-        pipeline.check_memory(500_000_000, 512, 512)
-    pipeline.check_memory(1_000, 64, 512)
+        pipeline.check_memory(762_939, "the solve", 512, 2.5, 512)
+    pipeline.check_memory(1, "the solve", 64, 2.5, 512)
+
+
+def test_a_grid_too_big_for_the_memory_limit_is_refused_before_voxelizing():
+    ball = synthetic.capsule((0, 0, 0), (0, 0, 0.1), 1.0)  # a 517^3 grid: 3.7 GB of temporaries
+    asset = synthetic.as_asset([ball], synthetic.skeleton([("root", -1, (0.0, 0.0, 0.0))]))
+    with pytest.raises(LimitExceeded, match=r"the voxel grid would need about .* ask for resolution"):
+        pipeline.skin(asset, SkinParams(resolution=512), limits=Limits(max_job_memory_mb=256))

@@ -14,6 +14,17 @@ ATTACH_SLACK_VOXELS = 1.0
 LEAF_REACH = 4.0
 """How far beyond its head a leaf looks for its body part, in multiples of its parent's length
 (a head bone is often a fifth of the head's height)."""
+NEEDED_SAMPLES = 20_000
+"""Solid voxels sampled to tell whether a ground or control bone covers part of the body."""
+NEEDED_RATIO = 2.0
+NEEDED_GAP_VOXELS = 3.0
+NEEDED_SHARE = 0.12
+"""A ground or control bone stays when this share of the solid is NEEDED_RATIO times nearer to it
+than to every other bone, and NEEDED_GAP_VOXELS or more from them. Measured at resolution 128: the
+tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and pole target the
+artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
+POINT_BONE_VOXELS = 0.5
+"""A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
@@ -83,6 +94,45 @@ def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -
     return ground
 
 
+def needed_controls(segments: np.ndarray, owner: np.ndarray, candidates: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """Ground or control candidates that part of the body needs: dropping them would leave it far from
+    every other bone.
+
+    A tank's root sits just below its hull and its track bones on the floor, and they carry the hull
+    and the tracks; a game rig's root between the feet and the pole targets in front of the knees
+    carry nothing the legs do not cover. A candidate is needed when some share of the solid
+    (NEEDED_SHARE) is more than NEEDED_RATIO times nearer to it than to any bone that stays, and at
+    least NEEDED_GAP_VOXELS from those.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units, of every candidate and every other heat source
+    owner : (S,) int64
+    candidates : (J,) bool
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    (J,) bool, the candidates to keep as heat sources
+    """
+    needed = np.zeros(len(candidates), dtype=bool)
+    stays = ~candidates[owner]
+    if not stays.any() or not candidates[owner].any():
+        return needed
+    cells = np.flatnonzero(solid)
+    sample = np.unravel_index(cells[:: max(1, len(cells) // NEEDED_SAMPLES)], solid.shape)
+    points = np.stack(sample, axis=1) + 0.5
+    kept = np.full(len(points), np.inf)
+    for chunk in np.array_split(np.flatnonzero(stays), max(1, stays.sum() // 64)):
+        kept = np.minimum(kept, _distance_to_segments(points[:, None], segments[chunk, 0], segments[chunk, 1]).min(1))
+    for joint in np.unique(owner[~stays]):
+        mine = owner == joint
+        near = _distance_to_segments(points[:, None], segments[mine, 0], segments[mine, 1]).min(axis=1)
+        alone = (kept > NEEDED_RATIO * near) & (kept > NEEDED_GAP_VOXELS)
+        needed[joint] = alone.mean() > NEEDED_SHARE
+    return needed
+
+
 def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Distances from points to segments a-b, broadcast over the leading axes: (..., 3) -> (...)."""
     ab = b - a
@@ -118,7 +168,40 @@ def _body_part_beyond(head: np.ndarray, reach: float, others: np.ndarray, solid:
     return points[np.linalg.norm(points - head, axis=1) <= nearest_other + 1e-6]
 
 
-def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.ndarray:
+def segments_to_aim(segments: np.ndarray, owner: np.ndarray, parents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Which segments `aim_leaves` turns, and the length that bounds where each one looks.
+
+    A leaf's segment looks within LEAF_REACH of its own length. So does a point bone, whose
+    children all start at its head (a lever's root under the lever at the pivot): with no length
+    of its own it would heat a single voxel, so it looks within LEAF_REACH of its children's
+    longest segment and spans the part of the body beyond its head that is theirs no more.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    owner : (S,) int64
+    parents : (J,) int64
+
+    Returns
+    -------
+    aim : (S,) bool
+    lengths : (S,) float64, voxel units
+    """
+    lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
+    aim = ~np.isin(owner, parents)
+    longest = np.zeros(len(parents))
+    np.maximum.at(longest, owner, lengths)
+    for joint in np.unique(owner[np.isin(owner, parents)]):
+        below = np.isin(owner, np.flatnonzero(parents == joint))
+        if longest[joint] < POINT_BONE_VOXELS and below.any():
+            aim[owner == joint] = True
+            lengths[owner == joint] = lengths[below].max()
+    return aim, lengths
+
+
+def aim_leaves(
+    segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray, lengths: np.ndarray | None = None
+) -> np.ndarray:
     """Turn each leaf's segment toward the part of the body beyond its head, and span it.
 
     Continuing the parent's direction can leave the body at once: a toe bone that continues the
@@ -132,17 +215,19 @@ def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.
     Parameters
     ----------
     segments : (S, 2, 3) float64, voxel units
-    leaf : (S,) bool, segments of joints with no children
+    leaf : (S,) bool, segments of joints with no children (and point bones, see `segments_to_aim`)
     solid : (X, Y, Z) bool
+    lengths : (S,) float64, voxel units, bounding where each segment looks (default: its length)
 
     Returns
     -------
     (S, 2, 3) float64, leaf tails moved
     """
     aimed = segments.copy()
+    lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1) if lengths is None else lengths
     for i in np.flatnonzero(leaf):
-        head, tail = segments[i]
-        length = float(np.linalg.norm(tail - head))
+        head = segments[i, 0]
+        length = float(lengths[i])
         if length == 0 or not _in_solid(head[None], solid)[0]:
             continue  # a leaf outside the body stays as it is, to be clipped or attached
         reach = max(LEAF_REACH * length, 2.0)
@@ -158,6 +243,33 @@ def aim_leaves(segments: np.ndarray, leaf: np.ndarray, solid: np.ndarray) -> np.
         if np.linalg.norm(direction) > 0:
             aimed[i, 1] = head + 2 * direction  # through the centroid to the far side of that body part
     return aimed
+
+
+def clip_to_grid(segments: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+    """Each segment cut to the part inside the grid's box; one that misses the box is moved onto it.
+
+    Only voxels inside the grid can be seeds, and a bone far off the mesh (a joint at 1e7) would
+    otherwise be rasterized over millions of voxel lengths.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    shape : (3,) grid shape
+
+    Returns
+    -------
+    (S, 2, 3) float64 within [0, shape]
+    """
+    a, d = segments[:, 0], segments[:, 1] - segments[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = -a / d, (np.asarray(shape) - a) / d
+    enter = np.where(d == 0, np.where((a >= 0) & (a <= shape), 0.0, np.inf), np.minimum(t0, t1)).max(axis=1)
+    leave = np.where(d == 0, np.where((a >= 0) & (a <= shape), 1.0, -np.inf), np.maximum(t0, t1)).min(axis=1)
+    enter, leave = np.maximum(enter, 0), np.minimum(leave, 1)
+    crosses = enter <= leave
+    ends = np.where(crosses[:, None], np.stack([enter, leave], axis=1), 0)
+    clipped = a[:, None] + ends[..., None] * d[:, None]
+    return np.where(crosses[:, None, None], clipped, np.clip(segments, 0, np.asarray(shape)))
 
 
 def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -180,6 +292,7 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
         Joints that lay wholly outside the solid and were attached to its surface.
     """
     shape = np.array(solid.shape)
+    segments = clip_to_grid(segments, solid.shape)
     lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
     counts = np.maximum(np.ceil(lengths * SAMPLES_PER_VOXEL).astype(np.int64), 1) + 1
     seg = np.repeat(np.arange(len(segments)), counts)
