@@ -45,6 +45,7 @@ from worker import formats, pipeline
 from worker.asset import PartWeights
 from worker.errors import HeatskinError
 from worker.formats import buffers
+from worker.limits import Limits
 from worker.params import SkinParams
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -55,8 +56,9 @@ READ_TIMEOUT_S = 30.0
 """Seconds one input may take to be read (generous: the test machine is slow and loaded)."""
 SKIN_TIMEOUT_S = 90.0
 SKIN_PARAMS = SkinParams(resolution=32)
-SKIN_MEMORY_MIB = 1024
-"""Memory limit given to pipeline.skin, below the child's limit so the engine's own check speaks first."""
+SKIN_LIMITS = Limits(max_job_memory_mb=1024)
+"""The service's default caps, with a job memory below the child's limit so the engine's own check
+speaks first."""
 
 # ---------------------------------------------------------------------------------------------
 # Running one input in a forked child
@@ -468,10 +470,14 @@ def read_skeleton(name: str, data: bytes) -> None:
 
 
 def read_batch(name: str, data: bytes) -> None:
-    """What POST /v1/batches does with a .zip before queueing: unzip, pair, check each file."""
+    """What POST /v1/batches does with a .zip before queueing: unzip under the default caps, pair,
+    check each file."""
+    from service import archive
     from service.routes import batches
+    from service.settings import Settings
 
-    for (mesh_name, mesh_data), skeleton in batches._pair_inputs(batches._unzip(data)):
+    files = archive.read_zip(data, archive.caps_for_upload(Settings().max_upload_bytes))
+    for (mesh_name, mesh_data), skeleton in batches._pair_inputs(files):
         formats.check_upload(mesh_name, mesh_data, "mesh")
         if skeleton is not None:
             formats.check_upload(*skeleton, "skeleton")
@@ -482,15 +488,11 @@ def skin_job(name: str, data: bytes) -> None:
 
     A glTF is skinned on its own; a JSON skeleton with the synthetic figure's mesh as OBJ.
     """
-    from worker import jobs
-
     if name.endswith(".json"):
-        asset = formats.read_asset("figure.obj", _figure_obj(), (name, data))
+        asset = formats.read_asset("figure.obj", _figure_obj(), (name, data), limits=SKIN_LIMITS)
     else:
-        asset = formats.read_asset(name, data)
-    limits = {"max_vertices": 2_000_000, "max_triangles": 4_000_000, "max_joints": 1024, "max_resolution": 512}
-    jobs.check_limits(asset, SKIN_PARAMS, limits)
-    result = pipeline.skin(asset, SKIN_PARAMS, memory_limit_mib=SKIN_MEMORY_MIB)
+        asset = formats.read_asset(name, data, limits=SKIN_LIMITS)
+    result = pipeline.skin(asset, SKIN_PARAMS, limits=SKIN_LIMITS)
     for fmt in formats.output_formats(asset):
         formats.write(asset, result.weights, fmt)
 
