@@ -11,7 +11,7 @@ from tests import synthetic
 from worker import formats
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.formats import bvh, mesh, skeleton_json, smd
-from worker.formats.limits import MAX_JOINTS
+from worker.formats.ceilings import MAX_JOINTS
 
 BVH_HEAD = (
     b"HIERARCHY\nROOT hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n"

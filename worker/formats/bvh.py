@@ -7,7 +7,7 @@ import numpy as np
 
 from worker.asset import Skeleton
 from worker.errors import InvalidAsset
-from worker.formats.limits import MAX_DEPTH, MAX_JOINTS, check_coordinates, check_count
+from worker.formats.ceilings import MAX_DEPTH, MAX_JOINTS, check_coordinates, check_count
 
 _TOKEN = re.compile(rb"\S+")
 CHANNEL_NAMES = tuple(f"{axis}{kind}" for axis in "XYZ" for kind in ("position", "rotation"))

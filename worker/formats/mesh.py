@@ -13,7 +13,7 @@ import struct
 import numpy as np
 
 from worker.errors import InvalidAsset
-from worker.formats.limits import MAX_FACES, MAX_VERTICES, check_coordinates, check_count
+from worker.formats.ceilings import MAX_FACES, MAX_VERTICES, check_coordinates, check_count
 
 MESH_TYPES = ("obj", "ply", "stl", "off")
 PLY_MAX_HEADER = 65_536

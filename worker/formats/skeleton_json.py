@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from worker.asset import Skeleton
 from worker.errors import InvalidAsset, first_error
 from worker.formats.buffers import load_json
-from worker.formats.limits import MAX_JOINTS, check_coordinates, check_count
+from worker.formats.ceilings import MAX_JOINTS, check_coordinates, check_count
 
 SCHEMA_PATH = Path(__file__).with_name("skeleton.schema.json")
 
@@ -86,7 +86,7 @@ def _parents_first(joints: list[JointSpec]) -> list[JointSpec]:
 def read(data: bytes) -> Skeleton:
     """Parse and check a JSON skeleton; tails become end-site joints.
 
-    Coordinates must be finite and within ``limits.MAX_COORDINATE``; nesting deeper than
+    Coordinates must be finite and within ``ceilings.MAX_COORDINATE``; nesting deeper than
     ``buffers.MAX_JSON_DEPTH`` is refused before the JSON is parsed.
     """
     spec = _parse(data)

@@ -11,7 +11,7 @@ import numpy as np
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
-from worker.formats.limits import MAX_JOINTS, MAX_VERTICES, check_coordinates
+from worker.formats.ceilings import MAX_JOINTS, MAX_VERTICES, check_coordinates
 
 MAX_LINKS = 3
 """Bone links per vertex that studiomdl accepts."""

@@ -2,9 +2,9 @@
 
 A reader checks every count a file declares (or the number of lines it is about to parse)
 against these before it allocates anything proportional to it, so reading costs time and memory
-bounded by the upload, never by what the file claims. They sit far above what the engine skins
-(``pipeline.MAX_JOINTS``, the service's ``max_vertices``), so an asset over the service's caps
-still gets that precise limit error later; these only bound the reading.
+bounded by the upload, never by what the file claims. They are fixed and sit far above any job's
+caps (``worker.limits.Limits``, checked on the Asset by ``formats.read_asset``), so an asset over
+those still gets that precise limit error; these only bound the reading itself.
 """
 
 import numpy as np
