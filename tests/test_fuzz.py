@@ -37,39 +37,14 @@ HTTP_EXAMPLES = 200
 HTTP_BUDGET_S = 40.0
 
 # =============================================================================================
-# OPEN FINDINGS: failures the fuzz run finds in code other developers are fixing right now
-# (worker/formats/gltf.py, service/routes/batches.py, the service's error handling). Each is
-# described, with a reproducing input, in /work/briefs/fuzz-findings.md. Turn an entry into a
-# plain test (delete it here) once its fix is merged.
-OPEN_TARGETS = {
-    "glb-json": "F1: gltf.py raises TypeError/AttributeError/KeyError on type-confused glTF JSON",
-    "glb-binary": "F2: gltf.py lets numpy.linalg.LinAlgError (singular inverse bind matrix) escape",
-    "zip": "F3: batches._unzip lets BadZipFile/zlib.error/ValueError escape for a corrupt .zip",
-    "skin": "F1: the glTF reader's type confusion reaches the job (TypeError, ValueError, KeyError)",
-    "http": "F4: POST /v1/jobs and /v1/batches answer 500 text/plain for F1 and F3 inputs",
-}
-OPEN_BYPASS = "F5: gltf._accessor_window still calls as_strided itself instead of buffers.strided_window"
-OPEN_AST_MODULES = {"worker/formats/gltf.py": OPEN_BYPASS}
-OPEN_ZIP_BOMB = "F8: a 2.5 MB zip of one 2.5 GiB entry is expanded in memory (issue item 6)"
-OPEN_CASES = {
-    "glb-json-asset-list.glb": "F1: asset is a list (AttributeError)",
-    "glb-json-nodes-int.glb": "F1: nodes is a number (TypeError)",
-    "glb-json-rotation-three.glb": "F1: a node rotation of 3 numbers (ValueError)",
-    "glb-json-accessor-int.glb": "F1: an accessor that is a number (TypeError)",
-    "glb-json-count-null.glb": "F1: accessor count null (TypeError)",
-    "glb-json-count-nan.glb": "F1: accessor count NaN (ValueError)",
-    "glb-json-count-huge.glb": "F6: accessor count 2^31 allocates 24 GiB (MemoryError) before any limit",
-    "glb-json-stride-negative.glb": "F5: byteStride -1000000 reads before the buffer (segfault, or a bypass)",
-    "glb-json-offset-negative.glb": "F5: bufferView byteOffset -12 reads before the buffer",
-    "glb-json-count-negative.glb": "F1: accessor count -100000 (ValueError: negative dimensions)",
-    "glb-json-no-nodes.glb": "F1: no nodes key (KeyError)",
-    "glb-json-accessors-not-a-list.glb": "F1: accessors: -4 (TypeError in check_upload)",
-    "glb-binary-singular-inverse-bind.glb": "F2: a singular inverse bind matrix (LinAlgError)",
-    "skin-accessor-offset-negative.glb": "F7: accessor byteOffset -172: the weight writer corrupts the heap (SIGABRT)",
-    "skin-repack-view-out-of-range.glb": "F1: bufferView 2^32 and byteStride 16001 (IndexError in the writer)",
-    "zip-bad-magic.zip": "F3: a damaged local header escapes as BadZipFile",
-    "zip-bad-crc.zip": "F3: a bad CRC escapes as BadZipFile",
-}
+# OPEN FINDINGS: failures the fuzz run finds in code other developers own, each described with a
+# reproducing input in /work/briefs/fuzz-findings.md, as `target or case file name -> reason`.
+# They run as xfail(strict=False); delete an entry once its fix is merged. F1-F8 (glTF type
+# confusion, singular bind matrices, damaged and bomb zips, 500 answers, the bypassed strided
+# window, work before limits, heap corruption in the weight writer) are fixed on main: their
+# targets and cases below are plain tests now.
+OPEN_TARGETS = {"glb-json": "F10: accessor bufferView null -> TypeError in gltf.check (gltf.py:210)"}
+OPEN_CASES = {"glb-json-bufferview-null.glb": "F10: accessor bufferView null -> TypeError in gltf.check"}
 # =============================================================================================
 
 
@@ -105,7 +80,6 @@ def test_reader_returns_or_raises_a_heatskin_error(name, short_run):
     assert not failures, _describe(failures)
 
 
-@pytest.mark.xfail(strict=False, reason=OPEN_BYPASS)
 def test_no_strided_window_bypasses_the_checked_helper(short_run):
     """At run time, during every target's run: as_strided is called by buffers.strided_window only."""
     bypasses = [
@@ -117,7 +91,7 @@ def test_no_strided_window_bypasses_the_checked_helper(short_run):
     assert not bypasses, _describe(bypasses)
 
 
-@pytest.mark.xfail(strict=False, reason=OPEN_TARGETS["http"])
+@pytest.mark.xfail("http" in OPEN_TARGETS, reason=OPEN_TARGETS.get("http", ""), strict=False)
 def test_http_api_answers_no_5xx_and_only_json_4xx(redis_url, tmp_path):  # noqa: F811
     stats = fuzz_http.explore_http(redis_url, tmp_path, HTTP_EXAMPLES, HTTP_BUDGET_S, SEED)
     OUTPUT_DIR.mkdir(exist_ok=True)
@@ -144,7 +118,6 @@ def test_fuzz_case_regression(case):
     assert not outcome.bypasses, f"{fuzzing.BYPASS}: {outcome.bypasses}"
 
 
-@pytest.mark.xfail(strict=False, reason=OPEN_ZIP_BOMB)
 def test_zip_bomb_is_refused_within_the_memory_limit():
     bomb = fuzzing.zip_bomb(5 * 2**29)
     outcome = fuzzing.run_isolated(lambda: fuzzing.read_batch("bomb.zip", bomb), fuzzing.READ_TIMEOUT_S)
@@ -222,7 +195,7 @@ def unchecked_views(source: str) -> list[str]:
     return problems
 
 
-@pytest.mark.parametrize("module", [_open(m, OPEN_AST_MODULES) for m in SCANNED if m != HELPER])
+@pytest.mark.parametrize("module", [m for m in SCANNED if m != HELPER])
 def test_no_module_builds_its_own_view_of_raw_bytes(module):
     assert unchecked_views((ROOT / module).read_text()) == []
 
