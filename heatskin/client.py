@@ -1,12 +1,31 @@
-"""A small client of the public HTTP API, used by `heatskin submit` and by people's own tools."""
+"""A small client of the public HTTP API, used by `heatskin submit` and by people's own tools.
 
+Errors
+------
+Everything the client raises about the server or a job is a `HeatskinClientError`:
+
+- `ServerUnreachable`: no answer (server down, wrong address, connection dropped).
+- `RequestFailed`: the server answered with an error (unreadable file, missing key, unknown id);
+  `status_code` and `code` are the server's, the message is its own.
+- `JobFailed`: the job failed or was canceled; `job_id` and `code` say which and why.
+- `BatchFailed` (a `JobFailed`): some files of a batch failed; the others' results and
+  manifest.json were written, and `result` is the `BatchResult`.
+- `NoWorker`: the job stays queued because the server has no worker running.
+- `Timeout`: the wait passed its time limit.
+
+After `NoWorker` and `Timeout` the job goes on on the server: wait for it again by its id.
+Local files that cannot be read or written raise the usual `OSError`.
+"""
+
+import errno
 import io
 import json
 import os
 import re
 import time
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path, PurePath
 from typing import Any
 from urllib.parse import unquote
@@ -17,23 +36,95 @@ DEFAULT_SERVER = "http://127.0.0.1:8000"
 TERMINAL = ("succeeded", "failed", "canceled")
 POLL_INTERVAL_S = 0.5
 TIMEOUT_S = 60.0
+NO_WORKER_AFTER_S = 5.0
+"""How long a job may sit queued before the client asks the server whether any worker is alive."""
+MODEL_SUFFIXES = frozenset((".glb", ".gltf", ".obj", ".ply", ".stl", ".off", ".smd", ".bvh", ".json"))
+"""The files a folder batch sends (meshes and skeletons); anything else is skipped and reported."""
+SHOWN_FIELDS = ("status", "stage", "progress", "queue_position", "counts")
 
 Progress = Callable[[dict[str, Any]], None]
-"""Called with each status update: {"status", "progress", "stage", "queue_position", ...}."""
+"""Called with each changed status: {"status", "progress", "stage", "queue_position", ...} for a
+job, {"status", "counts", ...} for a batch; the last call has the final status."""
 
 
-class JobFailed(Exception):
-    """A job or a request failed; the message is the service's own."""
+class HeatskinClientError(Exception):
+    """Base of every error about the server or a job; the message is for people."""
+
+
+class ServerUnreachable(HeatskinClientError):
+    """The server did not answer."""
+
+
+class RequestFailed(HeatskinClientError):
+    """The server refused a request; `status_code` and `code` are its own."""
+
+    def __init__(self, message: str, status_code: int, code: str | None) -> None:
+        super().__init__(message)
+        self.status_code = status_code
+        self.code = code
+
+
+class JobFailed(HeatskinClientError):
+    """A job failed or was canceled; `code` is the service's error code (None when canceled)."""
+
+    def __init__(self, message: str, job_id: str, code: str | None = None) -> None:
+        super().__init__(message)
+        self.job_id = job_id
+        self.code = code
+
+
+class NoWorker(HeatskinClientError):
+    """A job sits queued and the server has no live worker; it stays queued."""
+
+
+class Timeout(HeatskinClientError):
+    """Waiting passed its time limit; the job goes on on the server."""
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """A finished folder batch: where its results are and one manifest entry per input file.
+
+    Each entry is {"input", "job_id", "status", "error", "output"}; files that are not models
+    have status "skipped". `manifest` is what `output`/manifest.json holds.
+    """
+
+    id: str
+    output: Path
+    manifest: list[dict[str, Any]] = field(default_factory=list)
+
+    def with_status(self, *statuses: str) -> list[dict[str, Any]]:
+        return [entry for entry in self.manifest if entry["status"] in statuses]
+
+    @property
+    def failed(self) -> list[dict[str, Any]]:
+        return self.with_status("failed", "canceled")
+
+
+class BatchFailed(JobFailed):
+    """Some files of a batch failed; the rest were written. `result` has the full manifest."""
+
+    def __init__(self, result: BatchResult) -> None:
+        reasons = "; ".join(f"{e['input']}: {(e['error'] or {}).get('message', e['status'])}" for e in result.failed)
+        done = len(result.with_status("succeeded"))
+        super().__init__(
+            f"{len(result.failed)} of {len(result.failed) + done} files failed ({reasons}); "
+            f"the other results and manifest.json are in {result.output}",
+            result.id,
+            "batch_failed",
+        )
+        self.result = result
 
 
 def _raise_for_error(response: httpx.Response) -> None:
     if response.is_success:
         return
     try:
-        message = response.json()["error"]["message"]
+        error = response.json()["error"]
+        message, code = error["message"], error.get("code")
     except (ValueError, KeyError, TypeError):
-        message = response.text[:200] or response.reason_phrase
-    raise JobFailed(f"{response.status_code}: {message}")
+        message, code = response.text[:200] or response.reason_phrase, None
+    raise RequestFailed(f"{response.status_code}: {message}", response.status_code, code)
 
 
 def download_name(disposition: str) -> str:
@@ -46,59 +137,145 @@ def download_name(disposition: str) -> str:
     return last_part if last_part not in ("", "..") else "result"
 
 
+def server_url(server: str | None) -> str:
+    """The server's base URL: argument, else $HEATSKIN_SERVER, else the local default; a bare
+    `host:port` means http://host:port."""
+    url = (server or os.environ.get("HEATSKIN_SERVER") or DEFAULT_SERVER).rstrip("/")
+    return url if "://" in url else f"http://{url}"
+
+
+def output_target(target: Path | str) -> tuple[Path, bool]:
+    """Where a result goes and whether that is a folder (one that exists, or a name ending in /).
+
+    Checked before anything is uploaded: a file target's folder must exist, so a typo fails at
+    once rather than after the server did the work.
+    """
+    path = Path(target)
+    is_folder = str(target).endswith(("/", os.sep)) or path.is_dir()
+    if not is_folder and not path.parent.is_dir():
+        raise FileNotFoundError(errno.ENOENT, "the output's folder does not exist", str(path.parent))
+    return path, is_folder
+
+
+def folder_inputs(folder: Path) -> tuple[list[Path], list[Path]]:
+    """A folder's files split into (models to send, files skipped: hidden or not a model)."""
+    files = sorted(p for p in folder.iterdir() if p.is_file())
+    models = [p for p in files if not p.name.startswith(".") and p.suffix.lower() in MODEL_SUFFIXES]
+    return models, [p for p in files if p not in models]
+
+
+def skipped_entry(path: Path) -> dict[str, Any]:
+    """The manifest entry of a file a folder batch did not send."""
+    reason = "hidden file" if path.name.startswith(".") else f"not a model file ({path.suffix or 'no extension'})"
+    return {
+        "input": path.name,
+        "job_id": None,
+        "status": "skipped",
+        "error": {"code": "not_a_model", "message": reason},
+        "output": None,
+    }
+
+
+def batch_state(body: dict[str, Any]) -> dict[str, Any]:
+    """GET /v1/batches/{id} with an overall status: running until no job is queued or running."""
+    counts = body["counts"]
+    if {"queued", "running"} & set(counts):
+        status = "running" if "running" in counts else "queued"
+    else:
+        status = "failed" if {"failed", "canceled"} & set(counts) else "succeeded"
+    return body | {"status": status}
+
+
 class Client:
     """Talks to one Heatskin server. Server and key default to HEATSKIN_SERVER / HEATSKIN_API_KEY."""
 
     def __init__(self, server: str | None = None, api_key: str | None = None) -> None:
-        self.server = (server or os.environ.get("HEATSKIN_SERVER") or DEFAULT_SERVER).rstrip("/")
+        self.server = server_url(server)
         key = api_key or os.environ.get("HEATSKIN_API_KEY")
         self.http = httpx.Client(base_url=self.server, timeout=TIMEOUT_S, headers={"X-API-Key": key} if key else {})
+
+    def _call(self, method: str, path: str, **request: Any) -> httpx.Response:
+        """One request; a transport failure is ServerUnreachable, an error answer RequestFailed."""
+        try:
+            response = self.http.request(method, path, **request)
+        except httpx.TransportError as exc:
+            raise ServerUnreachable(f"cannot reach {self.server}: {exc or type(exc).__name__}") from exc
+        _raise_for_error(response)
+        return response
 
     def submit(self, mesh: Path | str, skeleton: Path | str | None = None, params: dict[str, Any] | None = None) -> str:
         """Upload a mesh (and skeleton); returns the job id."""
         files = {"mesh": (Path(mesh).name, Path(mesh).read_bytes())}
         if skeleton is not None:
             files["skeleton"] = (Path(skeleton).name, Path(skeleton).read_bytes())
-        response = self.http.post("/v1/jobs", files=files, data={"params": json.dumps(params or {})})
-        _raise_for_error(response)
+        response = self._call("POST", "/v1/jobs", files=files, data={"params": json.dumps(params or {})})
         return response.json()["id"]
 
     def status(self, job_id: str) -> dict[str, Any]:
-        response = self.http.get(f"/v1/jobs/{job_id}")
-        _raise_for_error(response)
-        return response.json()
+        return self._call("GET", f"/v1/jobs/{job_id}").json()
 
-    def wait(self, job_id: str, progress: Progress | None = None) -> dict[str, Any]:
-        """Follow the job's event stream (polling if the stream breaks) until it ends.
+    def batch_status(self, batch_id: str) -> dict[str, Any]:
+        """The batch's counts by status and each job's status, plus an overall "status"."""
+        return batch_state(self._call("GET", f"/v1/batches/{batch_id}").json())
 
-        Returns the final status; raises JobFailed when the job failed or was canceled.
+    def workers(self) -> int:
+        """How many workers the server has alive (its /healthz)."""
+        return int(self._call("GET", "/healthz").json()["workers"])
+
+    def _follow(
+        self, what: str, fetch: Callable[[], dict[str, Any]], progress: Progress | None, timeout_s: float | None
+    ) -> dict[str, Any]:
+        """Poll `fetch` until its status is terminal; `progress` sees each changed state once.
+
+        Raises NoWorker when it stays queued NO_WORKER_AFTER_S while the server has no worker,
+        and Timeout past `timeout_s` seconds.
         """
-        try:
-            with self.http.stream("GET", f"/v1/jobs/{job_id}/events", timeout=None) as stream:
-                _raise_for_error(stream)
-                for line in stream.iter_lines():
-                    if line.startswith("data:") and progress:
-                        progress(json.loads(line[5:]))
-        except httpx.TransportError:
-            pass
-        while (final := self.status(job_id))["status"] not in TERMINAL:
-            if progress:
-                progress(final)
+        started = time.monotonic()
+        queued_since, shown = None, None
+        while True:
+            state = fetch()
+            view = {name: state.get(name) for name in SHOWN_FIELDS}
+            if progress and view != shown:
+                progress(state)
+            shown = view
+            if state["status"] in TERMINAL:
+                return state
+            now = time.monotonic()
+            queued_since = (queued_since or now) if state["status"] == "queued" else None
+            if queued_since is not None and now - queued_since >= NO_WORKER_AFTER_S:
+                if self.workers() == 0:
+                    raise NoWorker(
+                        f"{what} is queued but no worker is running on {self.server}; "
+                        "start one with `heatskin worker` (it stays queued until then)"
+                    )
+                queued_since = now  # a worker is alive: ask again only after as long
+            if timeout_s is not None and now - started >= timeout_s:
+                raise Timeout(f"{what} is still {state['status']} after {timeout_s:g} s; it goes on on the server")
             time.sleep(POLL_INTERVAL_S)
+
+    def wait(self, job_id: str, progress: Progress | None = None, timeout_s: float | None = None) -> dict[str, Any]:
+        """Poll the job until it ends; returns the final status.
+
+        Raises JobFailed when the job failed or was canceled, NoWorker or Timeout (see the module).
+        """
+        final = self._follow(f"job {job_id}", lambda: self.status(job_id), progress, timeout_s)
         if final["status"] != "succeeded":
-            reason = final["error"]["message"] if final.get("error") else final["status"]
-            raise JobFailed(f"job {job_id} {final['status']}: {reason}")
+            error = final.get("error") or {}
+            raise JobFailed(
+                f"job {job_id} {final['status']}: {error.get('message', final['status'])}", job_id, error.get("code")
+            )
         return final
 
     def download(self, job_id: str, target: Path | str, fmt: str | None = None) -> Path:
-        """Save the result; a directory target gets the server's file name (knight.skinned.glb)."""
-        response = self.http.get(f"/v1/jobs/{job_id}/result", params={"format": fmt} if fmt else None)
-        _raise_for_error(response)
-        target = Path(target)
-        if target.is_dir():
-            target = target / download_name(response.headers["content-disposition"])
-        target.write_bytes(response.content)
-        return target
+        """Save the result; a folder target (an existing one, or a name ending in /) gets the
+        server's file name (knight.skinned.glb)."""
+        path, is_folder = output_target(target)
+        response = self._call("GET", f"/v1/jobs/{job_id}/result", params={"format": fmt} if fmt else None)
+        if is_folder:
+            path.mkdir(parents=True, exist_ok=True)
+            path = path / download_name(response.headers["content-disposition"])
+        path.write_bytes(response.content)
+        return path
 
     def skin(
         self,
@@ -108,11 +285,49 @@ class Client:
         params: dict[str, Any] | None = None,
         fmt: str | None = None,
         progress: Progress | None = None,
+        timeout_s: float | None = None,
     ) -> Path:
         """Upload, wait, download: the result lands next to the input unless `output` says where."""
+        target = output or Path(mesh).resolve().parent
+        output_target(target)
         job_id = self.submit(mesh, skeleton, params)
-        self.wait(job_id, progress)
-        return self.download(job_id, output or Path(mesh).resolve().parent, fmt)
+        self.wait(job_id, progress, timeout_s)
+        return self.download(job_id, target, fmt)
+
+    def submit_batch(self, folder: Path | str, params: dict[str, Any] | None = None) -> tuple[str, list[Path]]:
+        """Send a folder's model files (skeletons pair with meshes by stem) through the batch API.
+
+        Returns the batch id and the files skipped as not models (hidden files, other extensions).
+        """
+        models, skipped = folder_inputs(Path(folder))
+        if not models:
+            raise FileNotFoundError(errno.ENOENT, "no model files in the folder", str(folder))
+        files = [("mesh", (p.name, p.read_bytes())) for p in models]
+        response = self._call("POST", "/v1/batches", files=files, data={"params": json.dumps(params or {})})
+        return response.json()["id"], skipped
+
+    def wait_batch(
+        self, batch_id: str, progress: Progress | None = None, timeout_s: float | None = None
+    ) -> dict[str, Any]:
+        """Poll the batch until none of its jobs is queued or running; returns its final state."""
+        return self._follow(f"batch {batch_id}", lambda: self.batch_status(batch_id), progress, timeout_s)
+
+    def download_batch(self, batch_id: str, output: Path | str, skipped: Sequence[Path] = ()) -> BatchResult:
+        """Write every succeeded result and manifest.json (with the skipped files) into `output`.
+
+        Raises BatchFailed, after writing, when any job failed or was canceled.
+        """
+        archive = self._call("GET", f"/v1/batches/{batch_id}/result")
+        out = Path(output)
+        out.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(io.BytesIO(archive.content)) as bundle:
+            bundle.extractall(out)
+        manifest = json.loads((out / "manifest.json").read_text()) + [skipped_entry(p) for p in skipped]
+        (out / "manifest.json").write_text(json.dumps(manifest, indent=2))
+        result = BatchResult(batch_id, out, manifest)
+        if result.failed:
+            raise BatchFailed(result)
+        return result
 
     def skin_folder(
         self,
@@ -120,26 +335,14 @@ class Client:
         output: Path | str | None = None,
         params: dict[str, Any] | None = None,
         progress: Progress | None = None,
-    ) -> Path:
-        """Send every file of a folder through the batch API; writes the results and manifest.json."""
-        folder = Path(folder)
-        files = [("mesh", (p.name, p.read_bytes())) for p in sorted(folder.iterdir()) if p.is_file()]
-        response = self.http.post("/v1/batches", files=files, data={"params": json.dumps(params or {})})
-        _raise_for_error(response)
-        batch_id = response.json()["id"]
-        while True:
-            state = self.http.get(f"/v1/batches/{batch_id}")
-            _raise_for_error(state)
-            counts = state.json()["counts"]
-            if progress:
-                progress({"status": "running", "counts": counts})
-            if not {"queued", "running"} & set(counts):
-                break
-            time.sleep(POLL_INTERVAL_S)
-        archive = self.http.get(f"/v1/batches/{batch_id}/result")
-        _raise_for_error(archive)
-        out = Path(output or folder / "skinned")
-        out.mkdir(parents=True, exist_ok=True)
-        with zipfile.ZipFile(io.BytesIO(archive.content)) as z:
-            z.extractall(out)
-        return out
+        timeout_s: float | None = None,
+    ) -> BatchResult:
+        """Send every model file of a folder through the batch API; writes the results and
+        manifest.json (into folder/skinned unless `output` says where).
+
+        Raises BatchFailed, after writing the rest, when any file failed.
+        """
+        out = Path(output or Path(folder) / "skinned")
+        batch_id, skipped = self.submit_batch(folder, params)
+        self.wait_batch(batch_id, progress, timeout_s)
+        return self.download_batch(batch_id, out, skipped)

@@ -5,6 +5,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
@@ -12,6 +13,13 @@ from worker.errors import HeatskinError, first_error
 from worker.formats import OUTPUT_FORMATS, skeleton_json
 from worker.local import skin_files
 from worker.params import SkinParams
+
+if TYPE_CHECKING:
+    from redis import Redis
+
+    from heatskin.client import Client
+    from heatskin.progress import ConsoleProgress
+    from service.settings import Settings
 
 
 class ProgressBar:
@@ -129,20 +137,47 @@ def cmd_worker(args: argparse.Namespace) -> int:
     return 0
 
 
+def _key_store(settings: "Settings") -> str:
+    """Where keys of these settings live, said so that a wrong data dir is noticed; refuses a data
+    dir that no server has used, whose keys no running server would see."""
+    if settings.redis_url:
+        return f"Redis {settings.redis_url}"
+    data_dir = settings.data_dir.resolve()
+    if not (data_dir / "redis").is_dir():
+        unset = "HEATSKIN_DATA_DIR" not in os.environ
+        source = "the default: HEATSKIN_DATA_DIR is not set" if unset else "from HEATSKIN_DATA_DIR"
+        raise HeatskinError(
+            f"no Heatskin data dir at {data_dir} ({source}): set HEATSKIN_DATA_DIR to the server's data dir "
+            "(`heatskin serve` prints it at start), or HEATSKIN_REDIS_URL to its Redis"
+        )
+    return f"data dir {data_dir}"
+
+
+def _redis_address(redis: "Redis") -> str:
+    where = redis.connection_pool.connection_kwargs
+    return f"unix://{where['path']}" if "path" in where else f"redis://{where.get('host')}:{where.get('port')}"
+
+
 def cmd_keys(args: argparse.Namespace) -> int:
     from service import embedded, keys
     from service.settings import Settings
 
-    with embedded.connection(Settings()) as redis:
+    settings = Settings()
+    store = _key_store(settings)
+    with embedded.connection(settings) as redis:
+        where = f"{store} (Redis {_redis_address(redis)})" if not settings.redis_url else store
         if args.action == "add":
             if not args.name:
                 raise HeatskinError("give the key a name: heatskin keys add NAME")
             print(keys.add(redis, args.name))
-            print("keep it now: only its hash is stored", file=sys.stderr)
+            print(f"key {args.name!r} added to {where}; keep it now: only its hash is stored", file=sys.stderr)
         elif args.action == "list":
             print("\n".join(keys.names(redis)))
+            print(f"keys of {where}", file=sys.stderr)
         elif not keys.revoke(redis, args.name):
-            raise HeatskinError(f"no key named {args.name!r}")
+            raise HeatskinError(f"no key named {args.name!r} in {where}")
+        else:
+            print(f"key {args.name!r} revoked in {where}", file=sys.stderr)
     return 0
 
 
@@ -156,35 +191,92 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--skeleton-root", help=fields["skeleton_root"].description)
 
 
-def cmd_submit(args: argparse.Namespace) -> int:
-    import httpx  # only the client commands need it; `heatskin skin` starts faster without
-
-    from heatskin.client import Client, JobFailed
-
-    client = Client(args.server, args.api_key)
-    params = _params(args).model_dump(exclude_defaults=True)
-    bar = ProgressBar(args.quiet)
-
-    def show(update: dict) -> None:
-        if "counts" in update:
-            bar("batch " + " ".join(f"{k}={v}" for k, v in sorted(update["counts"].items())), 0.5)
-        elif update["status"] == "queued":
-            bar(f"queued #{(update.get('queue_position') or 0) + 1}", 0.0)
-        else:
-            bar(update.get("stage") or update["status"], float(update.get("progress") or 0))
+def _resume_kind(client: "Client", given_id: str) -> str:
+    """ "job" or "batch": what the id names on the server (a job is asked first)."""
+    from heatskin.client import RequestFailed
 
     try:
-        if args.batch:
-            written = client.skin_folder(args.input, args.output, params, show)
-        else:
-            written = client.skin(args.input, args.skeleton, args.output, params, args.format, show)
-    except JobFailed as exc:
+        client.status(given_id)
+        return "job"
+    except RequestFailed as exc:
+        if exc.status_code != 404:
+            raise
+    try:
+        client.batch_status(given_id)
+        return "batch"
+    except RequestFailed as exc:
+        if exc.status_code == 401:
+            raise HeatskinError(f"no job with id {given_id!r} on {client.server}; a batch id needs --api-key") from exc
+        if exc.status_code != 404:
+            raise
+    raise HeatskinError(f"no job or batch with id {given_id!r} on {client.server} (for this API key)")
+
+
+def _submit_job(client: "Client", args: argparse.Namespace, console: "ConsoleProgress", job_id: str | None) -> Path:
+    from heatskin.client import output_target
+
+    target = args.output or (Path(args.input).resolve().parent if args.input else Path.cwd())
+    output_target(target)
+    if job_id is None:
+        job_id = client.submit(args.input, args.skeleton, _params(args).model_dump(exclude_defaults=True))
+        console.note(f"job {job_id} on {client.server} (follow it again with: heatskin submit --resume {job_id})")
+    client.wait(job_id, console, args.timeout)
+    return client.download(job_id, target, args.format)
+
+
+def _submit_batch(client: "Client", args: argparse.Namespace, console: "ConsoleProgress", batch_id: str | None) -> Path:
+    output = Path(args.output or (Path(args.input) if args.input else Path.cwd()) / "skinned")
+    skipped = []
+    if batch_id is None:
+        batch_id, skipped = client.submit_batch(args.input, _params(args).model_dump(exclude_defaults=True))
+        console.note(f"batch {batch_id} on {client.server} (follow it again with: heatskin submit --resume {batch_id})")
+        for path in skipped:
+            console.note(f"skipped {path.name}: not a model file")
+    client.wait_batch(batch_id, console, args.timeout)
+    return client.download_batch(batch_id, output, skipped).output
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from heatskin.client import Client, HeatskinClientError
+    from heatskin.progress import ConsoleProgress
+
+    if not args.input and not args.resume:
+        raise HeatskinError("give a file (or a folder with --batch) to submit, or --resume ID")
+    client = Client(args.server, args.api_key)
+    console = ConsoleProgress(sys.stderr, args.quiet)
+    try:
+        kind = _resume_kind(client, args.resume) if args.resume else "batch" if args.batch else "job"
+        if kind == "batch" and (args.format or args.skeleton):
+            raise HeatskinError(
+                "--format and --skeleton do not apply to a batch: it returns each file in its own kind "
+                "and pairs a mesh with the skeleton file of the same name (knight.glb + knight.bvh)"
+            )
+        follow = _submit_batch if kind == "batch" else _submit_job
+        written = follow(client, args, console, args.resume)
+    except HeatskinClientError as exc:
         raise HeatskinError(str(exc)) from exc
-    except httpx.HTTPError as exc:
-        raise HeatskinError(f"cannot reach {client.server}: {exc}") from exc
-    if not args.quiet:
-        print(f"\nwrote {written}", file=sys.stderr)
+    finally:
+        console.close()
+    console.note(f"wrote {written}")
     return 0
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    from heatskin.client import Client, HeatskinClientError
+
+    client = Client(args.server, args.api_key)
+    try:
+        kind = _resume_kind(client, args.id)
+        state = client.status(args.id) if kind == "job" else client.batch_status(args.id)
+    except HeatskinClientError as exc:
+        raise HeatskinError(str(exc)) from exc
+    print(json.dumps({"kind": kind} | state, indent=2))
+    return 0
+
+
+def _add_server_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--server", help="server URL (default: $HEATSKIN_SERVER or http://127.0.0.1:8000)")
+    parser.add_argument("--api-key", help="API key (default: $HEATSKIN_API_KEY)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -206,16 +298,24 @@ def build_parser() -> argparse.ArgumentParser:
     skin.set_defaults(run=cmd_skin)
 
     submit = commands.add_parser("submit", help="skin a file (or a folder with --batch) on a Heatskin server")
-    submit.add_argument("input", help="mesh file, or a folder with --batch")
+    submit.add_argument("input", nargs="?", help="mesh file, or a folder with --batch (optional with --resume)")
     submit.add_argument("--skeleton", help="skeleton file for a mesh without one")
-    submit.add_argument("--server", help="server URL (default: $HEATSKIN_SERVER or http://127.0.0.1:8000)")
-    submit.add_argument("--api-key", help="API key (default: $HEATSKIN_API_KEY)")
-    submit.add_argument("-o", "--output", help="output file or folder (default: next to the input)")
+    _add_server_flags(submit)
+    submit.add_argument(
+        "-o", "--output", help="output file, or folder (an existing one or a name ending in /); default: by the input"
+    )
     submit.add_argument("--format", choices=OUTPUT_FORMATS, help="result format (default: the input's kind)")
-    submit.add_argument("--batch", action="store_true", help="send every file of the folder through the batch API")
-    submit.add_argument("-q", "--quiet", action="store_true")
+    submit.add_argument("--batch", action="store_true", help="send every model file of the folder as one batch")
+    submit.add_argument("--resume", metavar="ID", help="follow and download a job or batch submitted before")
+    submit.add_argument("--timeout", type=float, metavar="S", help="give up waiting after S seconds (the job goes on)")
+    submit.add_argument("-q", "--quiet", action="store_true", help="print only errors")
     _add_param_flags(submit)
     submit.set_defaults(run=cmd_submit)
+
+    status = commands.add_parser("status", help="print a job's or batch's status on a Heatskin server as JSON")
+    status.add_argument("id", help="the job or batch id that `heatskin submit` printed")
+    _add_server_flags(status)
+    status.set_defaults(run=cmd_status)
 
     serve = commands.add_parser(
         "serve", help="run the HTTP service (with a private Redis and workers when no REDIS_URL)"

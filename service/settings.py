@@ -40,6 +40,13 @@ class Settings(BaseSettings):
     )
     cleanup_interval_s: float = Field(10, gt=0, description="How often expired results and dead jobs are swept.")
 
+    @field_validator("data_dir", mode="before")
+    @classmethod
+    def _named_data_dir(cls, value: object) -> object:
+        if isinstance(value, str) and not value.strip():
+            raise ValueError("HEATSKIN_DATA_DIR is empty: name a folder, or unset it for ./heatskin-data")
+        return value
+
     @field_validator("api_key_hashes")
     @classmethod
     def _hex_digests(cls, value: list[str]) -> list[str]:
