@@ -255,6 +255,8 @@ def cmd_submit(args: argparse.Namespace) -> int:
         written = follow(client, args, console, args.resume)
     except HeatskinClientError as exc:
         raise HeatskinError(str(exc)) from exc
+    except KeyboardInterrupt as exc:
+        raise HeatskinError("interrupted; the server goes on: follow it again with --resume and the id above") from exc
     finally:
         console.close()
     console.note(f"wrote {written}")
