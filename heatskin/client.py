@@ -94,6 +94,7 @@ class BatchResult:
     manifest: list[dict[str, Any]] = field(default_factory=list)
 
     def with_status(self, *statuses: str) -> list[dict[str, Any]]:
+        """The manifest entries with one of these statuses, in manifest order."""
         return [entry for entry in self.manifest if entry["status"] in statuses]
 
     @property
@@ -199,7 +200,7 @@ class Client:
         try:
             response = self.http.request(method, path, **request)
         except httpx.TransportError as exc:
-            raise ServerUnreachable(f"cannot reach {self.server}: {exc or type(exc).__name__}") from exc
+            raise ServerUnreachable(f"cannot reach {self.server}: {str(exc) or type(exc).__name__}") from exc
         _raise_for_error(response)
         return response
 
@@ -212,6 +213,7 @@ class Client:
         return response.json()["id"]
 
     def status(self, job_id: str) -> dict[str, Any]:
+        """The job's status, progress and report (GET /v1/jobs/{id})."""
         return self._call("GET", f"/v1/jobs/{job_id}").json()
 
     def batch_status(self, batch_id: str) -> dict[str, Any]:
