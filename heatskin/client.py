@@ -224,6 +224,14 @@ class Client:
         """How many workers the server has alive (its /healthz)."""
         return int(self._call("GET", "/healthz").json()["workers"])
 
+    def _known_workers(self) -> int | None:
+        """workers(), or None where /healthz does not answer (a proxy that hides it): then the
+        wait goes on as before rather than failing on a question it asked itself."""
+        try:
+            return self.workers()
+        except RequestFailed:
+            return None
+
     def _follow(
         self, what: str, fetch: Callable[[], dict[str, Any]], progress: Progress | None, timeout_s: float | None
     ) -> dict[str, Any]:
@@ -245,7 +253,7 @@ class Client:
             now = time.monotonic()
             queued_since = (queued_since or now) if state["status"] == "queued" else None
             if queued_since is not None and now - queued_since >= NO_WORKER_AFTER_S:
-                if self.workers() == 0:
+                if self._known_workers() == 0:
                     raise NoWorker(
                         f"{what} is queued but no worker is running on {self.server}; "
                         "start one with `heatskin worker` (it stays queued until then)"
