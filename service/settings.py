@@ -57,6 +57,13 @@ class Settings(BaseSettings):
         0.5, gt=0, le=60, description="How often `heatskin serve` checks its Redis and workers and restarts the dead."
     )
 
+    @field_validator("data_dir", mode="before")
+    @classmethod
+    def _named_data_dir(cls, value: object) -> object:
+        if isinstance(value, str) and not value.strip():
+            raise ValueError("HEATSKIN_DATA_DIR is empty: name a folder, or unset it for ./heatskin-data")
+        return value
+
     @field_validator("api_key_hashes")
     @classmethod
     def _hex_digests(cls, value: list[str]) -> list[str]:
