@@ -46,6 +46,16 @@ def shared_model(paths: list[Path], stem: str) -> Path:
 
 
 @pytest.fixture(scope="session")
+def redis_url(tmp_path_factory) -> Iterator[str]:
+    """A private redis-server for the whole session, as embedded mode starts it."""
+    from service import embedded
+
+    process, url = embedded.start_redis(tmp_path_factory.mktemp("redis"))
+    yield url
+    embedded.stop([process])
+
+
+@pytest.fixture(scope="session")
 def shared_models() -> list[Path]:
     paths = model_paths()
     if not paths:

@@ -20,7 +20,6 @@ import pytest
 
 from tests import fuzz_http, fuzzing
 from tests.conftest import OUTPUT_DIR
-from tests.test_service import redis_url  # noqa: F401 (the session's private redis-server)
 from worker.errors import InvalidAsset
 from worker.formats import buffers
 
@@ -35,21 +34,6 @@ TARGET_BUDGET_S = 45.0
 HTTP_EXAMPLES = 200
 """Schemathesis cases, then as many mutated uploads."""
 HTTP_BUDGET_S = 40.0
-
-# =============================================================================================
-# OPEN FINDINGS: failures the fuzz run finds in code other developers own, each described with a
-# reproducing input in /work/briefs/fuzz-findings.md, as `target or case file name -> reason`.
-# They run as xfail(strict=False); delete an entry once its fix is merged. F1-F8 (glTF type
-# confusion, singular bind matrices, damaged and bomb zips, 500 answers, the bypassed strided
-# window, work before limits, heap corruption in the weight writer) are fixed on main: their
-# targets and cases below are plain tests now.
-OPEN_TARGETS = {"glb-json": "F10: accessor bufferView null -> TypeError in gltf.check (gltf.py:210)"}
-OPEN_CASES = {"glb-json-bufferview-null.glb": "F10: accessor bufferView null -> TypeError in gltf.check"}
-# =============================================================================================
-
-
-def _open(name: str, reasons: dict[str, str]) -> object:
-    return pytest.param(name, marks=pytest.mark.xfail(strict=False, reason=reasons[name])) if name in reasons else name
 
 
 def _describe(failures: list[fuzzing.Failure]) -> str:
@@ -72,7 +56,7 @@ def short_run() -> Iterator[Callable[[str], fuzzing.TargetStats]]:
     (OUTPUT_DIR / "fuzz-short.json").write_text(json.dumps([stats.summary() for stats in runs.values()], indent=2))
 
 
-@pytest.mark.parametrize("name", [_open(name, OPEN_TARGETS) for name in fuzzing.TARGETS])
+@pytest.mark.parametrize("name", list(fuzzing.TARGETS))
 def test_reader_returns_or_raises_a_heatskin_error(name, short_run):
     stats = short_run(name)
     assert stats.tried > 0
@@ -91,8 +75,7 @@ def test_no_strided_window_bypasses_the_checked_helper(short_run):
     assert not bypasses, _describe(bypasses)
 
 
-@pytest.mark.xfail("http" in OPEN_TARGETS, reason=OPEN_TARGETS.get("http", ""), strict=False)
-def test_http_api_answers_no_5xx_and_only_json_4xx(redis_url, tmp_path):  # noqa: F811
+def test_http_api_answers_no_5xx_and_only_json_4xx(redis_url, tmp_path):
     stats = fuzz_http.explore_http(redis_url, tmp_path, HTTP_EXAMPLES, HTTP_BUDGET_S, SEED)
     OUTPUT_DIR.mkdir(exist_ok=True)
     (OUTPUT_DIR / "fuzz-short-http.json").write_text(json.dumps(stats.summary(), indent=2))
@@ -106,7 +89,7 @@ def _case_target(path: Path) -> fuzzing.Target:
     )
 
 
-@pytest.mark.parametrize("case", [_open(p.name, OPEN_CASES) for p in sorted(fuzzing.CASES_DIR.glob("*.*"))])
+@pytest.mark.parametrize("case", [p.name for p in sorted(fuzzing.CASES_DIR.glob("*.*"))])
 def test_fuzz_case_regression(case):
     """Each small input that showed a failure; the file name starts with its target's name."""
     path = fuzzing.CASES_DIR / case

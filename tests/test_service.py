@@ -26,13 +26,6 @@ from tests.conftest import serving, shared_model
 TERMINAL = ("succeeded", "failed", "canceled")
 
 
-@pytest.fixture(scope="session")
-def redis_url(tmp_path_factory) -> str:
-    process, url = embedded.start_redis(tmp_path_factory.mktemp("redis"))
-    yield url
-    embedded.stop([process])
-
-
 @pytest.fixture
 def settings(redis_url, tmp_path) -> Settings:
     Redis.from_url(redis_url).flushall()

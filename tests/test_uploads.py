@@ -18,7 +18,7 @@ from service.errors import BadRequest, TooLarge
 from service.filenames import MAX_NAME_BYTES, clean_upload_name, content_disposition, unique_names
 from tests import synthetic
 from tests.conftest import shared_model
-from tests.test_service import redis_url, service, wait  # noqa: F401 (redis_url is a fixture)
+from tests.test_service import service, wait
 from worker.formats import gltf
 from worker.local import skin_files
 from worker.params import SkinParams
@@ -103,7 +103,7 @@ def test_repeated_names_become_distinct():
     ]
 
 
-def test_names_that_broke_downloads_get_rfc_6266_headers(redis_url, tmp_path, shared_models):  # noqa: F811
+def test_names_that_broke_downloads_get_rfc_6266_headers(redis_url, tmp_path, shared_models):
     data = shared_model(shared_models, "SimpleSkin").read_bytes()
     with service(redis_url, tmp_path) as client:
         first = client.post("/v1/jobs", files={"mesh": ("骑士.glb", data)})
@@ -129,7 +129,7 @@ def test_names_that_broke_downloads_get_rfc_6266_headers(redis_url, tmp_path, sh
             assert client.get(f"/v1/jobs/{job_id}/result").status_code == 200  # not only the first time
 
 
-def test_batch_entries_get_clean_distinct_names_inside_the_result_zip(redis_url, tmp_path, shared_models):  # noqa: F811
+def test_batch_entries_get_clean_distinct_names_inside_the_result_zip(redis_url, tmp_path, shared_models):
     data = shared_model(shared_models, "SimpleSkin").read_bytes()
     with service(redis_url, tmp_path) as client:
         key = {"X-API-Key": keys.add(client.app.state.redis, "studio")}
@@ -148,7 +148,7 @@ def test_batch_entries_get_clean_distinct_names_inside_the_result_zip(redis_url,
             assert sorted(z.namelist()) == sorted([*outputs, "manifest.json"])
 
 
-def test_zip_bombs_are_refused_naming_the_entry_and_the_cap(redis_url, tmp_path, shared_models):  # noqa: F811
+def test_zip_bombs_are_refused_naming_the_entry_and_the_cap(redis_url, tmp_path, shared_models):
     with service(redis_url, tmp_path, with_worker=False, max_upload_mb=1) as client:
         key = {"X-API-Key": keys.add(client.app.state.redis, "studio")}
         one_big = zip_of({"bomb.glb": bytes(64 * 2**20)})
@@ -220,7 +220,7 @@ def test_damaged_zips_are_always_a_4xx_error(shared_models):
             archive.read_zip(mutated(seed, rng), caps)
 
 
-def test_each_key_is_its_own_owner_and_the_cache_answers_only_its_owner(redis_url, tmp_path, shared_models):  # noqa: F811
+def test_each_key_is_its_own_owner_and_the_cache_answers_only_its_owner(redis_url, tmp_path, shared_models):
     alice, bob = "hsk_alice-configured-key", "hsk_bob-configured-key"
     mesh = {"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
     hashes = [keys.digest(alice), keys.digest(bob)]

@@ -21,6 +21,16 @@ ELEMENT_TYPES = ("SCALAR", "VEC2", "VEC3", "VEC4", "MAT2", "MAT3", "MAT4")
 class _Object(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _no_nulls(cls, value: Any) -> Any:
+        """glTF leaves an optional property out; a null in its place is malformed."""
+        if isinstance(value, dict):
+            for name in cls.model_fields:
+                if name in value and value[name] is None:
+                    raise ValueError(f"{name} is null; leave an optional property out instead")
+        return value
+
 
 class Asset(_Object):
     version: str
