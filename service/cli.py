@@ -124,7 +124,9 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from service import queue
     from service.embedded import SupervisedWorker
     from service.settings import Settings
+    from worker import jobs
 
+    jobs.preload()
     settings = Settings()
     redis = queue.connect(settings, retries=queue.WORKER_REDIS_RETRIES)
     worker = SupervisedWorker(

@@ -264,6 +264,7 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
             z.writestr("simple.glb", shared_model(shared_models, "SimpleSkin").read_bytes())
             z.writestr("rigged.glb", shared_model(shared_models, "RiggedSimple").read_bytes())
             z.writestr("broken.glb", b"glTF\x02\x00\x00\x00")
+            z.writestr("notes.txt", b"reference sheet: knees bend forward")
         assert client.post("/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}).status_code == 401
         batch = client.post("/v1/batches", files={"mesh": ("a.zip", archive.getvalue())}, headers={"X-API-Key": key})
         assert batch.status_code == 202, batch.text
@@ -274,7 +275,7 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
             if counts.get("succeeded") == 2:
                 break
             time.sleep(0.3)
-        assert counts == {"succeeded": 2, "failed": 1}
+        assert counts == {"succeeded": 2, "failed": 1, "skipped": 1}
         result = client.get(f"/v1/batches/{batch_id}/result", headers={"X-API-Key": key})
         with zipfile.ZipFile(io.BytesIO(result.content)) as z:
             manifest = json.loads(z.read("manifest.json"))
@@ -283,6 +284,8 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
                 "simple.skinned.glb",
             ]
             assert next(m for m in manifest if m["input"] == "broken.glb")["error"]["message"]
+            notes = next(m for m in manifest if m["input"] == "notes.txt")
+            assert notes["status"] == "skipped" and "not a format" in notes["error"]["message"]
             validator(z.read("rigged.skinned.glb"))
         # A minute boundary may reset the window once, so send enough to pass the limit twice.
         answers = [client.post("/v1/jobs", files=mesh, headers={"X-API-Key": key}) for _ in range(7)]

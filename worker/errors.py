@@ -24,6 +24,10 @@ class HeatskinError(Exception):
         super().__init__(message)
         self.message = message
 
+    def as_dict(self) -> dict[str, str]:
+        """{"code", "message"}, as a failed job and an error answer carry it."""
+        return {"code": self.code, "message": self.message}
+
 
 class InvalidAsset(HeatskinError):
     """The uploaded files cannot be read or hold nothing we can skin."""

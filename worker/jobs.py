@@ -31,6 +31,15 @@ OUT_OF_MEMORY = "the job ran out of memory; ask for a lower resolution or send a
 log = logging.getLogger("heatskin.worker")
 
 
+def preload() -> None:
+    """Import everything a job uses, in the worker before RQ forks a work horse for each job: the
+    horse inherits the modules and pays no imports (numpy, scipy, pyamg and trimesh take about
+    0.5 s to import, more than the solve of a small character)."""
+    import pyamg  # noqa: F401
+    import scipy.sparse.linalg  # noqa: F401
+    import trimesh  # noqa: F401
+
+
 def _cap_address_space(limits: Limits) -> None:
     """Make an allocation past the job's memory limit (with room for the interpreter) a MemoryError,
     which fails this job with its reason, rather than an out-of-memory kill of the whole worker.

@@ -30,14 +30,23 @@ router = APIRouter(prefix="/v1/batches", tags=["batches"])
 BATCH_KEY = "heatskin:batch:{}"
 
 
-def _pair_inputs(files: list[tuple[str, bytes]]) -> list[tuple[tuple[str, bytes], tuple[str, bytes] | None]]:
-    """Meshes, each with the skeleton file of the same stem if there is one."""
-    kinds = {name: formats.detect(name, data) for name, data in files}
-    skeletons = {PurePath(n).stem: (n, d) for n, d in files if kinds[n] in ("bvh", "skeleton_json")}
-    meshes = [(n, d) for n, d in files if kinds[n] not in ("bvh", "skeleton_json")]
+def _pair_inputs(
+    files: list[tuple[str, bytes]],
+) -> tuple[list[tuple[tuple[str, bytes], tuple[str, bytes] | None]], list[dict]]:
+    """Meshes, each with the skeleton file of the same stem if there is one, and an entry for each
+    file that is no model Heatskin reads (a `notes.txt` beside the meshes), skipped with its reason."""
+    kinds, skipped = {}, []
+    for name, data in files:
+        try:
+            kinds[name] = formats.detect(name, data)
+        except HeatskinError as exc:
+            skipped.append({"input": name, "job_id": None, "status": "skipped", "error": exc.as_dict()})
+    skeletons = {PurePath(n).stem: (n, d) for n, d in files if kinds.get(n) in ("bvh", "skeleton_json")}
+    meshes = [(n, d) for n, d in files if n in kinds and kinds[n] not in ("bvh", "skeleton_json")]
     if not meshes:
-        raise BadRequest("the batch holds no mesh files")
-    return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes]
+        reason = f" ({len(skipped)} files skipped: {skipped[0]['error']['message']})" if skipped else ""
+        raise BadRequest(f"the batch holds no mesh files{reason}")
+    return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes], skipped
 
 
 def _create_batch(
@@ -50,13 +59,13 @@ def _create_batch(
 ) -> tuple[str, list[dict]]:
     """Store and queue a job per mesh, and the batch that lists them; returns its id and entries."""
     batch_id = uuid.uuid4().hex
-    entries = []
-    for mesh, skeleton in _pair_inputs(files):
+    pairs, entries = _pair_inputs(files)
+    for mesh, skeleton in pairs:
         try:
             record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=owner)
             entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
         except HeatskinError as exc:
-            entries.append({"input": mesh[0], "job_id": None, "error": {"code": exc.code, "message": exc.message}})
+            entries.append({"input": mesh[0], "job_id": None, "error": exc.as_dict()})
     batch = {"id": batch_id, "created_at": time.time(), "owner": owner, "entries": entries}
     redis.set(BATCH_KEY.format(batch_id), json.dumps(batch))
     return batch_id, entries
@@ -134,7 +143,7 @@ def _statuses(redis: RedisDep, batch: dict) -> list[dict]:
         out.append(
             entry
             | {
-                "status": view.status if view else "failed",
+                "status": view.status if view else entry.get("status", "failed"),
                 "error": (view.error.model_dump() if view and view.error else entry["error"]),
                 "formats": view.formats if view else [],
             }
