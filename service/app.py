@@ -19,8 +19,8 @@ from service.errors import RateLimited
 from service.limits import BodySizeLimit
 from service.routes import batches, health, jobs, page
 from service.settings import Settings
-from service.storage import LocalStore
 from worker.errors import HeatskinError, first_error
+from worker.storage import LocalStore
 
 log = logging.getLogger("heatskin")
 

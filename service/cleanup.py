@@ -3,7 +3,7 @@
 from redis import Redis
 
 from service import queue
-from service.storage import BlobStore
+from worker.storage import BlobStore
 
 ACTIVE = ("queued", "running")
 

@@ -9,7 +9,7 @@ from redis import Redis
 from service import keys
 from service.errors import Unauthorized
 from service.settings import Settings
-from service.storage import BlobStore
+from worker.storage import BlobStore
 
 
 # async without awaiting: FastAPI runs a plain `def` dependency in its thread pool, a hop per request.

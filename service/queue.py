@@ -29,6 +29,7 @@ from rq.serializers import JSONSerializer
 from rq.utils import now
 
 from service.settings import Settings
+from worker import jobs
 
 SINGLE_QUEUE = "heatskin"
 """Uploads from people and tools; workers drain it before the batch queue."""
@@ -114,7 +115,7 @@ def enqueue(
     limits = settings.limits.model_dump()
     queue = queues(redis)[1 if batch else 0]
     queue.enqueue(
-        "worker.jobs.run_job",
+        jobs.run_job,
         args=(record["id"], str(settings.data_dir / "blobs"), record["inputs"], record["params"], limits),
         job_id=record["id"],
         job_timeout=settings.timeout_for(record["params"].get("resolution", 128)),

@@ -10,10 +10,10 @@ from redis import Redis
 from service import queue
 from service.errors import Unprocessable
 from service.settings import Settings
-from service.storage import BlobStore, upload_key
 from worker import formats
 from worker.errors import first_error
 from worker.params import SkinParams
+from worker.storage import BlobStore, upload_key
 
 CACHE_KEY = "heatskin:cache:{}:{}"
 """Redis string per (owner, content hash) -> the job id that made that result."""

@@ -13,12 +13,12 @@ from typing import Any
 
 from rq import get_current_job
 
-from service.storage import LocalStore, result_key, upload_key
-from worker import formats, pipeline
+from worker import formats
 from worker.errors import HeatskinError, LimitExceeded
 from worker.limits import Limits
-from worker.local import SMD_CAP_WARNING
+from worker.local import skin_files
 from worker.params import SkinParams
+from worker.storage import LocalStore, result_key, upload_key
 
 STAGE_SECONDS_KEY = "heatskin:metrics:stage_seconds"
 """Redis hash: stage name -> total seconds spent in it by succeeded jobs."""
@@ -34,9 +34,8 @@ log = logging.getLogger("heatskin.worker")
 def preload() -> None:
     """Import everything a job uses, in the worker before RQ forks a work horse for each job: the
     horse inherits the modules and pays no imports (numpy, scipy, pyamg and trimesh take about
-    0.5 s to import, more than the solve of a small character)."""
-    import pyamg  # noqa: F401
-    import scipy.sparse.linalg  # noqa: F401
+    0.5 s to import, more than the solve of a small character). The engine itself is imported
+    with this module; trimesh only when a plain mesh arrives."""
     import trimesh  # noqa: F401
 
 
@@ -69,21 +68,11 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
         _cap_address_space(job_limits)
         skeleton = (inputs["skeleton"], store.get(upload_key(job_id, "skeleton"))) if "skeleton" in inputs else None
         progress("load", 0.0)
-        asset = formats.read_asset(
-            inputs["mesh"],
-            store.get(upload_key(job_id, "mesh")),
-            skeleton,
-            skeleton_root=skin_params.skeleton_root,
-            limits=job_limits,
-        )
-        result = pipeline.skin(asset, skin_params, progress, job_limits)
-        written = []
-        for fmt in formats.output_formats(asset):
-            store.put(result_key(job_id, fmt), formats.write(asset, result.weights, fmt))
-            written.append(fmt)
-        if "smd" in written and skin_params.max_influences > formats.smd.MAX_LINKS:
-            result.report["warnings"].append(SMD_CAP_WARNING)
-        outcome: dict[str, Any] = {"report": result.report, "formats": written, "error": None}
+        mesh = (inputs["mesh"], store.get(upload_key(job_id, "mesh")))
+        skinned = skin_files(mesh, skin_params, formats.output_formats, skeleton, progress=progress, limits=job_limits)
+        for fmt, data in skinned.files.items():
+            store.put(result_key(job_id, fmt), data)
+        outcome: dict[str, Any] = {"report": skinned.report, "formats": list(skinned.files), "error": None}
     except HeatskinError as exc:
         outcome = {"error": {"code": exc.code, "message": exc.message}, "report": None, "formats": []}
     except MemoryError:

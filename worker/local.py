@@ -1,10 +1,13 @@
-"""Skin files on this machine: read, run the pipeline, write. Used by `heatskin skin` and the benchmarks."""
+"""Files in, skinned files out: read, check the limits, run the pipeline, write. The one
+orchestration: `heatskin skin`, the RQ job (`worker.jobs`) and the benchmarks all call it."""
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from worker import formats, pipeline
+from worker.asset import Asset
 from worker.errors import UnsupportedFormat
 from worker.limits import Limits
 from worker.params import SkinParams
@@ -15,23 +18,38 @@ SMD_CAP_WARNING = "influences capped at 3 in the SMD: studiomdl takes at most 3 
 
 @dataclass
 class Outcome:
-    """The written file and the report of one skinning."""
+    """The written files (format -> bytes, the first one asked for first) and the report of one skinning."""
 
-    data: bytes
-    fmt: str
+    files: dict[str, bytes]
     report: dict[str, Any]
+
+    @property
+    def fmt(self) -> str:
+        return next(iter(self.files))
+
+    @property
+    def data(self) -> bytes:
+        return self.files[self.fmt]
+
+
+def own_format(asset: Asset) -> tuple[str, ...]:
+    """The format an asset came in (glb for any glTF or plain mesh, smd for an SMD)."""
+    return formats.output_formats(asset)[:1]
 
 
 def skin_files(
     mesh: tuple[str, bytes],
     params: SkinParams,
-    fmt: str | None = None,
+    fmt: str | Callable[[Asset], Sequence[str]] | None = None,
     skeleton: tuple[str, bytes] | None = None,
     resources: dict[str, bytes] | None = None,
     progress: Progress | None = None,
     limits: Limits | None = None,
 ) -> Outcome:
-    """Skin one mesh file (plus optional skeleton file) and write it in `fmt` (default: its own kind).
+    """The one path from uploaded files to skinned files, for `heatskin skin`, the RQ job and the
+    benchmarks: read the mesh file (plus an optional skeleton file) within `limits`, skin it, and
+    write it in `fmt` (default: the format it came in), or in each format that `fmt(asset)` names
+    (the job asks for every format the asset can take: `formats.output_formats`).
 
     Writing SMD caps max_influences at 3 (studiomdl's limit), with a warning in the report.
     """
@@ -40,18 +58,21 @@ def skin_files(
         *mesh, skeleton_file=skeleton, resources=resources, skeleton_root=params.skeleton_root, limits=limits
     )
     loaded = time.perf_counter()
-    fmt = fmt or formats.output_formats(asset)[0]
-    if fmt not in formats.OUTPUT_FORMATS:
-        raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {fmt!r}")
-    formats.check_output(asset, fmt)
+    wanted = (fmt,) if isinstance(fmt, str) else tuple((fmt or own_format)(asset))
+    for name in wanted:
+        if name not in formats.OUTPUT_FORMATS:
+            raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {name!r}")
+        formats.check_output(asset, name)
     result = pipeline.skin(asset, params, progress, limits)
+    if progress is not None:
+        progress("write", 1.0)  # the stage a client sees while large outputs are written
     written = time.perf_counter()
-    data = formats.write(asset, result.weights, fmt)
+    files = {name: formats.write(asset, result.weights, name) for name in wanted}
     report = result.report
-    if fmt == "smd" and params.max_influences > formats.smd.MAX_LINKS:
+    if "smd" in files and params.max_influences > formats.smd.MAX_LINKS:
         report["warnings"].append(SMD_CAP_WARNING)
     report["stages"] = {"load": {"seconds": round(loaded - start, 4)}, **report["stages"]}
     report["stages"]["write"] = {"seconds": round(time.perf_counter() - written, 4)}
     report["engine_seconds"] = round(time.perf_counter() - start, 4)
-    report["format"] = fmt
-    return Outcome(data, fmt, report)
+    report["format"] = wanted[0]
+    return Outcome(files, report)

@@ -20,11 +20,11 @@ from service.errors import BadRequest, NotFound
 from service.filenames import clean_upload_name, content_disposition, unique_names
 from service.limits import check_rate
 from service.settings import Settings
-from service.storage import BlobStore, result_key
 from service.submit import create_job, parse_params
 from worker import formats
 from worker.errors import HeatskinError
 from worker.params import SkinParams
+from worker.storage import BlobStore, result_key
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 BATCH_KEY = "heatskin:batch:{}"

@@ -17,9 +17,9 @@ from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.filenames import clean_upload_name, content_disposition
 from service.limits import check_rate
 from service.settings import Settings
-from service.storage import BlobStore, result_key
 from service.submit import create_job, describe, idempotent, parse_params
 from worker.params import SkinParams
+from worker.storage import BlobStore, result_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
