@@ -1,20 +1,24 @@
 # ruff: noqa: I001
 """Drive the Blender add-on headless (run with a Python that has `bpy`): build a small armature
 and two meshes, skin them through the add-on's operator against HEATSKIN_SERVER, check the
-vertex groups. Prints a JSON summary; exits non-zero on any failed check."""
+vertex groups. `blender_addon_check.py [skin|no-worker]`: "skin" skins from Edit Mode, then
+again after bone changes; "no-worker" expects a server with no worker. Prints a JSON summary;
+exits non-zero on any failed check."""
 
 import json
+import math
 import os
 import sys
+import tempfile
 import traceback
 from pathlib import Path
 
-import bpy  # bmesh and mathutils exist only once bpy is imported
+import bpy  # bmesh, mathutils and addon_utils exist only once bpy is imported
+import addon_utils
 import bmesh
 from mathutils import Matrix
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "blender"))
-import heatskin_blender
 
 
 def tube(name: str, x: float, z0: float, z1: float, radius: float) -> bpy.types.Object:
@@ -30,17 +34,27 @@ def tube(name: str, x: float, z0: float, z1: float, radius: float) -> bpy.types.
     return obj
 
 
-def main() -> int:
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    heatskin_blender.register()
+def weights_of(obj: bpy.types.Object) -> list[dict[str, float]]:
+    """Each vertex's {group name: weight}, weights above zero."""
+    names = {g.index: g.name for g in obj.vertex_groups}
+    return [{names[g.group]: g.weight for g in v.groups if g.weight > 0} for v in obj.data.vertices]
+
+
+def dominant_bones(obj: bpy.types.Object) -> list[str | None]:
+    return [max(w, key=w.get) if w else None for w in weights_of(obj)]
+
+
+def world_points(obj: bpy.types.Object) -> list:
+    return [obj.matrix_world @ v.co for v in obj.data.vertices]
+
+
+def build_scene() -> tuple[list[bpy.types.Object], bpy.types.Object]:
+    """A torso, two legs joined into one object, and a seven-bone rig whose root does not deform."""
     scene = bpy.context.scene
     torso = tube("Torso", 0, 1.0, 1.8, 0.25)
     legs = [tube("Leg.L", 0.15, 0.0, 1.05, 0.1), tube("Leg.R", -0.15, 0.0, 1.05, 0.1)]
     legs_obj = legs[0]
-    bpy.ops.object.select_all(action="DESELECT")
-    for leg in legs:
-        leg.select_set(True)
-    bpy.context.view_layer.objects.active = legs_obj
+    select_only(legs, legs_obj)
     bpy.ops.object.join()
     legs_obj.name = "Legs"
 
@@ -64,51 +78,117 @@ def main() -> int:
             bone.parent = bones[parent]
         bones[name] = bone
     bpy.ops.object.mode_set(mode="OBJECT")
+    return [torso, legs_obj], armature
 
+
+def select_only(objects: list[bpy.types.Object], active: bpy.types.Object) -> None:
     bpy.ops.object.select_all(action="DESELECT")
-    for obj in (torso, legs_obj, armature):
+    for obj in objects:
         obj.select_set(True)
-    bpy.context.view_layer.objects.active = armature
-    scene.heatskin.server = os.environ["HEATSKIN_SERVER"]
-    scene.heatskin.resolution = 64
-    outcome = bpy.ops.object.heatskin_skin()
+    bpy.context.view_layer.objects.active = active
 
-    checks, summary = [], {"outcome": sorted(outcome)}
-    checks.append(outcome == {"FINISHED"})
-    for obj in (torso, legs_obj):
-        groups = {g.index: g.name for g in obj.vertex_groups}
-        sums, dominant = [], []
-        for v in obj.data.vertices:
-            weights = {groups[g.group]: g.weight for g in v.groups if g.weight > 0}
-            sums.append(sum(weights.values()))
-            dominant.append(max(weights, key=weights.get) if weights else None)
-        summary[obj.name] = {"vertices": len(sums), "min_sum": min(sums), "max_sum": max(sums)}
-        checks.append(all(abs(s - 1) < 1e-3 for s in sums))
-        checks.append("root" not in groups.values())
-        checks.append(any(m.type == "ARMATURE" and m.object == armature for m in obj.modifiers))
-        if obj is legs_obj:
-            # below the hips, where the torso's volume no longer overlaps the leg
-            left = [
-                d
-                for v, d in zip(obj.data.vertices, dominant, strict=True)
-                if (obj.matrix_world @ v.co).x > 0.05 and (obj.matrix_world @ v.co).z < 0.9
-            ]
-            share = sum(d in ("thigh.L", "shin.L") for d in left) / len(left)
-            low = [d for v, d in zip(obj.data.vertices, dominant, strict=True) if (obj.matrix_world @ v.co).z < 0.4]
-            summary["left_leg_share"] = share
-            checks.append(share > 0.9)
-            checks.append(all(d in ("shin.L", "shin.R") for d in low))
-        else:
-            chest = [d for v, d in zip(obj.data.vertices, dominant, strict=True) if (obj.matrix_world @ v.co).z > 1.5]
-            checks.append(all(d == "chest" for d in chest))
-    summary["checks"] = checks
-    print(json.dumps(summary))
-    return 0 if all(checks) else 1
+
+def last_run() -> list[tuple[str, str]]:
+    return [tuple(line) for line in json.loads(bpy.context.scene.heatskin.last_run)]
+
+
+def check_first_run_in_mesh_edit_mode(meshes: list, armature, server: str, checks: dict) -> None:
+    """The server typed without a scheme; the torso in Edit Mode with 200 loose vertices just added."""
+    torso, legs_obj = meshes
+    preferences().server = server.removeprefix("http://")
+    select_only([*meshes, armature], torso)
+    bpy.ops.object.mode_set(mode="EDIT")
+    edited = bmesh.from_edit_mesh(torso.data)
+    for i in range(200):
+        edited.verts.new((0.1 * math.cos(i), 0.1 * math.sin(i), 1.2 + i / 1000))
+    bmesh.update_edit_mesh(torso.data)
+    before = len(torso.data.vertices)  # the mesh data lags behind until Edit Mode ends
+    outcome = bpy.ops.object.heatskin_skin()
+    checks["finished"] = outcome == {"FINISHED"}
+    checks["left edit mode"] = torso.mode == "OBJECT" and legs_obj.mode == "OBJECT"
+    checks["new vertices skinned"] = len(torso.data.vertices) == before + 200
+    checks["summary shown"] = last_run()[0][0] == "INFO" and "weighted" in last_run()[0][1]
+    for obj in meshes:
+        sums = [sum(w.values()) for w in weights_of(obj)]
+        checks[f"{obj.name} sums to 1"] = all(abs(s - 1) < 1e-3 for s in sums)
+        checks[f"{obj.name} has no root group"] = "root" not in obj.vertex_groups
+        checks[f"{obj.name} armature modifier"] = any(
+            m.type == "ARMATURE" and m.object == armature for m in obj.modifiers
+        )
+    # below the hips, where the torso's volume no longer overlaps the leg
+    pairs = list(zip(world_points(legs_obj), dominant_bones(legs_obj), strict=True))
+    left = [d for p, d in pairs if p.x > 0.05 and p.z < 0.9]
+    checks["left leg follows the left bones"] = sum(d in ("thigh.L", "shin.L") for d in left) / len(left) > 0.9
+    checks["feet follow the shins"] = all(d in ("shin.L", "shin.R") for p, d in pairs if p.z < 0.4)
+    chest = [d for p, d in zip(world_points(torso), dominant_bones(torso), strict=True) if p.z > 1.5]
+    checks["top of the torso follows the chest"] = all(d == "chest" for d in chest)
+
+
+def check_rerun_in_armature_edit_mode(meshes: list, armature, checks: dict) -> None:
+    """chest made non-deform and a neck bone added in the armature's Edit Mode; an unknown name
+    in exclude_bones, which the job warns about."""
+    select_only([*meshes, armature], armature)
+    bpy.ops.object.mode_set(mode="EDIT")
+    armature.data.edit_bones["chest"].use_deform = False
+    neck = armature.data.edit_bones.new("neck")
+    neck.head, neck.tail, neck.parent = (0, 0, 1.55), (0, 0, 1.75), armature.data.edit_bones["chest"]
+    bpy.context.scene.heatskin.exclude_bones = "nosuch*"
+    outcome = bpy.ops.object.heatskin_skin()
+    checks["rerun finished"] = outcome == {"FINISHED"} and armature.mode == "OBJECT"
+    for obj in meshes:
+        checks[f"{obj.name} lost the non-deform group"] = "chest" not in obj.vertex_groups
+        checks[f"{obj.name} still sums to 1"] = all(abs(sum(w.values()) - 1) < 1e-3 for w in weights_of(obj))
+    checks["the new bone got weight"] = "neck" in dominant_bones(meshes[0])
+    checks["the job's warning shown"] = any(level == "WARNING" and "nosuch*" in text for level, text in last_run())
+    bpy.context.scene.heatskin.exclude_bones = ""
+
+
+def check_key_stays_out_of_the_blend(checks: dict) -> None:
+    preferences().api_key = "hs-test-key-that-must-not-travel"
+    path = Path(tempfile.mkdtemp()) / "shared.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path))
+    saved = path.read_bytes()
+    checks["key not saved in the .blend"] = b"hs-test-key-that-must-not-travel" not in saved
+    checks["server not saved in the .blend"] = preferences().server.encode() not in saved
+    preferences().api_key = ""
+
+
+def check_no_worker(meshes: list, armature, server: str, checks: dict) -> None:
+    """Against a server with no worker the job must not wait forever."""
+    preferences().server = server
+    select_only([*meshes, armature], armature)
+    try:
+        bpy.ops.object.heatskin_skin()
+        checks["canceled"] = False
+    except RuntimeError as exc:  # an operator that reports an error raises it in a script
+        checks["canceled"] = "no worker is running" in str(exc)
+    checks["says no worker"] = any(level == "ERROR" and "no worker is running" in text for level, text in last_run())
+    checks["meshes untouched"] = all(not obj.vertex_groups for obj in meshes)
+
+
+def preferences():
+    return bpy.context.preferences.addons["heatskin_blender"].preferences
+
+
+def main(scenario: str) -> int:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable("heatskin_blender", default_set=True, handle_error=None)
+    meshes, armature = build_scene()
+    bpy.context.scene.heatskin.resolution = 64
+    server, checks = os.environ["HEATSKIN_SERVER"], {}
+    if scenario == "no-worker":
+        check_no_worker(meshes, armature, server, checks)
+    else:
+        check_first_run_in_mesh_edit_mode(meshes, armature, server, checks)
+        check_rerun_in_armature_edit_mode(meshes, armature, checks)
+        check_key_stays_out_of_the_blend(checks)
+    print(json.dumps({"checks": checks, "last_run": last_run()}))
+    return 0 if all(checks.values()) else 1
 
 
 if __name__ == "__main__":
     try:
-        code = main()
+        code = main(sys.argv[1] if len(sys.argv) > 1 else "skin")
     except Exception:
         traceback.print_exc()
         code = 2

@@ -1,5 +1,6 @@
 """`heatskin submit`, the Python Client and the Blender add-on, against a running service."""
 
+import importlib.util
 import json
 import re
 import shutil
@@ -7,6 +8,7 @@ import subprocess
 import sys
 import zipfile
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -16,6 +18,7 @@ from tests.conftest import ROOT, serving, shared_model
 from worker.params import SkinParams
 
 BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
+ADDON = ROOT / "blender" / "heatskin_blender"
 
 
 @pytest.fixture(scope="module")
@@ -86,21 +89,119 @@ def test_client_in_three_lines(server, shared_models, tmp_path):
     assert seen and seen[-1]["status"] == "succeeded"
 
 
-@pytest.mark.blender
-def test_blender_addon_skins_an_armature_and_meshes(server, tmp_path):
+@pytest.fixture(scope="module")
+def blender_server(tmp_path_factory):
+    with serving(tmp_path_factory.mktemp("blender-data"), 18580) as base:
+        yield base
+
+
+@pytest.fixture(scope="module")
+def workerless_server(tmp_path_factory):
+    with serving(tmp_path_factory.mktemp("workerless-data"), 18581, workers=0) as base:
+        yield base
+
+
+def _blender_check(server: str, scenario: str) -> dict:
+    """Run tests/blender_addon_check.py `scenario` under bpy against `server`; its JSON summary."""
     if not BLENDER_PYTHON.exists():
         pytest.skip("bpy is not installed in .venv-blender (scripts/test installs it)")
     run = subprocess.run(
-        [str(BLENDER_PYTHON), str(ROOT / "tests" / "blender_addon_check.py")],
+        [str(BLENDER_PYTHON), str(ROOT / "tests" / "blender_addon_check.py"), scenario],
         capture_output=True,
         text=True,
         env={"HEATSKIN_SERVER": server, "PATH": "/usr/bin:/bin"},
         timeout=300,
     )
     summary = next((line for line in run.stdout.splitlines() if line.startswith("{")), None)
-    assert run.returncode == 0, (run.stdout[-2000:], run.stderr[-2000:])
-    result = json.loads(summary)
-    assert result["outcome"] == ["FINISHED"] and all(result["checks"])
+    assert run.returncode == 0, (run.stdout[-3000:], run.stderr[-2000:])
+    return json.loads(summary)
+
+
+@pytest.mark.blender
+def test_blender_addon_skins_from_edit_mode_and_replaces_stale_groups(blender_server):
+    """Edit Mode left first (new vertices and bones count), a scheme-less server address, the
+    groups of bones made non-deform removed, the job's warnings shown, the key kept out of the .blend."""
+    result = _blender_check(blender_server, "skin")
+    assert all(result["checks"].values()), [name for name, ok in result["checks"].items() if not ok]
+
+
+@pytest.mark.blender
+def test_blender_addon_says_no_worker_is_running(workerless_server):
+    result = _blender_check(workerless_server, "no-worker")
+    assert all(result["checks"].values()), result
+
+
+def _addon_module(name: str) -> ModuleType:
+    """A bpy-free module of the add-on, loaded by path (its package's __init__ needs bpy)."""
+    spec = importlib.util.spec_from_file_location(f"heatskin_blender_{name}", ADDON / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_blender_job_watch_follows_a_job_to_its_end():
+    jobflow = _addon_module("jobflow")
+    watch = jobflow.JobWatch(started_s=0.0, timeout_s=100, no_worker_grace_s=10)
+    queued = {"status": "queued", "queue_position": 2, "progress": 0.0}
+    assert watch.observe(queued, 1, 1.0) == jobflow.Poll("waiting", "Heatskin: queued #2 (Esc cancels)")
+    running = {"status": "running", "stage": "diffuse", "progress": 0.42}
+    assert watch.observe(running, None, 2.0).message == "Heatskin: diffuse 42% (Esc cancels)"
+    assert watch.observe({"status": "succeeded"}, None, 3.0).state == "succeeded"
+    failed = {"status": "failed", "error": {"code": "invalid_asset", "message": "no skeleton"}}
+    assert watch.observe(failed, None, 4.0) == jobflow.Poll("failed", "Heatskin: the job failed: no skeleton")
+    assert watch.escape().state == watch.state == "canceled"
+
+
+def test_blender_job_watch_gives_up_without_a_worker_and_after_its_timeout():
+    jobflow = _addon_module("jobflow")
+    watch = jobflow.JobWatch(started_s=0.0, timeout_s=100, no_worker_grace_s=10)
+    queued = {"status": "queued", "queue_position": 1, "progress": 0.0}
+    assert watch.observe(queued, 0, 1.0).state == "waiting"
+    assert watch.observe(queued, 1, 8.0).state == "waiting"  # a worker came back: the grace starts again
+    assert watch.observe(queued, 0, 9.0).state == "waiting"
+    assert watch.observe(queued, 0, 18.0).state == "waiting"
+    gave_up = watch.observe(queued, 0, 19.0)
+    assert gave_up.state == "abandoned" and "no worker is running" in gave_up.message
+    busy = jobflow.JobWatch(started_s=0.0, timeout_s=100, no_worker_grace_s=10)
+    assert busy.observe(queued, 3, 99.0).state == "waiting"
+    late = busy.observe({"status": "running", "stage": "diffuse", "progress": 0.5}, None, 100.0)
+    assert late == jobflow.Poll("abandoned", "Heatskin: gave up after 100 s; the job was still running")
+
+
+def test_blender_outcome_lines_name_unweighted_bones_and_air_bound_vertices():
+    jobflow = _addon_module("jobflow")
+    report = {"warnings": ["bones outside the mesh, bound to its nearest surface: ik.L"], "island_vertices": 7}
+    summary, warnings = jobflow.outcome_lines(report, 120, ["hips", "chest", "ik.L"], {"hips", "chest"})
+    assert summary == [
+        "Heatskin weighted 120 vertices over 2 bones",
+        "bones that got no weight: ik.L",
+        "7 vertices bound through the air (no heat reached them)",
+    ]
+    assert warnings == report["warnings"]
+    assert jobflow.outcome_lines({"warnings": []}, 5, ["hips"], {"hips"}) == (
+        ["Heatskin weighted 5 vertices over 1 bones"],
+        [],
+    )
+
+
+def test_blender_bone_fields_parse_or_say_what_is_wrong():
+    jobflow = _addon_module("jobflow")
+    assert jobflow.parse_bone_patterns(" MCH-*, *Pole* ,, ") == ["MCH-*", "*Pole*"]
+    assert jobflow.parse_bone_sharpness("*Finger*=8, head = 2.5") == {"*Finger*": 8.0, "head": 2.5}
+    for wrong in ("*Finger*", "=3", "head=hard"):
+        with pytest.raises(ValueError, match="is not NAME=NUMBER"):
+            jobflow.parse_bone_sharpness(wrong)
+
+
+def test_blender_server_address_without_a_scheme_is_http():
+    transport = _addon_module("transport")
+    assert transport.normalize_server(" 127.0.0.1:18803 ") == "http://127.0.0.1:18803"
+    assert transport.is_local(transport.normalize_server("localhost:8000"))
+    assert transport.normalize_server("https://skin.example.com/") == "https://skin.example.com"
+    assert not transport.is_local("https://skin.example.com")
+    for wrong, reason in (("", "no Heatskin server"), ("ftp://host", "not a server"), ("host:port", "no valid port")):
+        with pytest.raises(transport.ServerError, match=reason):
+            transport.normalize_server(wrong)
 
 
 def test_addon_zips_into_an_extension(tmp_path):
@@ -109,7 +210,7 @@ def test_addon_zips_into_an_extension(tmp_path):
     )
     with zipfile.ZipFile(build.stdout.strip()) as archive:
         names = archive.namelist()
-    assert {"blender_manifest.toml", "__init__.py", "transport.py", "exchange.py"} <= set(names)
+    assert {"blender_manifest.toml", "__init__.py", "transport.py", "exchange.py", "jobflow.py"} <= set(names)
 
 
 def test_blender_add_on_defaults_are_the_engines():

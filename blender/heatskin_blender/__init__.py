@@ -1,24 +1,49 @@
-"""Heatskin for Blender: "Skin with Heatskin" in the Object menu and a panel in the sidebar.
+"""Heatskin for Blender: "Skin with Heatskin" in the Object menu (and "With Heatskin Weights" in
+Object > Parent, which also parents the meshes), and a panel in the sidebar.
 
 Select one or more meshes and an armature, then run it: the meshes and bones go to your
 Heatskin server, a timer follows the job (the interface stays responsive, progress shows in
-the status bar), and the weights come back as vertex groups with an Armature modifier, as one
-undo step.
+the status bar, Esc cancels), and the weights come back as vertex groups with an Armature
+modifier, as one undo step. The server and API key live in the add-on's preferences, never in
+the .blend file.
 """
 
 import contextlib
+import json
+import textwrap
 import time
 
 import bpy
 
-from . import exchange, transport
+from . import exchange, jobflow, transport
 
 POLL_INTERVAL_S = 0.5
+PANEL_WRAP_CHARS = 48
+"""Characters per line of the last run's summary in the sidebar (labels do not wrap by themselves)."""
+
+
+class HeatskinPreferences(bpy.types.AddonPreferences):
+    """Where the server is and how to reach it: per user, so it never travels inside a shared .blend."""
+
+    bl_idname = __package__
+
+    server: bpy.props.StringProperty(
+        name="Server", default="http://127.0.0.1:8000", description="Heatskin server, e.g. 127.0.0.1:8000"
+    )
+    api_key: bpy.props.StringProperty(name="API key", subtype="PASSWORD", default="")
+    timeout_s: bpy.props.FloatProperty(
+        name="Timeout (s)",
+        default=jobflow.JOB_TIMEOUT_S,
+        min=5,
+        description="Give up on a job (and cancel it) after this many seconds, queue included",
+    )
+
+    def draw(self, context):
+        for name in ("server", "api_key", "timeout_s"):
+            self.layout.prop(self, name)
 
 
 class HeatskinSettings(bpy.types.PropertyGroup):
-    server: bpy.props.StringProperty(name="Server", default="http://127.0.0.1:8000")
-    api_key: bpy.props.StringProperty(name="API key", subtype="PASSWORD", default="")
     resolution: bpy.props.IntProperty(
         name="Resolution", default=128, min=32, max=512, description="Voxels along the longest axis of the model"
     )
@@ -27,14 +52,51 @@ class HeatskinSettings(bpy.types.PropertyGroup):
     )
     max_influences: bpy.props.IntProperty(name="Max influences", default=4, min=1, max=8)
     min_weight: bpy.props.FloatProperty(name="Min weight", default=0.01, min=0, max=0.49)
+    rigid_parts: bpy.props.EnumProperty(
+        name="Rigid parts",
+        items=[
+            ("auto", "Auto", "Loose pieces within one bone's heat follow that bone; clothing across joints blends"),
+            ("on", "On", "Every loose piece follows one bone"),
+            ("off", "Off", "Blend everything"),
+        ],
+        default="auto",
+    )
+    exclude_bones: bpy.props.StringProperty(
+        name="Exclude bones", default="", description='Bones that take no weight, comma-separated: "MCH-*, *Pole*"'
+    )
+    bone_sharpness: bpy.props.StringProperty(
+        name="Bone sharpness", default="", description='Per-bone sharpness, comma-separated: "*Finger*=8, head=2"'
+    )
+    selected_bones_only: bpy.props.BoolProperty(
+        name="Selected bones only", default=False, description="Only the selected Deform bones take (new) weight"
+    )
+    protect_selected: bpy.props.BoolProperty(
+        name="Protect selected vertices",
+        default=False,
+        description="The vertices selected in the meshes keep their existing weights",
+    )
+    last_run: bpy.props.StringProperty(
+        name="Last run", default="[]", description="The last run's summary, warnings or error, as JSON"
+    )
 
-    def params(self) -> dict:
+    def params(self, armature: bpy.types.Object) -> dict:
+        """SkinParams for the job; ValueError if a bone field cannot be read."""
+        exclude = jobflow.parse_bone_patterns(self.exclude_bones)
+        if self.selected_bones_only:
+            exclude += [b.name for b in armature.data.bones if b.use_deform and not b.select]
         return {
             "resolution": self.resolution,
             "sharpness": self.sharpness,
+            "bone_sharpness": jobflow.parse_bone_sharpness(self.bone_sharpness),
             "max_influences": self.max_influences,
             "min_weight": self.min_weight,
+            "rigid_parts": self.rigid_parts,
+            "exclude_bones": exclude,
         }
+
+
+def _preferences(context) -> HeatskinPreferences:
+    return context.preferences.addons[__package__].preferences
 
 
 def _selection(context) -> tuple[list, object]:
@@ -45,12 +107,35 @@ def _selection(context) -> tuple[list, object]:
     return meshes, armature
 
 
+def _leave_edit_mode(context, objects: list) -> None:
+    """Edit Mode changes reach the mesh and bone data only when it ends, and vertex groups cannot
+    change during it: skin what the user sees."""
+    for obj in objects:
+        if obj.mode == "EDIT":
+            with context.temp_override(active_object=obj, object=obj, selected_objects=[obj]):
+                bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def _parent(meshes: list, armature) -> None:
+    """Parent each mesh to the armature where it stands, as Ctrl+P > Object does."""
+    for obj in meshes:
+        if obj.parent != armature:
+            world = obj.matrix_world.copy()
+            obj.parent, obj.parent_type = armature, "OBJECT"
+            obj.matrix_parent_inverse = armature.matrix_world.inverted()
+            obj.matrix_world = world
+
+
 class HEATSKIN_OT_skin(bpy.types.Operator):
     """Compute skin weights for the selected meshes from the selected armature with Heatskin"""
 
     bl_idname = "object.heatskin_skin"
     bl_label = "Skin with Heatskin"
     bl_options = {"REGISTER", "UNDO"}  # noqa: RUF012 (Blender reads it as a plain class attribute)
+
+    parent: bpy.props.BoolProperty(
+        name="Parent", default=False, description="Also parent the meshes to the armature", options={"SKIP_SAVE"}
+    )
 
     _timer = None
 
@@ -59,45 +144,80 @@ class HEATSKIN_OT_skin(bpy.types.Operator):
         meshes, armature = _selection(context)
         return bool(meshes) and armature is not None
 
+    def _show(self, context, lines: list[tuple[str, str]]) -> None:
+        """Report (level, text) lines and keep them for the panel."""
+        for level, text in lines:
+            self.report({level}, text)
+        context.scene.heatskin.last_run = json.dumps(lines)
+
     def _start(self, context) -> bool:
-        settings = context.scene.heatskin
-        self.server, self.api_key = settings.server.rstrip("/"), settings.api_key
-        if not bpy.app.online_access and not transport.is_local(self.server):
-            self.report(
-                {"ERROR"}, "Online access is off (Preferences > System): only a local Heatskin server can be used"
-            )
-            return False
+        preferences, settings = _preferences(context), context.scene.heatskin
         self.meshes, self.armature = _selection(context)
-        ply, self.offsets = exchange.meshes_as_ply(self.meshes)
-        skeleton = exchange.armature_as_skeleton(self.armature)
-        files = {"mesh": ("blender.ply", ply), "skeleton": ("armature.json", skeleton)}
         try:
-            self.job_id = transport.submit(self.server, self.api_key, files, settings.params())
-        except transport.ServerError as exc:
-            self.report({"ERROR"}, str(exc))
+            self.server = transport.normalize_server(preferences.server)
+            if not bpy.app.online_access and not transport.is_local(self.server):
+                raise ValueError(
+                    "Online access is off (Preferences > System): only a Heatskin server on this machine can be used"
+                )
+            _leave_edit_mode(context, [*self.meshes, self.armature])
+            self.bones = exchange.deform_bones(self.armature, settings.selected_bones_only)
+            if not self.bones:
+                raise ValueError("no Deform bone to skin to" + (" is selected" if settings.selected_bones_only else ""))
+            params = settings.params(self.armature)
+            ply, self.offsets = exchange.meshes_as_ply(self.meshes)
+            self.counts = [len(o.data.vertices) for o in self.meshes]
+            skeleton = exchange.armature_as_skeleton(self.armature)
+            files = {"mesh": ("blender.ply", ply), "skeleton": ("armature.json", skeleton)}
+            self.api_key = preferences.api_key
+            self.job_id = transport.submit(self.server, self.api_key, files, params)
+        except (transport.ServerError, ValueError) as exc:
+            self._show(context, [("ERROR", f"Heatskin: {exc}")])
             return False
+        self.watch = jobflow.JobWatch(time.monotonic(), preferences.timeout_s)
         return True
 
-    def _step(self, context) -> str | None:
-        """One poll: None while running, else the operator's final state."""
+    def _poll(self) -> jobflow.Poll:
         try:
-            job = transport.status(self.server, self.api_key, self.job_id)
-            if job["status"] in ("queued", "running"):
-                stage = job.get("stage") or job["status"]
-                if context.workspace is not None:
-                    context.workspace.status_text_set(f"Heatskin: {stage} {round(100 * job['progress'])}%")
-                return None
-            if job["status"] != "succeeded":
-                reason = job["error"]["message"] if job.get("error") else job["status"]
-                self.report({"ERROR"}, f"Heatskin: the job {job['status']}: {reason}")
-                return "CANCELLED"
-            result = transport.result_json(self.server, self.api_key, self.job_id)
+            self.job = transport.status(self.server, self.api_key, self.job_id)
+            queued = self.job["status"] == "queued"
+            workers = transport.live_workers(self.server) if queued else None
         except transport.ServerError as exc:
-            self.report({"ERROR"}, str(exc))
+            return jobflow.Poll("failed", f"Heatskin: {exc}")
+        return self.watch.observe(self.job, workers, time.monotonic())
+
+    def _conclude(self, context, poll: jobflow.Poll) -> str | None:
+        """Act on one poll: None while the job runs, else the operator's final state."""
+        if poll.state == "waiting":
+            if context.workspace is not None:
+                context.workspace.status_text_set(poll.message)
+            return None
+        if poll.state in ("abandoned", "canceled"):
+            with contextlib.suppress(transport.ServerError):
+                transport.cancel(self.server, self.api_key, self.job_id)
+        if poll.state != "succeeded":
+            self._show(context, [("WARNING" if poll.state == "canceled" else "ERROR", poll.message)])
             return "CANCELLED"
-        weighted = exchange.apply_weights(self.meshes, self.offsets, self.armature, result)
-        self.report({"INFO"}, f"Heatskin weighted {weighted} vertices")
+        try:
+            result = transport.result_json(self.server, self.api_key, self.job_id)
+            weighted, bound = self._apply(context, result)
+        except (transport.ServerError, ValueError, ReferenceError) as exc:
+            self._show(context, [("ERROR", f"Heatskin: {exc}")])
+            return "CANCELLED"
+        summary, warnings = jobflow.outcome_lines(self.job.get("report") or {}, weighted, self.bones, bound)
+        self._show(context, [("INFO", line) for line in summary] + [("WARNING", line) for line in warnings])
         return "FINISHED"
+
+    def _apply(self, context, result: dict) -> tuple[int, set[str]]:
+        # The interface stayed live during the job: the user may have entered Edit Mode or edited the mesh.
+        _leave_edit_mode(context, [*self.meshes, self.armature])
+        if [len(o.data.vertices) for o in self.meshes] != self.counts:
+            raise ValueError("a mesh changed while it was being skinned; nothing was applied, run it again")
+        outcome = exchange.apply_weights(
+            self.meshes, self.offsets, self.armature, result, self.bones, context.scene.heatskin.protect_selected
+        )
+        if self.parent:
+            _parent(self.meshes, self.armature)
+        return outcome
 
     def _finish(self, context) -> None:
         if self._timer is not None:
@@ -110,7 +230,7 @@ class HEATSKIN_OT_skin(bpy.types.Operator):
         # Without a window (background mode, scripts) there is no event loop to poll from.
         if not self._start(context):
             return {"CANCELLED"}
-        while (outcome := self._step(context)) is None:
+        while (outcome := self._conclude(context, self._poll())) is None:
             time.sleep(POLL_INTERVAL_S)
         return {outcome}
 
@@ -125,14 +245,12 @@ class HEATSKIN_OT_skin(bpy.types.Operator):
 
     def modal(self, context, event):
         if event.type == "ESC":
-            with contextlib.suppress(transport.ServerError):
-                transport.cancel(self.server, self.api_key, self.job_id)
-            self._finish(context)
-            self.report({"WARNING"}, "Heatskin: canceled")
-            return {"CANCELLED"}
-        if event.type != "TIMER":
+            poll = self.watch.escape()
+        elif event.type == "TIMER":
+            poll = self._poll()
+        else:
             return {"PASS_THROUGH"}
-        outcome = self._step(context)
+        outcome = self._conclude(context, poll)
         if outcome is None:
             return {"PASS_THROUGH"}
         self._finish(context)
@@ -146,29 +264,46 @@ class HEATSKIN_PT_panel(bpy.types.Panel):
     bl_category = "Heatskin"
 
     def draw(self, context):
-        settings = context.scene.heatskin
+        preferences, settings = _preferences(context), context.scene.heatskin
         layout = self.layout
-        for name in ("server", "api_key", "resolution", "sharpness", "max_influences", "min_weight"):
-            layout.prop(settings, name)
+        for name in ("server", "api_key"):
+            layout.prop(preferences, name)
+        for name in HeatskinSettings.__annotations__:
+            if name != "last_run":
+                layout.prop(settings, name)
         layout.operator(HEATSKIN_OT_skin.bl_idname)
+        layout.operator(HEATSKIN_OT_skin.bl_idname, text="Skin and Parent").parent = True
+        icons = {"INFO": "INFO", "WARNING": "ERROR", "ERROR": "CANCEL"}
+        column = layout.column(align=True)
+        for level, text in json.loads(settings.last_run or "[]"):
+            for index, piece in enumerate(textwrap.wrap(text, PANEL_WRAP_CHARS)):
+                column.label(text=piece, icon=icons[level] if index == 0 else "BLANK1")
 
 
-def _menu(self, context):
+def _object_menu(self, context):
     self.layout.operator(HEATSKIN_OT_skin.bl_idname)
 
 
-CLASSES = (HeatskinSettings, HEATSKIN_OT_skin, HEATSKIN_PT_panel)
+def _parent_menu(self, context):
+    # Ctrl+P's popup is built in C and cannot be extended; Object > Parent holds the same entries.
+    self.layout.separator()
+    self.layout.operator(HEATSKIN_OT_skin.bl_idname, text="With Heatskin Weights").parent = True
+
+
+CLASSES = (HeatskinPreferences, HeatskinSettings, HEATSKIN_OT_skin, HEATSKIN_PT_panel)
 
 
 def register():
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     bpy.types.Scene.heatskin = bpy.props.PointerProperty(type=HeatskinSettings)
-    bpy.types.VIEW3D_MT_object.append(_menu)
+    bpy.types.VIEW3D_MT_object.append(_object_menu)
+    bpy.types.VIEW3D_MT_object_parent.append(_parent_menu)
 
 
 def unregister():
-    bpy.types.VIEW3D_MT_object.remove(_menu)
+    bpy.types.VIEW3D_MT_object_parent.remove(_parent_menu)
+    bpy.types.VIEW3D_MT_object.remove(_object_menu)
     del bpy.types.Scene.heatskin
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

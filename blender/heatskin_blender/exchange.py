@@ -45,28 +45,52 @@ def armature_as_skeleton(armature: bpy.types.Object) -> bytes:
     return json.dumps({"joints": joints}).encode()
 
 
-def apply_weights(objects: list[bpy.types.Object], offsets: list[int], armature: bpy.types.Object, result: dict) -> int:
-    """Write the weights as vertex groups (one per deforming bone, REPLACE) and make sure each
-    mesh has an Armature modifier on `armature`. Returns the number of vertices weighted."""
+def deform_bones(armature: bpy.types.Object, selected_only: bool) -> list[str]:
+    """The bones that take weight: every Deform bone, or only the selected ones among them."""
+    return [b.name for b in armature.data.bones if b.use_deform and (b.select or not selected_only)]
+
+
+def apply_weights(
+    objects: list[bpy.types.Object],
+    offsets: list[int],
+    armature: bpy.types.Object,
+    result: dict,
+    bones: list[str],
+    protect_selected: bool,
+) -> tuple[int, set[str]]:
+    """Write the weights as vertex groups and make sure each mesh has an Armature modifier on `armature`.
+
+    The groups of `bones` are replaced (emptied, then filled from `result`); the groups of the
+    armature's non-deforming bones are removed, so a bone made non-deform since the last run
+    leaves no weights behind; other groups are left alone. With `protect_selected`, the
+    vertices selected in the mesh keep the weights they had.
+
+    Returns
+    -------
+    weighted, bound_bones : int, set of str
+        Vertices that got weights, and the bones that some vertex got.
+    """
     part = result["parts"][0]
-    bone_names = {b.name for b in armature.data.bones if b.use_deform}
-    weighted = 0
+    stale = {b.name for b in armature.data.bones if not b.use_deform}
+    weighted, bound_bones = 0, set()
     for obj, start in zip(objects, offsets, strict=True):
-        count = len(obj.data.vertices)
-        everyone = list(range(count))
+        for group in [g for g in obj.vertex_groups if g.name in stale]:
+            obj.vertex_groups.remove(group)
+        free = [v.index for v in obj.data.vertices if not (protect_selected and v.select)]
         groups = {}
-        for name in bone_names:
+        for name in bones:
             group = obj.vertex_groups.get(name) or obj.vertex_groups.new(name=name)
-            group.remove(everyone)
+            group.remove(free)
             groups[name] = group
-        for index in range(count):
+        for index in free:
             names, weights = part["joints"][start + index], part["weights"][start + index]
             for name, weight in zip(names, weights, strict=True):
                 if name in groups:
                     groups[name].add([index], weight, "REPLACE")
+                    bound_bones.add(name)
             weighted += bool(names)
         modifier = next((m for m in obj.modifiers if m.type == "ARMATURE" and m.object == armature), None)
         if modifier is None:
             modifier = obj.modifiers.new(name="Armature", type="ARMATURE")
             modifier.object = armature
-    return weighted
+    return weighted, bound_bones

@@ -31,8 +31,34 @@ def _request(method: str, url: str, api_key: str, body: bytes | None = None, con
         raise ServerError(f"cannot reach the Heatskin server at {url.split('/v1')[0]}: {exc}") from exc
 
 
+def normalize_server(text: str) -> str:
+    """The server address as typed ("127.0.0.1:8000", "https://skin.example/") -> a base URL.
+
+    An address with no scheme is taken as http://, since that is how one types a local server.
+    """
+    address = text.strip().rstrip("/")
+    if not address:
+        raise ServerError("no Heatskin server is set (Preferences > Add-ons > Heatskin)")
+    if "://" not in address:
+        address = f"http://{address}"
+    parsed = urllib.parse.urlparse(address)
+    try:
+        parsed.port  # noqa: B018 (reading it is what checks it)
+    except ValueError:
+        raise ServerError(f"{text.strip()!r} has no valid port; expected e.g. http://127.0.0.1:8000") from None
+    if parsed.scheme not in ("http", "https") or not parsed.hostname:
+        raise ServerError(f"{text.strip()!r} is not a server address; expected e.g. http://127.0.0.1:8000")
+    return address
+
+
 def is_local(server: str) -> bool:
+    """Whether a normalized server URL is on this machine (allowed with Blender's online access off)."""
     return urllib.parse.urlparse(server).hostname in ("127.0.0.1", "localhost", "::1")
+
+
+def live_workers(server: str) -> int:
+    """GET /healthz: how many workers the server sees alive."""
+    return int(json.loads(_request("GET", f"{server}/healthz", ""))["workers"])
 
 
 def submit(server: str, api_key: str, files: dict[str, tuple[str, bytes]], params: dict) -> str:
