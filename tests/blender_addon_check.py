@@ -16,9 +16,13 @@ from pathlib import Path
 import bpy  # bmesh, mathutils and addon_utils exist only once bpy is imported
 import addon_utils
 import bmesh
-from mathutils import Matrix
+from mathutils import Matrix, Vector
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "blender"))
+
+
+RIG_OFFSET = (0.0, 0.2, 0.1)
+"""Where the rig object stands, in metres: any offset, so parenting must keep the meshes in place."""
 
 
 def tube(name: str, x: float, z0: float, z1: float, radius: float) -> bpy.types.Object:
@@ -60,6 +64,7 @@ def build_scene() -> tuple[list[bpy.types.Object], bpy.types.Object]:
 
     armature = bpy.data.objects.new("Rig", bpy.data.armatures.new("Rig"))
     scene.collection.objects.link(armature)
+    armature.location = RIG_OFFSET  # bones authored in the rig's own space: exports must be world space
     bpy.context.view_layer.objects.active = armature
     bpy.ops.object.mode_set(mode="EDIT")
     bones = {}
@@ -73,7 +78,8 @@ def build_scene() -> tuple[list[bpy.types.Object], bpy.types.Object]:
         ("shin.R", "thigh.R", (-0.15, 0, 0.55), (-0.15, 0, 0.05), True),
     ]:
         bone = armature.data.edit_bones.new(name)
-        bone.head, bone.tail, bone.use_deform = head, tail, deform
+        bone.head, bone.tail = Vector(head) - Vector(RIG_OFFSET), Vector(tail) - Vector(RIG_OFFSET)
+        bone.use_deform = deform
         if parent:
             bone.parent = bones[parent]
         bones[name] = bone
@@ -131,7 +137,8 @@ def check_rerun_in_armature_edit_mode(meshes: list, armature, checks: dict) -> N
     bpy.ops.object.mode_set(mode="EDIT")
     armature.data.edit_bones["chest"].use_deform = False
     neck = armature.data.edit_bones.new("neck")
-    neck.head, neck.tail, neck.parent = (0, 0, 1.55), (0, 0, 1.75), armature.data.edit_bones["chest"]
+    neck.head, neck.tail = Vector((0, 0, 1.55)) - Vector(RIG_OFFSET), Vector((0, 0, 1.75)) - Vector(RIG_OFFSET)
+    neck.parent = armature.data.edit_bones["chest"]
     bpy.context.scene.heatskin.exclude_bones = "nosuch*"
     outcome = bpy.ops.object.heatskin_skin()
     checks["rerun finished"] = outcome == {"FINISHED"} and armature.mode == "OBJECT"
@@ -141,6 +148,44 @@ def check_rerun_in_armature_edit_mode(meshes: list, armature, checks: dict) -> N
     checks["the new bone got weight"] = "neck" in dominant_bones(meshes[0])
     checks["the job's warning shown"] = any(level == "WARNING" and "nosuch*" in text for level, text in last_run())
     bpy.context.scene.heatskin.exclude_bones = ""
+
+
+def check_selected_bones_protected_vertices_and_parenting(meshes: list, armature, checks: dict) -> None:
+    """The Object > Parent entry: only the left leg's bones, every torso vertex selected (so protected)."""
+    torso, legs_obj = meshes
+    for bone in armature.data.bones:
+        bone.select = bone.name in ("thigh.L", "shin.L")
+    for vertex in torso.data.vertices:
+        vertex.select = True
+    for vertex in legs_obj.data.vertices:
+        vertex.select = False
+    torso_before, legs_before = weights_of(torso), weights_of(legs_obj)
+    places = [obj.matrix_world.copy() for obj in meshes]
+    settings = bpy.context.scene.heatskin
+    settings.selected_bones_only, settings.protect_selected = True, True
+    select_only([*meshes, armature], armature)
+    outcome = bpy.ops.object.heatskin_skin(parent=True)
+    settings.selected_bones_only, settings.protect_selected = False, False
+    checks["selected-bones run finished"] = outcome == {"FINISHED"}
+    bpy.context.view_layer.update()  # matrix_world follows a new parent only once evaluated
+    checks["protected vertices kept their weights"] = weights_of(torso) == torso_before
+    legs_after = weights_of(legs_obj)
+    checks["unselected bones' groups untouched"] = all(
+        {k: v for k, v in after.items() if k not in ("thigh.L", "shin.L")}
+        == {k: v for k, v in before.items() if k not in ("thigh.L", "shin.L")}
+        for before, after in zip(legs_before, legs_after, strict=True)
+    )
+    checks["selected bones took the left leg"] = all(
+        {"thigh.L", "shin.L"} & set(w) for p, w in zip(world_points(legs_obj), legs_after, strict=True) if p.x > 0.05
+    )
+    checks["parented where they stood"] = all(
+        obj.parent == armature and same_matrix(obj.matrix_world, place)
+        for obj, place in zip(meshes, places, strict=True)
+    )
+
+
+def same_matrix(a: Matrix, b: Matrix) -> bool:
+    return all(abs(x - y) < 1e-6 for row_a, row_b in zip(a, b, strict=True) for x, y in zip(row_a, row_b, strict=True))
 
 
 def check_key_stays_out_of_the_blend(checks: dict) -> None:
@@ -181,6 +226,7 @@ def main(scenario: str) -> int:
     else:
         check_first_run_in_mesh_edit_mode(meshes, armature, server, checks)
         check_rerun_in_armature_edit_mode(meshes, armature, checks)
+        check_selected_bones_protected_vertices_and_parenting(meshes, armature, checks)
         check_key_stays_out_of_the_blend(checks)
     print(json.dumps({"checks": checks, "last_run": last_run()}))
     return 0 if all(checks.values()) else 1

@@ -120,10 +120,8 @@ def _parent(meshes: list, armature) -> None:
     """Parent each mesh to the armature where it stands, as Ctrl+P > Object does."""
     for obj in meshes:
         if obj.parent != armature:
-            world = obj.matrix_world.copy()
             obj.parent, obj.parent_type = armature, "OBJECT"
             obj.matrix_parent_inverse = armature.matrix_world.inverted()
-            obj.matrix_world = world
 
 
 class HEATSKIN_OT_skin(bpy.types.Operator):
