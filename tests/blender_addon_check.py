@@ -12,6 +12,7 @@ import sys
 import tempfile
 import traceback
 from pathlib import Path
+from types import SimpleNamespace
 
 import bpy  # bmesh, mathutils and addon_utils exist only once bpy is imported
 import addon_utils
@@ -134,12 +135,19 @@ def check_rerun_in_armature_edit_mode(meshes: list, armature, checks: dict) -> N
     """chest made non-deform and a neck bone added in the armature's Edit Mode; an unknown name
     in exclude_bones, which the job warns about."""
     select_only([*meshes, armature], armature)
+    settings = bpy.context.scene.heatskin
+    settings.bone_sharpness = "head"
+    try:
+        bpy.ops.object.heatskin_skin()
+        checks["a bad bone sharpness is refused"] = False
+    except RuntimeError as exc:
+        checks["a bad bone sharpness is refused"] = "is not NAME=NUMBER" in str(exc)
     bpy.ops.object.mode_set(mode="EDIT")
     armature.data.edit_bones["chest"].use_deform = False
     neck = armature.data.edit_bones.new("neck")
     neck.head, neck.tail = Vector((0, 0, 1.55)) - Vector(RIG_OFFSET), Vector((0, 0, 1.75)) - Vector(RIG_OFFSET)
     neck.parent = armature.data.edit_bones["chest"]
-    bpy.context.scene.heatskin.exclude_bones = "nosuch*"
+    settings.exclude_bones, settings.bone_sharpness = "nosuch*", "thigh.*=6"
     outcome = bpy.ops.object.heatskin_skin()
     checks["rerun finished"] = outcome == {"FINISHED"} and armature.mode == "OBJECT"
     for obj in meshes:
@@ -147,7 +155,44 @@ def check_rerun_in_armature_edit_mode(meshes: list, armature, checks: dict) -> N
         checks[f"{obj.name} still sums to 1"] = all(abs(sum(w.values()) - 1) < 1e-3 for w in weights_of(obj))
     checks["the new bone got weight"] = "neck" in dominant_bones(meshes[0])
     checks["the job's warning shown"] = any(level == "WARNING" and "nosuch*" in text for level, text in last_run())
-    bpy.context.scene.heatskin.exclude_bones = ""
+    settings.exclude_bones = settings.bone_sharpness = ""
+
+
+class RecordingLayout:
+    """Stands in for the sidebar's UILayout, which only a window has: records what the panel draws."""
+
+    def __init__(self) -> None:
+        self.props: list[str] = []
+        self.labels: list[tuple[str, str]] = []
+        self.operators: list[str] = []
+
+    def prop(self, owner, name: str) -> None:
+        self.props.append(name)
+
+    def label(self, text: str, icon: str = "NONE") -> None:
+        self.labels.append((text, icon))
+
+    def operator(self, idname: str, text: str = "") -> SimpleNamespace:
+        self.operators.append(text or idname)
+        return SimpleNamespace()
+
+    def column(self, align: bool = False) -> "RecordingLayout":
+        return self
+
+
+def check_panel_shows_the_last_run(checks: dict) -> None:
+    """After the rerun: its summary and the job's warning in the sidebar, with icons Blender knows."""
+    layout = RecordingLayout()
+    bpy.types.HEATSKIN_PT_panel.draw(SimpleNamespace(layout=layout), bpy.context)
+    icons = {item.identifier for item in bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items}
+    shown = " ".join(text for text, _ in layout.labels)
+    checks["panel shows the warning"] = "unknown bone names ignored: nosuch*" in shown
+    checks["panel shows the summary"] = "Heatskin weighted" in shown
+    checks["panel icons exist"] = all(icon in icons for _, icon in layout.labels)
+    checks["panel offers the bone fields"] = {"exclude_bones", "bone_sharpness", "selected_bones_only"} <= set(
+        layout.props
+    )
+    checks["panel offers skin and parent"] = "Skin and Parent" in layout.operators
 
 
 def check_selected_bones_protected_vertices_and_parenting(meshes: list, armature, checks: dict) -> None:
@@ -189,13 +234,21 @@ def same_matrix(a: Matrix, b: Matrix) -> bool:
 
 
 def check_key_stays_out_of_the_blend(checks: dict) -> None:
+    """The key set in the preferences is not in a saved file, and one that add-on 0.1 saved in
+    the scene is gone once the file is opened and saved again. Opens a file: run it last."""
     preferences().api_key = "hs-test-key-that-must-not-travel"
-    path = Path(tempfile.mkdtemp()) / "shared.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(path))
-    saved = path.read_bytes()
+    folder = Path(tempfile.mkdtemp())
+    bpy.ops.wm.save_as_mainfile(filepath=str(folder / "shared.blend"))
+    saved = (folder / "shared.blend").read_bytes()
     checks["key not saved in the .blend"] = b"hs-test-key-that-must-not-travel" not in saved
     checks["server not saved in the .blend"] = preferences().server.encode() not in saved
     preferences().api_key = ""
+    bpy.context.scene.heatskin["api_key"] = "hs-legacy-key-saved-by-0.1"
+    bpy.ops.wm.save_as_mainfile(filepath=str(folder / "legacy.blend"))
+    checks["a legacy key is in the old file"] = b"hs-legacy-key-saved-by-0.1" in (folder / "legacy.blend").read_bytes()
+    bpy.ops.wm.open_mainfile(filepath=str(folder / "legacy.blend"))
+    bpy.ops.wm.save_as_mainfile(filepath=str(folder / "resaved.blend"))
+    checks["the legacy key leaves it"] = b"hs-legacy-key-saved-by-0.1" not in (folder / "resaved.blend").read_bytes()
 
 
 def check_no_worker(meshes: list, armature, server: str, checks: dict) -> None:
@@ -226,6 +279,7 @@ def main(scenario: str) -> int:
     else:
         check_first_run_in_mesh_edit_mode(meshes, armature, server, checks)
         check_rerun_in_armature_edit_mode(meshes, armature, checks)
+        check_panel_shows_the_last_run(checks)
         check_selected_bones_protected_vertices_and_parenting(meshes, armature, checks)
         check_key_stays_out_of_the_blend(checks)
     print(json.dumps({"checks": checks, "last_run": last_run()}))

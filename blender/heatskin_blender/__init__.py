@@ -18,6 +18,8 @@ import bpy
 from . import exchange, jobflow, transport
 
 POLL_INTERVAL_S = 0.5
+LEGACY_SCENE_KEYS = ("server", "api_key")
+"""Scene settings of add-on 0.1, which kept the server and the API key inside the .blend."""
 PANEL_WRAP_CHARS = 48
 """Characters per line of the last run's summary in the sidebar (labels do not wrap by themselves)."""
 
@@ -278,6 +280,16 @@ class HEATSKIN_PT_panel(bpy.types.Panel):
                 column.label(text=piece, icon=icons[level] if index == 0 else "BLANK1")
 
 
+@bpy.app.handlers.persistent
+def _forget_legacy_connection(_filepath) -> None:
+    """Drop the server and key that add-on 0.1 saved in a file, so they leave it at the next save."""
+    for scene in bpy.data.scenes:
+        stored = scene.get("heatskin")
+        for key in LEGACY_SCENE_KEYS:
+            if stored is not None and key in stored:
+                del stored[key]
+
+
 def _object_menu(self, context):
     self.layout.operator(HEATSKIN_OT_skin.bl_idname)
 
@@ -297,9 +309,11 @@ def register():
     bpy.types.Scene.heatskin = bpy.props.PointerProperty(type=HeatskinSettings)
     bpy.types.VIEW3D_MT_object.append(_object_menu)
     bpy.types.VIEW3D_MT_object_parent.append(_parent_menu)
+    bpy.app.handlers.load_post.append(_forget_legacy_connection)
 
 
 def unregister():
+    bpy.app.handlers.load_post.remove(_forget_legacy_connection)
     bpy.types.VIEW3D_MT_object_parent.remove(_parent_menu)
     bpy.types.VIEW3D_MT_object.remove(_object_menu)
     del bpy.types.Scene.heatskin

@@ -12,6 +12,10 @@ JOB_TIMEOUT_S = 900.0
 NO_WORKER_GRACE_S = 10.0
 """Seconds a job may sit queued while the server reports no live worker before the add-on gives up."""
 
+OTHER_FORMAT_WARNINGS = ("in the SMD",)
+"""Marks of the job's warnings about result formats the add-on never downloads (it reads the
+JSON weights, which carry every influence): shown to a Blender user they only mislead."""
+
 State = Literal["waiting", "succeeded", "failed", "abandoned", "canceled"]
 """waiting: poll again; succeeded: fetch the result; failed: the server failed the job;
 abandoned: the add-on gives up (cancel the job on the server); canceled: the user pressed Esc."""
@@ -96,7 +100,8 @@ def outcome_lines(
     Parameters
     ----------
     report : dict
-        The job's report (`warnings`, `island_vertices`, ...).
+        The job's report (`warnings`, `island_vertices`, ...); warnings about other result
+        formats than the JSON weights are left out.
     weighted_vertices : int
         Vertices that received weights.
     deform_bones : list of str
@@ -114,7 +119,8 @@ def outcome_lines(
         summary.append(f"bones that got no weight: {', '.join(unweighted)}")
     if report.get("island_vertices"):
         summary.append(f"{report['island_vertices']} vertices bound through the air (no heat reached them)")
-    return summary, list(report.get("warnings", []))
+    warnings = [w for w in report.get("warnings", []) if not any(mark in w for mark in OTHER_FORMAT_WARNINGS)]
+    return summary, warnings
 
 
 def parse_bone_patterns(text: str) -> list[str]:
