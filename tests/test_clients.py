@@ -143,7 +143,8 @@ def test_blender_job_watch_follows_a_job_to_its_end():
     jobflow = _addon_module("jobflow")
     watch = jobflow.JobWatch(started_s=0.0, timeout_s=100, no_worker_grace_s=10)
     queued = {"status": "queued", "queue_position": 2, "progress": 0.0}
-    assert watch.observe(queued, 1, 1.0) == jobflow.Poll("waiting", "Heatskin: queued #2 (Esc cancels)")
+    assert watch.observe(queued, 1, 1.0) == jobflow.Poll("waiting", "Heatskin: queued #3 (Esc cancels)")
+    assert jobflow.progress_text({"status": "queued", "queue_position": 0}) == "Heatskin: queued #1 (Esc cancels)"
     running = {"status": "running", "stage": "diffuse", "progress": 0.42}
     assert watch.observe(running, None, 2.0).message == "Heatskin: diffuse 42% (Esc cancels)"
     assert watch.observe({"status": "succeeded"}, None, 3.0).state == "succeeded"

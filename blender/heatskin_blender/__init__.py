@@ -162,7 +162,9 @@ class HEATSKIN_OT_skin(bpy.types.Operator):
             _leave_edit_mode(context, [*self.meshes, self.armature])
             self.bones = exchange.deform_bones(self.armature, settings.selected_bones_only)
             if not self.bones:
-                raise ValueError("no Deform bone to skin to" + (" is selected" if settings.selected_bones_only else ""))
+                raise ValueError(
+                    "no Deform bone is selected" if settings.selected_bones_only else "the armature has no Deform bone"
+                )
             params = settings.params(self.armature)
             ply, self.offsets = exchange.meshes_as_ply(self.meshes)
             self.counts = [len(o.data.vertices) for o in self.meshes]

@@ -86,8 +86,8 @@ class JobWatch:
 
 def progress_text(job: dict[str, Any]) -> str:
     """The status bar's line for a queued or running job."""
-    if job["status"] == "queued" and job.get("queue_position"):
-        return f"Heatskin: queued #{job['queue_position']} (Esc cancels)"
+    if job["status"] == "queued" and job.get("queue_position") is not None:
+        return f"Heatskin: queued #{job['queue_position'] + 1} (Esc cancels)"  # the server counts from 0
     stage = job.get("stage") or job["status"]
     return f"Heatskin: {stage} {round(100 * job.get('progress', 0.0))}% (Esc cancels)"
 
