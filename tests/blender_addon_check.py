@@ -252,9 +252,16 @@ def check_key_stays_out_of_the_blend(checks: dict) -> None:
 
 
 def check_no_worker(meshes: list, armature, server: str, checks: dict) -> None:
-    """Against a server with no worker the job must not wait forever."""
-    preferences().server = server
+    """Against a server with no worker the job must not wait forever; with online access off
+    (as in a script) a server off this machine is refused before anything is sent."""
     select_only([*meshes, armature], armature)
+    preferences().server = "skin.example.com:8000"
+    try:
+        bpy.ops.object.heatskin_skin()
+        checks["remote server refused offline"] = False
+    except RuntimeError as exc:
+        checks["remote server refused offline"] = "Online access is off" in str(exc)
+    preferences().server = server
     try:
         bpy.ops.object.heatskin_skin()
         checks["canceled"] = False

@@ -7,19 +7,29 @@ import urllib.request
 import uuid
 
 TIMEOUT_S = 30
+"""Seconds an upload or a download may take to answer."""
+POLL_TIMEOUT_S = 10
+"""Seconds a status or health look may take: the modal path polls on Blender's interface thread."""
 
 
 class ServerError(Exception):
     """The server said no, or could not be reached; the message is for the user."""
 
 
-def _request(method: str, url: str, api_key: str, body: bytes | None = None, content_type: str | None = None) -> bytes:
+def _request(
+    method: str,
+    url: str,
+    api_key: str,
+    body: bytes | None = None,
+    content_type: str | None = None,
+    timeout_s: float = TIMEOUT_S,
+) -> bytes:
     headers = {"X-API-Key": api_key} if api_key else {}
     if content_type:
         headers["Content-Type"] = content_type
     request = urllib.request.Request(url, data=body, method=method, headers=headers)
     try:
-        with urllib.request.urlopen(request, timeout=TIMEOUT_S) as response:
+        with urllib.request.urlopen(request, timeout=timeout_s) as response:
             return response.read()
     except urllib.error.HTTPError as exc:
         try:
@@ -58,7 +68,7 @@ def is_local(server: str) -> bool:
 
 def live_workers(server: str) -> int:
     """GET /healthz: how many workers the server sees alive."""
-    return int(json.loads(_request("GET", f"{server}/healthz", ""))["workers"])
+    return int(json.loads(_request("GET", f"{server}/healthz", "", timeout_s=POLL_TIMEOUT_S))["workers"])
 
 
 def submit(server: str, api_key: str, files: dict[str, tuple[str, bytes]], params: dict) -> str:
@@ -81,7 +91,7 @@ def submit(server: str, api_key: str, files: dict[str, tuple[str, bytes]], param
 
 
 def status(server: str, api_key: str, job_id: str) -> dict:
-    return json.loads(_request("GET", f"{server}/v1/jobs/{job_id}", api_key))
+    return json.loads(_request("GET", f"{server}/v1/jobs/{job_id}", api_key, timeout_s=POLL_TIMEOUT_S))
 
 
 def result_json(server: str, api_key: str, job_id: str) -> dict:
