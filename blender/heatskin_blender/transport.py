@@ -36,7 +36,7 @@ def _request(
             message = json.loads(exc.read())["error"]["message"]
         except (ValueError, KeyError, TypeError):
             message = exc.reason
-        raise ServerError(f"Heatskin server: {message}") from exc
+        raise ServerError(f"the server answered: {message}") from exc
     except (urllib.error.URLError, OSError) as exc:
         raise ServerError(f"cannot reach the Heatskin server at {url.split('/v1')[0]}: {exc}") from exc
 
