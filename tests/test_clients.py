@@ -172,15 +172,14 @@ def test_blender_job_watch_gives_up_without_a_worker_and_after_its_timeout():
 def test_blender_outcome_lines_name_unweighted_bones_and_air_bound_vertices():
     jobflow = _addon_module("jobflow")
     outside = "bones outside the mesh, bound to its nearest surface: ik.L"
-    smd_only = "influences capped at 3 in the SMD: studiomdl takes at most 3 links per vertex"
-    report = {"warnings": [outside, smd_only], "island_vertices": 7}
+    report = {"warnings": [outside], "island_vertices": 7}
     summary, warnings = jobflow.outcome_lines(report, 120, ["hips", "chest", "ik.L"], {"hips", "chest"})
     assert summary == [
         "Heatskin weighted 120 vertices over 2 bones",
         "bones that got no weight: ik.L",
         "7 vertices bound through the air (no heat reached them)",
     ]
-    assert warnings == [outside]  # the add-on reads the JSON weights, never the SMD
+    assert warnings == [outside]
     assert jobflow.outcome_lines({"warnings": []}, 5, ["hips"], {"hips"}) == (
         ["Heatskin weighted 5 vertices over 1 bones"],
         [],

@@ -227,3 +227,12 @@ def test_more_than_four_influences_write_joints_1_and_stay_valid(shared_models, 
     second = redone.json["meshes"][0]["primitives"][0]["attributes"]
     assert not gltf.read_accessor(redone, second["WEIGHTS_1"]).any()
     assert np.allclose(gltf.read_accessor(redone, second["WEIGHTS_0"]).sum(axis=1), 1, atol=1e-6)
+
+
+def test_the_smd_cap_is_a_warning_only_when_smd_is_asked_for(shared_models):
+    cesium = shared_model(shared_models, "CesiumMan")
+    every = skin_files((cesium.name, cesium.read_bytes()), FAST, formats.output_formats)
+    assert set(every.files) == {"glb", "json", "smd"} and every.fmt == "glb"
+    assert "smd" in every.report["format_notes"] and not any("SMD" in w for w in every.report["warnings"])
+    smd_only = skin_files((cesium.name, cesium.read_bytes()), FAST, "smd")
+    assert any("capped at 3 in the SMD" in w for w in smd_only.report["warnings"])

@@ -51,7 +51,8 @@ def skin_files(
     write it in `fmt` (default: the format it came in), or in each format that `fmt(asset)` names
     (the job asks for every format the asset can take: `formats.output_formats`).
 
-    Writing SMD caps max_influences at 3 (studiomdl's limit), with a warning in the report.
+    Writing SMD caps max_influences at 3 (studiomdl's limit), noted in the report's
+    `format_notes` (and among its warnings when SMD is the first format asked for).
     """
     start = time.perf_counter()
     asset = formats.read_asset(
@@ -70,7 +71,11 @@ def skin_files(
     files = {name: formats.write(asset, result.weights, name) for name in wanted}
     report = result.report
     if "smd" in files and params.max_influences > formats.smd.MAX_LINKS:
-        report["warnings"].append(SMD_CAP_WARNING)
+        # A note on that format, and a warning only when it is the one asked for: a job writes an
+        # SMD beside every GLB, and its cap means nothing to someone who downloads the GLB.
+        report["format_notes"] = {"smd": SMD_CAP_WARNING}
+        if wanted[0] == "smd":
+            report["warnings"].append(SMD_CAP_WARNING)
     report["stages"] = {"load": {"seconds": round(loaded - start, 4)}, **report["stages"]}
     report["stages"]["write"] = {"seconds": round(time.perf_counter() - written, 4)}
     report["engine_seconds"] = round(time.perf_counter() - start, 4)

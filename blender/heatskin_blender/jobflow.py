@@ -12,10 +12,6 @@ JOB_TIMEOUT_S = 900.0
 NO_WORKER_GRACE_S = 10.0
 """Seconds a job may sit queued while the server reports no live worker before the add-on gives up."""
 
-OTHER_FORMAT_WARNINGS = ("in the SMD",)
-"""Marks of the job's warnings about result formats the add-on never downloads (it reads the
-JSON weights, which carry every influence): shown to a Blender user they only mislead."""
-
 State = Literal["waiting", "succeeded", "failed", "abandoned", "canceled"]
 """waiting: poll again; succeeded: fetch the result; failed: the server failed the job;
 abandoned: the add-on gives up (cancel the job on the server); canceled: the user pressed Esc."""
@@ -119,8 +115,7 @@ def outcome_lines(
         summary.append(f"bones that got no weight: {', '.join(unweighted)}")
     if report.get("island_vertices"):
         summary.append(f"{report['island_vertices']} vertices bound through the air (no heat reached them)")
-    warnings = [w for w in report.get("warnings", []) if not any(mark in w for mark in OTHER_FORMAT_WARNINGS)]
-    return summary, warnings
+    return summary, list(report.get("warnings", []))
 
 
 def parse_bone_patterns(text: str) -> list[str]:
