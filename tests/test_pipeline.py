@@ -1,5 +1,6 @@
 """The engine on synthetic hard cases."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from bench.models import densify
 from tests import synthetic
-from worker import pipeline
+from worker import formats, pipeline
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.limits import Limits
 from worker.params import SkinParams
@@ -320,3 +321,35 @@ def test_a_grid_too_big_for_the_memory_limit_is_refused_before_voxelizing():
     asset = synthetic.as_asset([ball], synthetic.skeleton([("root", -1, (0.0, 0.0, 0.0))]))
     with pytest.raises(LimitExceeded, match=r"the voxel grid would need about .* ask for resolution"):
         pipeline.skin(asset, SkinParams(resolution=512), limits=Limits(max_job_memory_mb=256))
+
+
+def _figure_with_tails(tail_of) -> tuple[bytes, bytes]:
+    """The figure as an OBJ plus a JSON skeleton whose deforming joints carry `tail_of(name, head)`."""
+    meshes, skel = synthetic.two_legged_figure()
+    spec = synthetic.skeleton_json(skel)
+    for joint in spec["joints"]:
+        tail = tail_of(joint["name"], np.asarray(joint["head"])) if joint["deform"] else None
+        if tail is not None:
+            joint["tail"] = [float(v) for v in tail]
+    mesh = trimesh.util.concatenate(meshes).export(file_type="obj").encode()
+    return mesh, json.dumps(spec).encode()
+
+
+def _dominant(mesh: bytes, skeleton: bytes) -> tuple[np.ndarray, dict]:
+    asset = formats.read_asset("figure.obj", mesh, ("figure.json", skeleton))
+    result = pipeline.skin(asset, PARAMS)
+    names = np.array(asset.skeleton.names)
+    return names[np.concatenate(_dense(asset, result)).argmax(axis=1)], result.report
+
+
+def test_arbitrary_blender_tails_do_not_change_the_weights_and_meaningful_ones_are_kept():
+    """After Blender's default import, tails are 1 cm stubs pointing up, or 5 m long on the hips."""
+    plain, _ = _dominant(*_figure_with_tails(lambda name, head: None))
+    stubs, report = _dominant(
+        *_figure_with_tails(lambda name, head: head + np.array([0, 0, 5.0] if name == "hips" else [0, 0.01, 0.01]))
+    )
+    assert (stubs == plain).mean() > 0.98
+    assert "hips.tail" in report["ignored_end_sites"] and "foot.L.tail" in report["ignored_end_sites"]
+    up_the_skull = np.array([0, 0, 0.3])
+    kept, report = _dominant(*_figure_with_tails(lambda name, head: head + up_the_skull if name == "head" else None))
+    assert "head.tail" not in report.get("ignored_end_sites", []) and (kept == plain).mean() > 0.98

@@ -25,21 +25,64 @@ tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and po
 artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
 POINT_BONE_VOXELS = 0.5
 """A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
+END_SITE_MIN_VOXELS = 2.0
+"""An end site nearer than this to its bone's head (a 1 cm stub) tells less than aiming the bone as
+a leaf does."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
 
-def bone_segments(skeleton: Skeleton, sources: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def misleading_end_sites(heads: np.ndarray, parents: np.ndarray, deform: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """End sites (children that take no weight and have none) that would mislead their bone.
+
+    An end site, such as a Blender bone's tail, ends its bone when it means something: the bone
+    has no other child to run to, the segment to it lies mostly inside the body, and it is at least
+    END_SITE_MIN_VOXELS long. After Blender's default glTF or FBX import tails are arbitrary (1 cm
+    stubs pointing up, a 5 m tail on the hips); those are ignored, and the bone runs to its other
+    children or is aimed as a leaf.
+
+    Parameters
+    ----------
+    heads : (J, 3) float64, voxel units
+    parents : (J,) int64
+    deform : (J,) bool
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    (J,) bool
+    """
+    has_children = np.isin(np.arange(len(parents)), parents)
+    misleading = np.zeros(len(parents), dtype=bool)
+    for site in np.flatnonzero(~deform & ~has_children & (parents >= 0)):
+        bone = parents[site]
+        others = np.flatnonzero((parents == bone) & (np.arange(len(parents)) != site))
+        if np.any(deform[others] | has_children[others]):
+            misleading[site] = True
+            continue
+        head, tail = heads[bone], heads[site]
+        length = float(np.linalg.norm(tail - head))
+        steps = np.linspace(0, 1, max(2, int(np.ceil(length * SAMPLES_PER_VOXEL)) + 1))
+        inside = _in_solid(head + steps[:, None] * (tail - head), solid).mean() >= 0.5
+        misleading[site] = not (inside and length >= END_SITE_MIN_VOXELS)
+    return misleading
+
+
+def bone_segments(
+    skeleton: Skeleton, sources: np.ndarray, ignored: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """The filaments of the heat-source joints: each joint to each of its children.
 
-    Children that take no weight (end sites) still end a segment. A joint with no children
-    gets a short segment continuing its parent's direction.
+    Children that take no weight (end sites) still end a segment, unless `ignored`. A joint with
+    no children gets a short segment continuing its parent's direction.
 
     Parameters
     ----------
     skeleton : Skeleton
     sources : (J,) bool
         Joints that emit heat.
+    ignored : (J,) bool or None
+        Children that end no segment (misleading end sites).
 
     Returns
     -------
@@ -47,9 +90,10 @@ def bone_segments(skeleton: Skeleton, sources: np.ndarray) -> tuple[np.ndarray, 
     owner : (S,) int64, the joint each segment belongs to
     """
     heads, parents = skeleton.heads, skeleton.parents
+    ignored = np.zeros(len(parents), dtype=bool) if ignored is None else ignored
     segments, owner = [], []
     for joint in np.flatnonzero(sources):
-        children = np.flatnonzero(parents == joint)
+        children = np.flatnonzero((parents == joint) & ~ignored)
         if len(children):
             tails = heads[children]
         elif parents[joint] >= 0:

@@ -170,9 +170,12 @@ def skin(
     )
 
     with stages.run("filaments"):
-        ground = filaments.ground_controls(grid.to_voxel(skeleton.heads), skeleton.parents, solid) & sources
+        heads = grid.to_voxel(skeleton.heads)
+        misleading = filaments.misleading_end_sites(heads, skeleton.parents, skeleton.deform, solid)
+        parents = np.where(misleading, -1, skeleton.parents)  # the tree as the segments see it
+        ground = filaments.ground_controls(heads, skeleton.parents, solid) & sources
         if ground.any():
-            segments, owner = filaments.bone_segments(skeleton, sources)
+            segments, owner = filaments.bone_segments(skeleton, sources, misleading)
             in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
             ground &= ~filaments.needed_controls(in_voxels, owner, ground, solid)
         if ground.any() and (sources & ~ground).any():  # a skeleton wholly off the mesh keeps every bone
@@ -181,12 +184,14 @@ def skin(
                 "ground and control bones take no weight, since they and every bone above them lie outside the mesh: "
                 + ", ".join(skeleton.names[j] for j in np.flatnonzero(ground))
             )
-        segments, owner = filaments.bone_segments(skeleton, sources)
+        segments, owner = filaments.bone_segments(skeleton, sources, misleading)
         in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
-        aim, reach_lengths = filaments.segments_to_aim(in_voxels, owner, skeleton.parents)
+        aim, reach_lengths = filaments.segments_to_aim(in_voxels, owner, parents)
         in_voxels = filaments.aim_leaves(in_voxels, aim, solid, reach_lengths)
         seeds, attached = filaments.seed_voxels(in_voxels, owner, solid)
     report["seed_voxels"] = int((seeds >= 0).sum())
+    if misleading.any():
+        report["ignored_end_sites"] = [skeleton.names[j] for j in np.flatnonzero(misleading)]
     if len(attached):
         report["warnings"].append(
             "bones outside the mesh, bound to its nearest surface: "
