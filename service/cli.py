@@ -4,6 +4,7 @@ import argparse
 import json
 import os
 import sys
+import typing
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -48,15 +49,23 @@ def _resources(path: Path) -> dict[str, bytes]:
 
 
 def _params(args: argparse.Namespace) -> SkinParams:
-    fields = {
-        "resolution": args.resolution,
-        "sharpness": args.sharpness,
-        "max_influences": args.max_influences,
-        "min_weight": args.min_weight,
-        "skeleton_root": args.skeleton_root,
-        "exclude_bones": [b for b in (args.exclude_bones or "").split(",") if b],
-    }
-    return SkinParams(**{k: v for k, v in fields.items() if v not in (None, [])})
+    """SkinParams from the flags `_add_param_flags` made; unset flags keep the model's defaults."""
+    given = {}
+    for name, field in SkinParams.model_fields.items():
+        text = getattr(args, name, None)
+        if text is None:
+            continue
+        items = [item.strip() for item in text.split(",") if item.strip()]
+        if typing.get_origin(field.annotation) is list:
+            given[name] = items
+        elif typing.get_origin(field.annotation) is dict:
+            pairs = [item.partition("=") for item in items]
+            if any(not sep for _, sep, _ in pairs):
+                raise HeatskinError(f"--{name.replace('_', '-')} takes NAME=VALUE pairs, comma-separated; got {text!r}")
+            given[name] = {key.strip(): value.strip() for key, _, value in pairs}
+        else:
+            given[name] = text
+    return SkinParams(**given)
 
 
 def cmd_skin(args: argparse.Namespace) -> int:
@@ -185,13 +194,19 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 
 def _add_param_flags(parser: argparse.ArgumentParser) -> None:
-    fields = SkinParams.model_fields
-    parser.add_argument("--resolution", type=int, help=fields["resolution"].description)
-    parser.add_argument("--sharpness", type=float, help=fields["sharpness"].description)
-    parser.add_argument("--max-influences", type=int, help=fields["max_influences"].description)
-    parser.add_argument("--min-weight", type=float, help=fields["min_weight"].description)
-    parser.add_argument("--exclude-bones", help="comma-separated: " + (fields["exclude_bones"].description or ""))
-    parser.add_argument("--skeleton-root", help=fields["skeleton_root"].description)
+    """A flag for every SkinParams field, so the CLI offers exactly what the API takes."""
+    for name, field in SkinParams.model_fields.items():
+        origin = typing.get_origin(field.annotation)
+        options: dict[str, typing.Any] = {
+            "help": f"{field.description} (default: {field.get_default(call_default_factory=True)!r})"
+        }
+        if origin is typing.Literal:
+            options["choices"] = typing.get_args(field.annotation)
+        elif origin is list:
+            options |= {"metavar": "NAME,...", "help": "comma-separated; " + options["help"]}
+        elif origin is dict:
+            options |= {"metavar": "NAME=VALUE,...", "help": "comma-separated; " + options["help"]}
+        parser.add_argument(f"--{name.replace('_', '-')}", **options)
 
 
 def _resume_kind(client: "Client", given_id: str) -> str:

@@ -61,3 +61,20 @@ def test_mesh_without_skeleton_says_so(tmp_path):
     mesh.write_text(synthetic.capsule((0, 0, 0), (0, 0, 1), 0.2).export(file_type="obj"))
     run = _run("skin", str(mesh), "-o", str(tmp_path / "x.glb"))
     assert run.returncode == 2 and "no skeleton" in run.stderr
+
+
+def test_every_skin_parameter_is_a_flag_of_skin_and_submit():
+    from service.cli import _params, build_parser
+    from worker.params import SkinParams
+
+    parser = build_parser()
+    flags = ["--bone-sharpness", "*Finger*=8, head=2", "--exclude-bones", "ik.L,ik.R", "--rigid-parts", "off"]
+    flags += ["--tolerance", "0.01", "--resolution", "64"]
+    for command in ("skin", "submit"):
+        args = parser.parse_args([command, "x.glb", *flags])
+        params = _params(args)
+        assert params.bone_sharpness == {"*Finger*": 8.0, "head": 2.0} and params.exclude_bones == ["ik.L", "ik.R"]
+        assert (params.rigid_parts, params.tolerance, params.resolution) == ("off", 0.01, 64)
+        assert _params(parser.parse_args([command, "x.glb"])) == SkinParams()
+    bad = _run("skin", "x.glb", "--bone-sharpness", "head:2")
+    assert bad.returncode == 2 and "NAME=VALUE" in bad.stderr
