@@ -12,6 +12,7 @@ WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY worker ./worker
 COPY service ./service
+COPY heatskin ./heatskin
 COPY --from=web /web/node_modules/three ./node_modules/three
 RUN pip install --no-cache-dir . \
     && useradd --create-home --uid 10001 heatskin \

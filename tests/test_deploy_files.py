@@ -1,7 +1,11 @@
 """Docker is not available here: keep the Dockerfile and compose file consistent with the code."""
 
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
+import pytest
 import yaml
 
 from service.cli import build_parser
@@ -36,5 +40,39 @@ def test_dockerfile_runs_as_non_root_with_a_healthcheck():
     assert "FROM python:3.11-slim" in text and "USER heatskin" in text and "HEALTHCHECK" in text and "/healthz" in text
     command = text.split("CMD [", 2)[-1].split("]")[0]
     _command_parses([part.strip().strip('"') for part in command.split(",")])
-    for copied in ("COPY worker ./worker", "COPY service ./service", "COPY pyproject.toml"):
+    for copied in ("COPY worker ./worker", "COPY service ./service", "COPY heatskin ./heatskin", "COPY pyproject.toml"):
         assert copied in text
+
+
+@pytest.mark.timeout(900)
+def test_the_images_files_install_and_run_every_command(tmp_path, shared_models):
+    """What the Dockerfile copies from the build context, installed as it does into a fresh venv."""
+    context = tmp_path / "app"
+    context.mkdir()
+    for line in (ROOT / "Dockerfile").read_text().splitlines():
+        parts = line.split()
+        if parts[:1] == ["COPY"] and not parts[1].startswith("--from"):
+            for source in parts[1:-1]:
+                copy = shutil.copytree if (ROOT / source).is_dir() else shutil.copy
+                copy(ROOT / source, context / source)
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    install = subprocess.run(
+        [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", str(context)], capture_output=True, text=True
+    )
+    assert install.returncode == 0, install.stderr[-2000:]
+    heatskin = str(venv / "bin" / "heatskin")
+    commands = build_parser()._subparsers._group_actions[0].choices
+    for command in commands:
+        run = subprocess.run([heatskin, command, "--help"], capture_output=True, text=True, cwd=tmp_path)
+        assert run.returncode == 0, (command, run.stderr)
+    client = subprocess.run([str(venv / "bin" / "python"), "-c", "import heatskin.client"], cwd=tmp_path)
+    assert client.returncode == 0
+    model = next(p for p in shared_models if p.stem == "SimpleSkin")
+    job = subprocess.run(
+        [heatskin, "skin", str(model), "-o", str(tmp_path / "out.glb"), "--resolution", "32", "-q"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
+    assert job.returncode == 0 and (tmp_path / "out.glb").stat().st_size > 0, job.stderr
