@@ -20,6 +20,8 @@ from pathlib import Path
 import httpx
 
 from bench.models import model_paths
+from worker.local import skin_files
+from worker.params import SkinParams
 
 PORT = 18999
 BASE = f"http://127.0.0.1:{PORT}"
@@ -32,6 +34,49 @@ def _wait(client: httpx.Client, job_id: str) -> dict:
         if body["status"] in ("succeeded", "failed", "canceled"):
             return body
         time.sleep(0.05)
+
+
+STUDIO_MODEL = "platformer_game-Character_Gun"
+"""The issue's studio case: a 3.5k-vertex, 29-joint character (the zoo's)."""
+STUDIO_JOBS = 24
+
+
+def _studio(client: httpx.Client) -> dict:
+    """24 jobs of one character at resolution 128, and one job's time from upload to download
+    against the engine's own in-process time for the same file, split by where it goes."""
+    path = next(p for p in model_paths("zoo") if p.stem == STUDIO_MODEL)
+    data = path.read_bytes()
+    engine = statistics.median(skin_files((path.name, data), SkinParams()).report["engine_seconds"] for _ in range(3))
+    start = time.perf_counter()
+    answer = client.post("/v1/jobs", files={"mesh": (path.name, data)}, data={"params": '{"min_weight": 0.0101}'})
+    final = _wait(client, answer.json()["id"])
+    client.get(f"/v1/jobs/{final['id']}/result")
+    single = time.perf_counter() - start
+    split = {
+        "queued_s": final["started_at"] - final["created_at"],
+        "in_worker_s": final["finished_at"] - final["started_at"],
+        "engine_in_worker_s": final["report"]["engine_seconds"],
+    }
+    start = time.perf_counter()
+    ids = [
+        client.post(
+            "/v1/jobs", files={"mesh": (path.name, data)}, data={"params": json.dumps({"min_weight": 0.02 + i * 1e-4})}
+        ).json()["id"]
+        for i in range(STUDIO_JOBS)
+    ]
+    for job_id in ids:
+        _wait(client, job_id)
+    elapsed = time.perf_counter() - start
+    return {
+        "model": path.stem,
+        "engine_in_process_s": engine,
+        "upload_to_download_s": single,
+        "ratio_to_engine": single / engine,
+        "split": split,
+        "jobs": STUDIO_JOBS,
+        "seconds": elapsed,
+        "jobs_per_minute": 60 * STUDIO_JOBS / elapsed,
+    }
 
 
 def main() -> None:
@@ -77,6 +122,7 @@ def main() -> None:
                     final = _wait(client, job["id"])
                     latency[path.stem] = {"seconds": time.perf_counter() - start, "status": final["status"]}
                 results["end_to_end_s"] = latency
+                results["studio"] = _studio(client)
                 start = time.perf_counter()
                 batch = [
                     client.post(
@@ -104,6 +150,13 @@ def main() -> None:
     )
     for stem, row in results["end_to_end_s"].items():
         print(f"end to end {stem:<16} {row['seconds']:6.2f} s  {row['status']}")
+    studio = results["studio"]
+    print(
+        f"studio: {studio['jobs']} jobs of {studio['model']} at resolution 128 in {studio['seconds']:.1f} s = "
+        f"{studio['jobs_per_minute']:.0f} jobs/min; one job upload to download {studio['upload_to_download_s']:.2f} s "
+        f"= {studio['ratio_to_engine']:.2f}x the engine in process ({studio['engine_in_process_s']:.2f} s): "
+        + ", ".join(f"{k} {v:.3f}" for k, v in studio["split"].items())
+    )
     rate = results["jobs_per_minute_2_workers"]
     print(f"throughput: {rate['jobs']} jobs (resolution 96) in {rate['seconds']:.1f} s = {rate['rate']:.1f} jobs/min")
     Path("bench/results").mkdir(parents=True, exist_ok=True)
