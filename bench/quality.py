@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bench import checks
 from bench.models import MODEL_SETS, artist_weights, densify, model_paths, scored_vertices
 from worker import filaments, pipeline, weights
 from worker.asset import Asset
@@ -158,8 +159,9 @@ def compare(asset: Asset, ours: list[np.ndarray], truth: list[np.ndarray], poses
 def evaluate(path: Path, params: SkinParams) -> dict:
     asset = gltf.read(path.read_bytes())
     truth = artist_weights(asset)
-    skinned = pipeline.skin(asset, params)
+    skinned = pipeline.skin(asset, params, keep_volume=True)
     ours = [densify(pw, len(asset.skeleton)) for pw in skinned.weights]
+    vertices, dense = np.concatenate([p.vertices for p in asset.parts]), np.concatenate(ours)
     rng = np.random.default_rng(SEED)
     poses = {"random": random_poses(asset, rng), "anim": animation_poses(asset)}
     references = {name: compare(asset, w, truth, poses) for name, w in artist_references(truth).items()}
@@ -170,6 +172,11 @@ def evaluate(path: Path, params: SkinParams) -> dict:
         "references": references,
         "seconds": sum(s["seconds"] for s in skinned.report["stages"].values()),
         "island_vertices": skinned.report["island_vertices"],
+        "torn_seam_vertices": checks.torn_seam_vertices(vertices, dense),
+        "bled_vertices": checks.bled_vertices(skinned.volume, vertices, dense),
+        "strongest_is_nearest_through_solid": checks.strongest_is_nearest_through_solid(
+            skinned.volume, vertices, dense
+        ),
     }
 
 
@@ -177,7 +184,7 @@ def _print_table(rows: list[dict]) -> None:
     """One line per model; sets each row's random_ratio_to_nearest_bone."""
     print(
         f"{'model':<40}{'prec':>6}{'rec':>6}{'L1':>6}{'dom%':>6}{'rand%':>7}{'max%':>7}{'anim%':>7}"
-        f"{'NB rand%':>9}{'NB anim%':>9}{'ratio':>7}"
+        f"{'NB rand%':>9}{'NB anim%':>9}{'ratio':>7}{'torn':>6}{'bled':>6}{'geo%':>6}"
     )
     for r in rows:
         h, nb = r["heatskin"], r["nearest_bone"]
@@ -187,6 +194,7 @@ def _print_table(rows: list[dict]) -> None:
             f"{r['model']:<40}{h['precision']:6.2f}{h['recall']:6.2f}{h['l1']:6.2f}{100 * h['dominant_agreement']:6.1f}"
             f"{h['random_mean_pct']:7.2f}{h['random_max_pct']:7.1f}{h.get('anim_mean_pct', float('nan')):7.2f}"
             f"{nb['random_mean_pct']:9.2f}{nb.get('anim_mean_pct', float('nan')):9.2f}{ratio:7.2f}"
+            f"{r['torn_seam_vertices']:6d}{r['bled_vertices']:6d}{100 * r['strongest_is_nearest_through_solid']:6.1f}"
         )
 
 

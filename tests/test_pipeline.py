@@ -8,8 +8,10 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
+from bench import checks
 from bench.models import densify
 from tests import synthetic
+from tests.conftest import shared_model
 from worker import formats, pipeline
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.limits import Limits
@@ -353,3 +355,17 @@ def test_arbitrary_blender_tails_do_not_change_the_weights_and_meaningful_ones_a
     up_the_skull = np.array([0, 0, 0.3])
     kept, report = _dominant(*_figure_with_tails(lambda name, head: head + up_the_skull if name == "head" else None))
     assert "head.tail" not in report.get("ignored_end_sites", []) and (kept == plain).mean() > 0.98
+
+
+def test_seams_hold_and_no_heat_crosses_a_gap(shared_models):
+    """Checks that need no artist: split vertices get one weight, and no bone reaches across air."""
+    asset = formats.read_asset("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())
+    meshes, skel = synthetic.two_legged_figure()
+    apart = synthetic.capsule((1.5, 0, 0.5), (1.5, 0, 1.0), 0.1)  # a piece no filament reaches
+    for case in (asset, synthetic.as_asset([*meshes, apart], skel)):
+        result = pipeline.skin(case, PARAMS, keep_volume=True)
+        vertices = np.concatenate([p.vertices for p in case.parts])
+        weights = np.concatenate(_dense(case, result))
+        assert checks.torn_seam_vertices(vertices, weights) == 0
+        assert checks.bled_vertices(result.volume, vertices, weights) == 0
+        assert checks.strongest_is_nearest_through_solid(result.volume, vertices, weights) > 0.8

@@ -34,12 +34,29 @@ STAGES = ("voxelize", "filaments", "diffuse", "weights")
 _STAGE_SHARE = {"voxelize": 0.1, "filaments": 0.05, "diffuse": 0.75, "weights": 0.1}
 
 
+@dataclass(frozen=True)
+class Volume:
+    """The voxel body a skinning worked in, kept when asked, for checks and pictures.
+
+    Attributes
+    ----------
+    grid : voxelize.Grid
+    solid : (X, Y, Z) bool
+    seeds : (X, Y, Z) int32, the bone of each filament voxel, -1 elsewhere
+    """
+
+    grid: voxelize.Grid
+    solid: np.ndarray
+    seeds: np.ndarray
+
+
 @dataclass
 class SkinResult:
-    """Weights per mesh part, in the asset's part order, plus the report."""
+    """Weights per mesh part, in the asset's part order, plus the report (and the volume, when kept)."""
 
     weights: list[PartWeights]
     report: dict[str, Any] = field(default_factory=dict)
+    volume: Volume | None = None
 
 
 def _no_progress(stage: str, fraction: float) -> None:
@@ -116,7 +133,11 @@ def check_memory(needed_mib: float, what: str, resolution: int, exponent: float,
 
 
 def skin(
-    asset: Asset, params: SkinParams, progress: Progress | None = None, limits: Limits | None = None
+    asset: Asset,
+    params: SkinParams,
+    progress: Progress | None = None,
+    limits: Limits | None = None,
+    keep_volume: bool = False,
 ) -> SkinResult:
     """Compute skin weights for every part of `asset`, within `limits`.
 
@@ -239,4 +260,4 @@ def skin(
     report["vertices"] = len(vertices)
     report["triangles"] = len(faces)
     report["joints"] = len(skeleton)
-    return SkinResult(results, report)
+    return SkinResult(results, report, Volume(grid, solid, seeds) if keep_volume else None)
