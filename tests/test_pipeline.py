@@ -159,6 +159,24 @@ def test_ground_root_and_ik_target_take_no_weight():
     assert (dense.argmax(axis=1) == rig.names.index("hips")).any()
 
 
+def test_an_ik_foot_under_the_root_that_runs_along_the_foot_keeps_its_weight():
+    """An animal's IK feet hang from the root on the floor and carry the feet in the artists' weights."""
+    meshes, skel = synthetic.two_legged_figure()
+    x = meshes[2].vertices[:, 0].mean()
+    foot = trimesh.creation.box(extents=(0.2, 0.4, 0.1)).subdivide_to_size(0.04)
+    foot.apply_translation((x, -0.15, 0.05))
+    rig = _with_ground_root_and_ik_target(skel)
+    joints = [(n, int(p), tuple(h)) for n, p, h in zip(rig.names, rig.parents, rig.heads, strict=True)]
+    joints += [("foot_ik.L", 0, (x, 0.2, 0.02)), ("foot_ik.L_end", len(joints), (x, -0.3, 0.03))]
+    rig = synthetic.skeleton(joints, [*rig.deform, True, False])
+    asset = synthetic.as_asset([*meshes, foot], rig)
+    result = pipeline.skin(asset, PARAMS)
+    foot_weights = _dense(asset, result)[-1]
+    toes = foot.vertices[:, 1] < -0.2
+    assert (foot_weights[toes].argmax(axis=1) == rig.names.index("foot_ik.L")).mean() > 0.8
+    assert any("root, ik_foot.L" in w for w in result.report["warnings"])
+
+
 def test_a_root_just_below_the_body_that_carries_it_is_no_ground_bone():
     """A tank's root sits just below its hull: dropping it gave the whole hull to the turret."""
     hull = trimesh.creation.box(extents=(2.0, 1.0, 0.4)).subdivide_to_size(0.1)

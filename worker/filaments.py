@@ -14,6 +14,10 @@ ATTACH_SLACK_VOXELS = 1.0
 LEAF_REACH = 4.0
 """How far beyond its head a leaf looks for its body part, in multiples of its parent's length
 (a head bone is often a fifth of the head's height)."""
+ALONG_INSIDE_SHARE = 0.1
+ALONG_GAP_SHARE = 0.02
+"""A ground or control leaf runs along the body when this share of it lies inside the solid and it
+keeps on average within this share of the grid's longest side from it (see _runs_along_the_body)."""
 NEEDED_SAMPLES = 20_000
 """Solid voxels sampled to tell whether a ground or control bone covers part of the body."""
 NEEDED_RATIO = 2.0
@@ -138,21 +142,26 @@ def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -
     return ground
 
 
-def needed_controls(segments: np.ndarray, owner: np.ndarray, candidates: np.ndarray, solid: np.ndarray) -> np.ndarray:
+def needed_controls(
+    segments: np.ndarray, owner: np.ndarray, candidates: np.ndarray, leaves: np.ndarray, solid: np.ndarray
+) -> np.ndarray:
     """Ground or control candidates that part of the body needs: dropping them would leave it far from
-    every other bone.
+    every other bone, or they run along the body as a deforming bone does.
 
     A tank's root sits just below its hull and its track bones on the floor, and they carry the hull
-    and the tracks; a game rig's root between the feet and the pole targets in front of the knees
-    carry nothing the legs do not cover. A candidate is needed when some share of the solid
-    (NEEDED_SHARE) is more than NEEDED_RATIO times nearer to it than to any bone that stays, and at
-    least NEEDED_GAP_VOXELS from those.
+    and the tracks; an animal's IK feet hang from the root under its feet and carry them. A game
+    rig's root between the feet and the pole targets in front of the knees carry nothing the legs
+    do not cover. A candidate is needed when some share of the solid (NEEDED_SHARE) is more than
+    NEEDED_RATIO times nearer to it than to any bone that stays, and at least NEEDED_GAP_VOXELS
+    from those; or when it is a leaf (no child that takes weight) whose segments run along the
+    body (`_runs_along_the_body`).
 
     Parameters
     ----------
     segments : (S, 2, 3) float64, voxel units, of every candidate and every other heat source
     owner : (S,) int64
     candidates : (J,) bool
+    leaves : (J,) bool, joints with no child that takes weight
     solid : (X, Y, Z) bool
 
     Returns
@@ -160,6 +169,8 @@ def needed_controls(segments: np.ndarray, owner: np.ndarray, candidates: np.ndar
     (J,) bool, the candidates to keep as heat sources
     """
     needed = np.zeros(len(candidates), dtype=bool)
+    for joint in np.flatnonzero(candidates & leaves):
+        needed[joint] = _runs_along_the_body(segments[owner == joint], solid)
     stays = ~candidates[owner]
     if not stays.any() or not candidates[owner].any():
         return needed
@@ -173,8 +184,35 @@ def needed_controls(segments: np.ndarray, owner: np.ndarray, candidates: np.ndar
         mine = owner == joint
         near = _distance_to_segments(points[:, None], segments[mine, 0], segments[mine, 1]).min(axis=1)
         alone = (kept > NEEDED_RATIO * near) & (kept > NEEDED_GAP_VOXELS)
-        needed[joint] = alone.mean() > NEEDED_SHARE
+        needed[joint] |= alone.mean() > NEEDED_SHARE
     return needed
+
+
+def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray) -> bool:
+    """Whether (K, 2, 3) segments (voxel units) lie partly inside the solid (ALONG_INSIDE_SHARE of
+    their length or more) and on average within ALONG_GAP_SHARE of the grid's size from it.
+
+    Measured at resolution 128: the rat's feet, the spider's feet and the tank's tracks, which the
+    artists weighted, run 0.02 to 2.2 voxels from the body with 16% to 98% inside; the roots and
+    pole targets they left unweighted, 3.1 voxels or more with 0% to 26% inside, and the Adventurer's
+    root, nearest at 3.1 voxels, 2% inside.
+    """
+    if not len(segments):
+        return False
+    steps = np.linspace(0, 1, 33)[:, None, None]
+    points = (segments[None, :, 0] + steps * (segments[None, :, 1] - segments[None, :, 0])).reshape(-1, 3)
+    reach = ALONG_GAP_SHARE * max(solid.shape)
+    lo = np.clip(np.floor(points.min(axis=0) - 2 * reach).astype(np.int64), 0, None)
+    hi = np.minimum(np.ceil(points.max(axis=0) + 2 * reach).astype(np.int64) + 1, solid.shape)
+    if np.any(hi <= lo):
+        return False
+    box = solid[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
+    if not box.any():
+        return False
+    gap = ndimage.distance_transform_edt(~box)
+    cells = np.clip(np.floor(points).astype(np.int64) - lo, 0, np.array(box.shape) - 1)
+    distance = gap[cells[:, 0], cells[:, 1], cells[:, 2]]
+    return bool(_in_solid(points, solid).mean() >= ALONG_INSIDE_SHARE and distance.mean() <= reach)
 
 
 def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -198,7 +198,8 @@ def skin(
         if ground.any():
             segments, owner = filaments.bone_segments(skeleton, sources, misleading)
             in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
-            ground &= ~filaments.needed_controls(in_voxels, owner, ground, solid)
+            leaves = ~np.isin(np.arange(len(skeleton)), parents[skeleton.deform])
+            ground &= ~filaments.needed_controls(in_voxels, owner, ground, leaves, solid)
         if ground.any() and (sources & ~ground).any():  # a skeleton wholly off the mesh keeps every bone
             sources = sources & ~ground
             report["warnings"].append(
