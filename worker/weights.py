@@ -167,15 +167,17 @@ def rigid_bones(dominant: np.ndarray, pieces: np.ndarray, agreement: float) -> n
     (V,) int64
     """
     heated = dominant >= 0
-    n_bones = int(dominant.max(initial=-1)) + 1
     if not heated.any():
         return np.full(len(dominant), -1, dtype=np.int64)
+    # Sparse: a triangle soup can have millions of pieces, and a rig a thousand bones.
     votes = sp.csr_matrix(
-        (np.ones(heated.sum()), (pieces[heated], dominant[heated])), shape=(int(pieces.max()) + 1, n_bones)
-    ).toarray()
-    size = np.bincount(pieces, minlength=len(votes))
-    choice = votes.argmax(axis=1)
-    rigid = votes.max(axis=1) >= agreement * size
+        (np.ones(heated.sum()), (pieces[heated], dominant[heated])),
+        shape=(int(pieces.max()) + 1, int(dominant.max()) + 1),
+    )
+    votes.sum_duplicates()
+    size = np.bincount(pieces, minlength=votes.shape[0])
+    choice = np.asarray(votes.argmax(axis=1)).ravel()
+    rigid = votes.max(axis=1).toarray().ravel() >= agreement * size
     return np.where(rigid[pieces], choice[pieces], -1)
 
 
