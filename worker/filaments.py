@@ -169,8 +169,10 @@ def needed_controls(
     (J,) bool, the candidates to keep as heat sources
     """
     needed = np.zeros(len(candidates), dtype=bool)
-    for joint in np.flatnonzero(candidates & leaves):
-        needed[joint] = _runs_along_the_body(segments[owner == joint], solid)
+    if (candidates & leaves).any():
+        gap = ndimage.distance_transform_edt(~solid)  # once for every leaf: 8 bytes per cell
+        for joint in np.flatnonzero(candidates & leaves):
+            needed[joint] = _runs_along_the_body(clip_to_grid(segments[owner == joint], solid.shape), solid, gap)
     stays = ~candidates[owner]
     if not stays.any() or not candidates[owner].any():
         return needed
@@ -188,31 +190,22 @@ def needed_controls(
     return needed
 
 
-def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray) -> bool:
-    """Whether (K, 2, 3) segments (voxel units) lie partly inside the solid (ALONG_INSIDE_SHARE of
-    their length or more) and on average within ALONG_GAP_SHARE of the grid's size from it.
+def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray, gap: np.ndarray) -> bool:
+    """Whether (K, 2, 3) segments (voxel units, inside the grid) lie partly inside the solid
+    (ALONG_INSIDE_SHARE of their length or more) and on average within ALONG_GAP_SHARE of the grid's
+    size from it; `gap` is each cell's distance to the solid.
 
     Measured at resolution 128: the rat's feet, the spider's feet and the tank's tracks, which the
     artists weighted, run 0.02 to 2.2 voxels from the body with 16% to 98% inside; the roots and
     pole targets they left unweighted, 3.1 voxels or more with 0% to 26% inside, and the Adventurer's
     root, nearest at 3.1 voxels, 2% inside.
     """
-    if not len(segments):
-        return False
     steps = np.linspace(0, 1, 33)[:, None, None]
     points = (segments[None, :, 0] + steps * (segments[None, :, 1] - segments[None, :, 0])).reshape(-1, 3)
-    reach = ALONG_GAP_SHARE * max(solid.shape)
-    lo = np.clip(np.floor(points.min(axis=0) - 2 * reach).astype(np.int64), 0, None)
-    hi = np.minimum(np.ceil(points.max(axis=0) + 2 * reach).astype(np.int64) + 1, solid.shape)
-    if np.any(hi <= lo):
-        return False
-    box = solid[lo[0] : hi[0], lo[1] : hi[1], lo[2] : hi[2]]
-    if not box.any():
-        return False
-    gap = ndimage.distance_transform_edt(~box)
-    cells = np.clip(np.floor(points).astype(np.int64) - lo, 0, np.array(box.shape) - 1)
+    cells = np.clip(np.floor(points).astype(np.int64), 0, np.array(solid.shape) - 1)
     distance = gap[cells[:, 0], cells[:, 1], cells[:, 2]]
-    return bool(_in_solid(points, solid).mean() >= ALONG_INSIDE_SHARE and distance.mean() <= reach)
+    inside = _in_solid(points, solid).mean()
+    return bool(inside >= ALONG_INSIDE_SHARE and distance.mean() <= ALONG_GAP_SHARE * max(solid.shape))
 
 
 def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
