@@ -222,13 +222,13 @@ def test_a_ten_thousand_joint_chain_reads_in_linear_time():
 def test_a_joint_far_off_the_mesh_costs_no_memory_to_rasterize():
     """A 250-byte skeleton with a joint at 1e7 made the filament stage allocate 3.4 GB."""
     meshes, skel = synthetic.two_legged_figure()
-    bind = np.concatenate([skel.bind, skel.bind[-1:]])
-    bind[-1, :3, 3] = [0, 1e7, 0]
-    far = Skeleton(
-        names=(*skel.names, "far"),
-        parents=np.append(skel.parents, 0),
+    bind = np.concatenate([skel.bind, skel.bind[-2:]])
+    bind[-2:, :3, 3] = [[0, 1e7, 0], [1e7, 0, 0]]
+    far = Skeleton(  # a bone out there, and an end site (a tail) out there
+        names=(*skel.names, "far", "foot.L.tail"),
+        parents=np.append(skel.parents, [0, skel.names.index("foot.L")]),
         bind=bind,
-        deform=np.append(skel.deform, True),
+        deform=np.append(skel.deform, [True, False]),
     )
     result = pipeline.skin(synthetic.as_asset(meshes, far), SkinParams(resolution=48))
     assert result.report["stages"]["filaments"]["peak_mib"] < 1000

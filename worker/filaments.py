@@ -29,6 +29,8 @@ tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and po
 artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
 POINT_BONE_VOXELS = 0.5
 """A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
+END_SITE_SAMPLES = 64
+"""Points along an end site's segment that tell whether it lies inside the body."""
 END_SITE_MIN_VOXELS = 2.0
 """An end site nearer than this to its bone's head (a 1 cm stub) tells less than aiming the bone as
 a leaf does."""
@@ -66,8 +68,8 @@ def misleading_end_sites(heads: np.ndarray, parents: np.ndarray, deform: np.ndar
             continue
         head, tail = heads[bone], heads[site]
         length = float(np.linalg.norm(tail - head))
-        steps = np.linspace(0, 1, max(2, int(np.ceil(length * SAMPLES_PER_VOXEL)) + 1))
-        inside = _in_solid(head + steps[:, None] * (tail - head), solid).mean() >= 0.5
+        steps = np.linspace(0, 1, END_SITE_SAMPLES)[:, None]  # as many for a stub as for a tail at 1e7
+        inside = _in_solid(head + steps * (tail - head), solid).mean() >= 0.5
         misleading[site] = not (inside and length >= END_SITE_MIN_VOXELS)
     return misleading
 
