@@ -35,6 +35,10 @@ log = logging.getLogger("heatskin")
 
 REDIS_START_TIMEOUT_S = 10.0
 WORKER_STOP_TIMEOUT_S = 30.0
+WORKER_MIN_LIFETIME_S = 10.0
+WORKER_RESTART_MAX_DELAY_S = 30
+"""A worker that dies within WORKER_MIN_LIFETIME_S of starting, again and again, is restarted after
+1, 3, 7... seconds, at most this many."""
 PUBSUB_STOP_TIMEOUT_S = 1.0
 LOCK_FILE = "heatskin.lock"
 PR_SET_PDEATHSIG = 1
@@ -251,6 +255,10 @@ class Supervisor:
         self.settings, self.worker_count = settings, worker_count
         self.redis_process: subprocess.Popen | None = None
         self.workers: list[subprocess.Popen] = []
+        self.started_pids: set[int] = set()
+        self._started_at: dict[int, float] = {}
+        self._restart_at: dict[int, float] = {}
+        self._quick_deaths: list[int] = []
         self._lock: int | None = None
         self._stopping = threading.Event()
         self._thread = threading.Thread(target=self._watch, name="heatskin-supervisor", daemon=True)
@@ -265,7 +273,8 @@ class Supervisor:
             self._lock = lock_data_dir(self.settings.data_dir)
             self.redis_process, url = start_redis(self.settings.data_dir / "redis")
             self.settings = self.settings.model_copy(update={"redis_url": url})
-        self.workers = [start_worker(worker_env(self.settings)) for _ in range(self.worker_count)]
+        self.workers = [self._start_worker() for _ in range(self.worker_count)]
+        self._quick_deaths = [0] * self.worker_count
         self._thread.start()
         return self.settings
 
@@ -292,7 +301,8 @@ class Supervisor:
                 try:
                     burial_due = self._restart_dead() or burial_due
                     if burial_due:
-                        queue.bury_dead_local_workers(redis)
+                        # A private Redis holds only this data dir's workers; a shared one, ours alone.
+                        queue.bury_dead_local_workers(redis, None if self.redis_process else self.started_pids)
                         burial_due = False
                 except RedisError as exc:
                     log.warning("could not unregister dead workers yet: %s", exc)
@@ -306,12 +316,31 @@ class Supervisor:
         if self.redis_process is not None and self.redis_process.poll() is not None:
             self._restart_redis()
         worker_died = False
+        now = time.monotonic()
         for index, process in enumerate(self.workers):
-            if process.poll() is not None:
-                log.warning("worker pid %d exited with %s; starting another", process.pid, process.returncode)
-                self.workers[index] = start_worker(worker_env(self.settings))
+            if process.poll() is not None and index not in self._restart_at:  # found dead: when to restart
+                lived = now - self._started_at[process.pid]
+                quick = self._quick_deaths[index] + 1 if lived < WORKER_MIN_LIFETIME_S else 0
+                self._quick_deaths[index] = quick
+                self._restart_at[index] = now + min(WORKER_RESTART_MAX_DELAY_S, 2**quick - 1)
+                log.warning(
+                    "worker pid %d exited with %s after %.1f s; starting another in %d s",
+                    process.pid,
+                    process.returncode,
+                    lived,
+                    self._restart_at[index] - now,
+                )
+            if index in self._restart_at and now >= self._restart_at[index]:
+                del self._restart_at[index]
+                self.workers[index] = self._start_worker()
                 worker_died = True
         return worker_died
+
+    def _start_worker(self) -> subprocess.Popen:
+        process = start_worker(worker_env(self.settings))
+        self.started_pids.add(process.pid)
+        self._started_at[process.pid] = time.monotonic()
+        return process
 
     def _stop_children(self) -> None:
         stop(self.workers)

@@ -261,16 +261,18 @@ def _abandon(redis: Redis, job_id: str) -> None:
                 redis.zadd(registry.key, {member: 0}, xx=True)
 
 
-def bury_dead_local_workers(redis: Redis) -> int:
-    """Unregister workers of this machine whose process is gone; the next sweep retries or fails
-    their jobs.
+def bury_dead_local_workers(redis: Redis, pids: set[int] | None = None) -> int:
+    """Unregister workers of this machine whose process is gone (only those of `pids`, when given);
+    the next sweep retries or fails their jobs.
 
-    Without this a killed worker's job waits for its heartbeat to expire (over a minute).
-    Returns how many workers were buried.
+    Without this a killed worker's job waits for its heartbeat to expire (over a minute). On a
+    shared Redis, workers of another container can share this hostname with pids of their own, so
+    the caller names its own. Returns how many workers were buried.
     """
     buried = 0
     for worker in WorkerRecord.all(connection=redis, serializer=JSONSerializer):
-        if worker.hostname == socket.gethostname() and worker.pid and not pid_alive(worker.pid):
+        ours = pids is None or worker.pid in pids
+        if ours and worker.hostname == socket.gethostname() and worker.pid and not pid_alive(worker.pid):
             job_id = worker.get_current_job_id()
             if job_id:
                 _abandon(redis, job_id)

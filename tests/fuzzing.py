@@ -192,7 +192,7 @@ INTERESTING_WORDS = (
     "-1", "0", "2147483648", "-2147483649", "99999999999999999999", "1e308", "-1e7", "nan", "inf", "-inf", "x",
     "{", "}", "{{", '"', "//", "ROOT", "JOINT", "End", "Site", "CHANNELS", "OFFSET", "MOTION", "time", "end",
     "nodes", "skeleton", "triangles", "v", "vt", "vn", "f", "o", "mtllib", "element", "property", "list",
-    "end_header", "facet", "outer", "loop", "vertex", "endloop", "endfacet", "\u00e9", "\ufffd",
+    "end_header", "facet", "outer", "loop", "vertex", "endloop", "endfacet", "\u00e9", "\ufffd", "\u00b2", "9" * 5000,
 )  # fmt: skip
 """Words of the text formats, and numbers in the spellings their parsers see."""
 INTERESTING_U32 = (0, 1, 0xFFFFFFFF, 0x7FFFFFFF, 0x80000000, 0xFFFFFFFC, 12, 20, 84)

@@ -252,3 +252,23 @@ def test_hostile_files_fail_the_cli_path_with_its_reason(tmp_path: Path):
     data = mutated("CesiumMan", _set("nodes.0.rotation", [float("nan"), 0, 0, 1]))
     with pytest.raises(InvalidAsset, match="rotation"):
         skin_files(("nan.glb", data), FAST)
+
+
+@pytest.mark.parametrize(
+    ("name", "data"),
+    [
+        ("huge.gltf", b'{"asset": {"version": "2.0"}, "nodes": [{"translation": [1, 2, ' + b"9" * 5000 + b"]}]}"),
+        ("huge.json", b'{"joints": [{"name": "a", "head": [1, 2, ' + b"9" * 5000 + b"]}]}"),
+        ("sup.bvh", "HIERARCHY\nROOT a\n{\nOFFSET 0 0 0\nCHANNELS \u00b2 Xposition\n}\n".encode()),
+        ("huge.ply", b"ply\nformat ascii 1.0\nelement vertex " + b"9" * 5000 + b"\nproperty float x\nend_header\n"),
+    ],
+)
+def test_numbers_python_will_not_convert_are_refused_with_a_reason(name, data):
+    """int() refuses 4300 digits or more, and "²" passes str.isdigit(): both escaped as ValueError."""
+    role = "skeleton" if name.endswith((".json", ".bvh")) else "mesh"
+    with pytest.raises(HeatskinError):
+        formats.check_upload(name, data, role)
+        if role == "skeleton":
+            formats.read_skeleton(name, data)
+        else:
+            formats.read_asset(name, data, ("s.json", b'{"joints": [{"name": "a", "head": [0, 0, 0]}]}'))

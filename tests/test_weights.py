@@ -45,7 +45,13 @@ def test_vertex_weights_mask_bones_and_fall_back_to_the_nearest_segment():
     owner = np.array([0, 1, 2])
     vertices = np.array([[0, 0, 0.5], [0, 0, 1.5], [0.1, 0, 0.2]])
     allowed = np.array([True, True, False])
-    chosen, cold = weights.vertex_weights(heat, np.ones(3), allowed, vertices, segments, owner, 4, 0.0)
+    scores = weights.part_scores(heat, np.ones(3), allowed)
+    chosen, cold = weights.vertex_weights(scores, allowed, vertices, segments, owner, 4, 0.0)
     assert cold == 2  # the second vertex heard only a bone it may not use, the third heard none
     assert chosen.joints[:, 0].tolist() == [1, 1, 0]
     assert np.allclose(chosen.weights[0, :2], [0.8, 0.2]) and np.allclose(chosen.weights.sum(axis=1), 1)
+
+
+def test_a_piece_no_heat_reaches_is_never_rigid():
+    rigid = weights.rigid_bones(np.array([3, 3, 3, -1, -1, -1]), np.array([0, 0, 0, 1, 1, 1]), 0.0)
+    assert rigid.tolist() == [3, 3, 3, -1, -1, -1]

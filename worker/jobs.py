@@ -74,7 +74,7 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
             store.put(result_key(job_id, fmt), data)
         outcome: dict[str, Any] = {"report": skinned.report, "formats": list(skinned.files), "error": None}
     except HeatskinError as exc:
-        outcome = {"error": {"code": exc.code, "message": exc.message}, "report": None, "formats": []}
+        outcome = {"error": exc.as_dict(), "report": None, "formats": []}
     except MemoryError:
         outcome = {"error": {"code": LimitExceeded.code, "message": OUT_OF_MEMORY}, "report": None, "formats": []}
     except Exception as exc:  # a file that reaches a case no check foresaw fails once, with its reason

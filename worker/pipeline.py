@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from worker import diffuse, filaments, voxelize, weights
-from worker.asset import Asset, PartWeights
+from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.limits import Limits
 from worker.params import MIN_RESOLUTION, SkinParams, joint_matches
@@ -118,6 +118,14 @@ def _sharpness_of(joint: str, params: SkinParams) -> float:
     return next((v for p, v in params.bone_sharpness.items() if joint_matches(p, joint)), params.sharpness)
 
 
+def _bone_segments(
+    skeleton: Skeleton, sources: np.ndarray, ignored: np.ndarray, grid: voxelize.Grid
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`filaments.bone_segments`, in model units and in voxel units: (S, 2, 3), (S,), (S, 2, 3)."""
+    segments, owner = filaments.bone_segments(skeleton, sources, ignored)
+    return segments, owner, grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
+
+
 def check_memory(needed_mib: float, what: str, resolution: int, exponent: float, memory_limit_mib: float) -> None:
     """Refuse a job whose stage `what` would need more than `memory_limit_mib`, before it runs.
 
@@ -196,8 +204,7 @@ def skin(
         parents = np.where(misleading, -1, skeleton.parents)  # the tree as the segments see it
         ground = filaments.ground_controls(heads, skeleton.parents, solid) & sources
         if ground.any():
-            segments, owner = filaments.bone_segments(skeleton, sources, misleading)
-            in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
+            _, owner, in_voxels = _bone_segments(skeleton, sources, misleading, grid)
             leaves = ~np.isin(np.arange(len(skeleton)), parents[skeleton.deform])
             ground &= ~filaments.needed_controls(in_voxels, owner, ground, leaves, solid)
         if ground.any() and (sources & ~ground).any():  # a skeleton wholly off the mesh keeps every bone
@@ -206,8 +213,7 @@ def skin(
                 "ground and control bones take no weight, since they and every bone above them lie outside the mesh: "
                 + ", ".join(skeleton.names[j] for j in np.flatnonzero(ground))
             )
-        segments, owner = filaments.bone_segments(skeleton, sources, misleading)
-        in_voxels = grid.to_voxel(segments.reshape(-1, 3)).reshape(-1, 2, 3)
+        segments, owner, in_voxels = _bone_segments(skeleton, sources, misleading, grid)
         aim, reach_lengths = filaments.segments_to_aim(in_voxels, owner, parents)
         in_voxels = filaments.aim_leaves(in_voxels, aim, solid, reach_lengths)
         seeds, attached = filaments.seed_voxels(in_voxels, owner, solid)
@@ -232,19 +238,20 @@ def skin(
             if not allowed.any():
                 raise InvalidAsset(f"mesh part {part.name!r} may bind to no deforming bone")
         spans = [slice(o, o + len(p.vertices)) for p, o in zip(asset.parts, offsets, strict=True)]
+        scores = [weights.part_scores(heat_at_vertices[s], power, a) for s, a in zip(spans, allowed_of, strict=True)]
         rigid = None
         if params.rigid_parts != "off":
-            dominant = np.concatenate(
-                [weights.dominant_bone(heat_at_vertices[s], power, a) for s, a in zip(spans, allowed_of, strict=True)]
-            )
+            dominant = np.concatenate([weights.dominant_bone(part) for part in scores])
             agreement = RIGID_AGREEMENT if params.rigid_parts == "auto" else 0.0
             rigid = weights.rigid_bones(dominant, weights.loose_pieces(vertices, faces), agreement)
+            for span, allowed in zip(spans, allowed_of, strict=True):  # a piece welded across two skins
+                bone = rigid[span]
+                bone[(bone >= 0) & ~allowed[np.maximum(bone, 0)]] = -1
             report["rigid_vertices"] = int((rigid >= 0).sum())
         results, islands = [], 0
-        for part, span, allowed in zip(asset.parts, spans, allowed_of, strict=True):
+        for part, span, allowed, part_score in zip(asset.parts, spans, allowed_of, scores, strict=True):
             part_weights, cold = weights.vertex_weights(
-                heat_at_vertices[span],
-                power,
+                part_score,
                 allowed,
                 part.vertices,
                 segments,

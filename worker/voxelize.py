@@ -23,7 +23,7 @@ _EPS = 1e-6
 _AXIS_PAIRS = ((1, 2), (2, 0), (0, 1))
 """Cyclic (u, v) for rays along x, y, z, so that the 2D signed area is the normal's component."""
 CHUNK_CELLS = 2**21
-"""Triangle-rectangle cells expanded at a time (about 200 MiB of temporaries)."""
+"""Triangle-rectangle cells expanded at a time, give or take one chunk (200 to 400 MiB of temporaries)."""
 MAX_COVERAGE = 4.0
 """Times the triangles' bounding rectangles may cover the grid, summed over the three axes, beyond
 MIN_COVERAGE_CELLS. The shared and zoo models cover it at most 0.8 times (a thin tube a few times,
@@ -217,10 +217,12 @@ def _rectangle_cells(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
 
 
 def _chunks(cells: np.ndarray) -> list[np.ndarray]:
-    """Consecutive runs of rectangles holding at most CHUNK_CELLS cells each (a bigger one alone),
-    so that expanding them never needs more than a bounded amount of memory."""
+    """Consecutive runs of rectangles holding at most about 2 * CHUNK_CELLS cells each (a bigger one
+    alone), so that expanding them never needs more than a bounded amount of memory."""
+    if not len(cells):
+        return []
     run = np.cumsum(cells) // CHUNK_CELLS
-    return [np.flatnonzero(run == r) for r in np.unique(run)] if len(cells) else []
+    return np.split(np.arange(len(cells)), np.flatnonzero(np.diff(run)) + 1)
 
 
 def coverage(triangles: np.ndarray) -> float:

@@ -177,20 +177,30 @@ def rigid_bones(dominant: np.ndarray, pieces: np.ndarray, agreement: float) -> n
     votes.sum_duplicates()
     size = np.bincount(pieces, minlength=votes.shape[0])
     choice = np.asarray(votes.argmax(axis=1)).ravel()
-    rigid = votes.max(axis=1).toarray().ravel() >= agreement * size
+    rigid = (votes.max(axis=1).toarray().ravel() >= agreement * size) & (np.diff(votes.indptr) > 0)
     return np.where(rigid[pieces], choice[pieces], -1)
 
 
-def dominant_bone(heat: sp.csr_matrix, sharpness: np.ndarray, allowed: np.ndarray) -> np.ndarray:
-    """(V,) int64: the allowed bone whose sharpened heat is strongest at each vertex, -1 where none."""
-    scores = sharpen(heat @ sp.diags(allowed.astype(np.float64)), sharpness)
+def part_scores(heat: sp.csr_matrix, sharpness: np.ndarray, allowed: np.ndarray) -> sp.csr_matrix:
+    """(V, J) csr: each allowed bone's sharpened heat at a part's vertices (rows not yet normalized).
+
+    Parameters
+    ----------
+    heat : (V, J) csr, each bone's heat at each vertex
+    sharpness : (J,) float64
+    allowed : (J,) bool, the bones this part may bind to
+    """
+    return sharpen(heat @ sp.diags(allowed.astype(np.float64)), sharpness)
+
+
+def dominant_bone(scores: sp.csr_matrix) -> np.ndarray:
+    """(V,) int64: the bone whose score is strongest at each vertex, -1 where none is."""
     strongest = np.asarray(scores.argmax(axis=1)).ravel()
     return np.where(np.diff(scores.indptr) > 0, strongest, -1)
 
 
 def vertex_weights(
-    heat: sp.csr_matrix,
-    sharpness: np.ndarray,
+    scores: sp.csr_matrix,
     allowed: np.ndarray,
     vertices: np.ndarray,
     segments: np.ndarray,
@@ -199,12 +209,11 @@ def vertex_weights(
     min_weight: float,
     rigid: np.ndarray | None = None,
 ) -> tuple[PartWeights, int]:
-    """Heat at a part's vertices -> its weights.
+    """A part's scores (`part_scores`) -> its weights.
 
     Parameters
     ----------
-    heat : (V, J) csr, each bone's heat at each vertex
-    sharpness : (J,) float64
+    scores : (V, J) csr, each allowed bone's sharpened heat at each vertex
     allowed : (J,) bool, the bones this part may bind to
     vertices : (V, 3) float64, for the nearest-bone fallback of vertices no heat reaches
     segments : (S, 2, 3) float64 and owner : (S,) int64, the bone segments
@@ -215,7 +224,6 @@ def vertex_weights(
     -------
     (PartWeights, number of vertices that took the fallback)
     """
-    scores = sharpen(heat @ sp.diags(allowed.astype(np.float64)), sharpness)
     cold = np.flatnonzero(np.diff(scores.indptr) == 0)
     if len(cold):
         near = allowed[owner]

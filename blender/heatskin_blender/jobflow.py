@@ -96,8 +96,7 @@ def outcome_lines(
     Parameters
     ----------
     report : dict
-        The job's report (`warnings`, `island_vertices`, ...); warnings about other result
-        formats than the JSON weights are left out.
+        The job's report (`warnings`, `island_vertices`, ...).
     weighted_vertices : int
         Vertices that received weights.
     deform_bones : list of str

@@ -15,6 +15,8 @@ from worker.errors import InvalidAsset
 
 MAX_JSON_DEPTH = 64
 """Nesting of arrays and objects a JSON document may have; glTF and skeleton files need under 20."""
+JSON_DEPTH_CHUNK_BYTES = 2**22
+"""Bytes of JSON text whose nesting is counted at once."""
 _JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"', re.DOTALL)
 
 
@@ -59,12 +61,17 @@ def strided_window(buffer: np.ndarray, start: int, count: int, element: int, str
 
 
 def json_depth(data: bytes) -> int:
-    """How deeply arrays and objects nest in JSON text, counted without parsing it."""
+    """How deeply arrays and objects nest in JSON text, counted without parsing it, a chunk at a time
+    so that it needs a few bytes per input byte however large the text."""
     bare = np.frombuffer(_JSON_STRING.sub(b'""', data), dtype=np.uint8)
-    step = np.zeros(256, dtype=np.int64)
+    step = np.zeros(256, dtype=np.int32)
     step[[ord("["), ord("{")]] = 1
     step[[ord("]"), ord("}")]] = -1
-    return int(np.cumsum(step[bare]).max(initial=0))
+    depth = deepest = 0
+    for start in range(0, len(bare), JSON_DEPTH_CHUNK_BYTES):
+        levels = depth + np.cumsum(step[bare[start : start + JSON_DEPTH_CHUNK_BYTES]], dtype=np.int64)
+        deepest, depth = max(deepest, int(levels.max())), int(levels[-1])
+    return deepest
 
 
 def load_json(data: bytes, what: str) -> Any:
@@ -74,7 +81,8 @@ def load_json(data: bytes, what: str) -> Any:
         raise InvalidAsset(f"{what} nests arrays and objects {depth} deep; at most {MAX_JSON_DEPTH} is accepted")
     try:
         return json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError and UnicodeDecodeError are ValueErrors, and so is
+        # an integer of more than 4300 digits
         raise InvalidAsset(f"{what} is not valid JSON: {exc}") from exc
 
 

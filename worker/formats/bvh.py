@@ -7,7 +7,7 @@ import numpy as np
 
 from worker.asset import Skeleton
 from worker.errors import InvalidAsset
-from worker.formats.ceilings import MAX_DEPTH, MAX_JOINTS, check_coordinates, check_count
+from worker.formats.ceilings import MAX_DEPTH, MAX_JOINTS, check_coordinates, check_count, is_small_count
 
 _TOKEN = re.compile(rb"\S+")
 CHANNEL_NAMES = tuple(f"{axis}{kind}" for axis in "XYZ" for kind in ("position", "rotation"))
@@ -38,7 +38,7 @@ def _number(word: str, what: str) -> float:
 def _channels(words: Iterator[str]) -> None:
     """Consume `CHANNELS n name...`, checking n before skipping that many words."""
     count = _next(words, "CHANNELS")
-    if not count.isdigit() or int(count) > len(CHANNEL_NAMES):
+    if not is_small_count(count) or int(count) > len(CHANNEL_NAMES):
         raise InvalidAsset(f"BVH CHANNELS count is {count!r}; a joint has 0 to {len(CHANNEL_NAMES)} channels")
     for _ in range(int(count)):
         name = _next(words, "CHANNELS")

@@ -24,6 +24,12 @@ MAX_COORDINATE = 1e9
 voxelized relative to its own bounds); this only keeps every product of bind matrices finite."""
 
 
+def is_small_count(text: str) -> bool:
+    """Whether `text` is a count Python reads at once: ASCII digits ("²" is a digit too), at most 12 of them
+    (int() refuses 4300 or more)."""
+    return text.isascii() and text.isdigit() and len(text) <= 12
+
+
 def check_count(value: int, most: int, what: str) -> None:
     """Raise LimitExceeded if `value` (a count read from a file) is over `most`."""
     if value > most:

@@ -796,7 +796,9 @@ def _create_joint_nodes(document: Document, skeleton: Skeleton) -> list[int]:
     for j, parent in enumerate(skeleton.parents.tolist()):
         if parent >= 0:
             nodes[first + parent].setdefault("children", []).append(first + j)
-    scenes = document.json.setdefault("scenes", [{"nodes": []}])
+    scenes = document.json.setdefault("scenes", [])
+    if not scenes:
+        scenes.append({"nodes": []})
     scene = scenes[document.json.get("scene", 0)]
     scene.setdefault("nodes", []).extend(first + int(j) for j in np.flatnonzero(skeleton.parents < 0))
     document.json.setdefault("scene", 0)

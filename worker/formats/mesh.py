@@ -13,7 +13,7 @@ import struct
 import numpy as np
 
 from worker.errors import InvalidAsset
-from worker.formats.ceilings import MAX_FACES, MAX_VERTICES, check_coordinates, check_count
+from worker.formats.ceilings import MAX_FACES, MAX_VERTICES, check_coordinates, check_count, is_small_count
 
 MESH_TYPES = ("obj", "ply", "stl", "off")
 PLY_MAX_HEADER = 65_536
@@ -56,7 +56,7 @@ def check_ply_header(data: bytes) -> None:
     elements: list[tuple[str, int, list[list[str]]]] = []
     for words in lines:
         if words[:1] == ["element"]:
-            if len(words) != 3 or not words[2].isdigit():
+            if len(words) != 3 or not is_small_count(words[2]):
                 raise InvalidAsset(f"PLY line {' '.join(words)[:60]!r} is not `element NAME COUNT`")
             elements.append((words[1], int(words[2]), []))
         elif words[:1] == ["property"] and elements:
@@ -74,7 +74,7 @@ def check_off_header(data: bytes) -> None:
     """Refuse an OFF whose vertex and face counts cannot fit in the text that follows them."""
     words = _OFF_COMMENT.sub(b"", data[:4096]).split(maxsplit=4)
     counts = words[1:4] if len(words) >= 4 else []
-    if len(counts) < 3 or not all(c.isdigit() for c in counts):
+    if len(counts) < 3 or not all(is_small_count(c) for c in counts):
         raise InvalidAsset("an OFF file needs `OFF` then its vertex, face and edge counts as non-negative integers")
     vertices, faces = int(counts[0]), int(counts[1])
     check_count(vertices, MAX_VERTICES, "OFF vertex count")
