@@ -18,7 +18,7 @@ ALONG_INSIDE_SHARE = 0.1
 ALONG_GAP_SHARE = 0.02
 """A ground or control leaf runs along the body when this share of it lies inside the solid and it
 keeps on average within this share of the grid's longest side from it (see _runs_along_the_body)."""
-NEEDED_SAMPLES = 20_000
+NEEDED_SAMPLES = 5_000
 """Solid voxels sampled to tell whether a ground or control bone covers part of the body."""
 NEEDED_RATIO = 2.0
 NEEDED_GAP_VOXELS = 3.0
