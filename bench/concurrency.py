@@ -11,21 +11,17 @@ import argparse
 import asyncio
 import json
 import os
-import signal
 import statistics
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import httpx
 
 from bench.models import model_paths
+from bench.serving import serving
 
 PORT = 18790
 BASE = f"http://127.0.0.1:{PORT}"
-READY_TIMEOUT_S = 60
 REQUEST_TIMEOUT_S = 120
 
 
@@ -71,18 +67,6 @@ def measured_burst(server_pid: int, clients: int, data: bytes, first_index: int)
     }
 
 
-def _wait_ready(process: subprocess.Popen) -> None:
-    deadline = time.monotonic() + READY_TIMEOUT_S
-    while time.monotonic() < deadline and process.poll() is None:
-        try:
-            if httpx.get(f"{BASE}/healthz").status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise SystemExit("heatskin serve did not come up")
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=200)
@@ -90,19 +74,10 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="bursts to send; the median round is reported")
     args = parser.parse_args()
     data = next(p for p in model_paths() if p.stem == "SimpleSkin").read_bytes()
-    with tempfile.TemporaryDirectory() as data_dir:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")}
-        env |= {"HEATSKIN_DATA_DIR": data_dir, "HEATSKIN_RATE_LIMIT_PER_MINUTE": "1000000"}
-        command = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(PORT)]
-        server = subprocess.Popen([*command, "--workers", str(args.workers)], env=env)
-        try:
-            _wait_ready(server)
-            asyncio.run(burst(8, data, first_index=-8))  # warm imports and connections before measuring
-            rounds = [measured_burst(server.pid, args.clients, data, i * args.clients) for i in range(args.rounds)]
-            result = sorted(rounds, key=lambda r: r["requests_per_s"])[len(rounds) // 2]
-        finally:
-            server.send_signal(signal.SIGINT)
-            server.wait(timeout=60)
+    with serving(PORT, args.workers) as server:
+        asyncio.run(burst(8, data, first_index=-8))  # warm imports and connections before measuring
+        rounds = [measured_burst(server.pid, args.clients, data, i * args.clients) for i in range(args.rounds)]
+        result = sorted(rounds, key=lambda r: r["requests_per_s"])[len(rounds) // 2]
     print(
         f"{result['clients']} concurrent submissions (median of {args.rounds} rounds): "
         f"median {result['median_s']:.2f} s, max {result['max_s']:.2f} s, {result['requests_per_s']:.1f} requests/s, "

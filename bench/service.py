@@ -8,18 +8,14 @@ each shared model with warm workers, and jobs per minute with 2 workers.
 
 import argparse
 import json
-import os
-import signal
 import statistics
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
 import httpx
 
 from bench.models import model_paths
+from bench.serving import serving
 from worker.local import skin_files
 from worker.params import SkinParams
 
@@ -84,66 +80,49 @@ def main() -> None:
     parser.add_argument("--uploads", type=int, default=15)
     args = parser.parse_args()
     results: dict = {}
-    with tempfile.TemporaryDirectory() as data_dir:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")}
-        env |= {"HEATSKIN_DATA_DIR": data_dir, "HEATSKIN_RATE_LIMIT_PER_MINUTE": "100000"}
-        server = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--port", str(PORT), "--workers", str(WORKERS)], env=env
-        )
-        try:
-            with httpx.Client(base_url=BASE, timeout=60) as client:
-                while True:
-                    try:
-                        if client.get("/healthz").json().get("workers") == WORKERS:
-                            break
-                    except httpx.HTTPError:
-                        pass
-                    time.sleep(0.2)
-                soldier = next(p for p in model_paths() if p.stem == "Soldier")
-                data = soldier.read_bytes()
-                overhead, ids = [], []
-                for i in range(args.uploads):
-                    params = json.dumps({"resolution": 64, "min_weight": 0.01 + i * 1e-4})
-                    start = time.perf_counter()
-                    answer = client.post("/v1/jobs", files={"mesh": (soldier.name, data)}, data={"params": params})
-                    overhead.append(time.perf_counter() - start)
-                    ids.append(answer.json()["id"])
-                for job_id in ids:
-                    _wait(client, job_id)
-                results["upload_to_queued_ms"] = {
-                    "median": 1000 * statistics.median(overhead),
-                    "max": 1000 * max(overhead),
-                    "bytes": len(data),
-                }
-                latency = {}
-                for path in model_paths():
-                    start = time.perf_counter()
-                    job = client.post("/v1/jobs", files={"mesh": (path.name, path.read_bytes())}).json()
-                    final = _wait(client, job["id"])
-                    latency[path.stem] = {"seconds": time.perf_counter() - start, "status": final["status"]}
-                results["end_to_end_s"] = latency
-                results["studio"] = _studio(client)
-                start = time.perf_counter()
-                batch = [
-                    client.post(
-                        "/v1/jobs",
-                        files={"mesh": (p.name, p.read_bytes())},
-                        data={"params": json.dumps({"resolution": 96})},
-                    ).json()["id"]
-                    for p in model_paths()
-                    for _ in range(2)
-                ]
-                for job_id in batch:
-                    _wait(client, job_id)
-                elapsed = time.perf_counter() - start
-                results["jobs_per_minute_2_workers"] = {
-                    "jobs": len(batch),
-                    "seconds": elapsed,
-                    "rate": 60 * len(batch) / elapsed,
-                }
-        finally:
-            server.send_signal(signal.SIGINT)
-            server.wait(timeout=60)
+    with serving(PORT, WORKERS), httpx.Client(base_url=BASE, timeout=60) as client:
+        soldier = next(p for p in model_paths() if p.stem == "Soldier")
+        data = soldier.read_bytes()
+        overhead, ids = [], []
+        for i in range(args.uploads):
+            params = json.dumps({"resolution": 64, "min_weight": 0.01 + i * 1e-4})
+            start = time.perf_counter()
+            answer = client.post("/v1/jobs", files={"mesh": (soldier.name, data)}, data={"params": params})
+            overhead.append(time.perf_counter() - start)
+            ids.append(answer.json()["id"])
+        for job_id in ids:
+            _wait(client, job_id)
+        results["upload_to_queued_ms"] = {
+            "median": 1000 * statistics.median(overhead),
+            "max": 1000 * max(overhead),
+            "bytes": len(data),
+        }
+        latency = {}
+        for path in model_paths():
+            start = time.perf_counter()
+            job = client.post("/v1/jobs", files={"mesh": (path.name, path.read_bytes())}).json()
+            final = _wait(client, job["id"])
+            latency[path.stem] = {"seconds": time.perf_counter() - start, "status": final["status"]}
+        results["end_to_end_s"] = latency
+        results["studio"] = _studio(client)
+        start = time.perf_counter()
+        batch = [
+            client.post(
+                "/v1/jobs",
+                files={"mesh": (p.name, p.read_bytes())},
+                data={"params": json.dumps({"resolution": 96})},
+            ).json()["id"]
+            for p in model_paths()
+            for _ in range(2)
+        ]
+        for job_id in batch:
+            _wait(client, job_id)
+        elapsed = time.perf_counter() - start
+        results["jobs_per_minute_2_workers"] = {
+            "jobs": len(batch),
+            "seconds": elapsed,
+            "rate": 60 * len(batch) / elapsed,
+        }
     print(
         f"upload to queued, {results['upload_to_queued_ms']['bytes'] / 1e6:.1f} MB GLB: "
         f"median {results['upload_to_queued_ms']['median']:.1f} ms, max {results['upload_to_queued_ms']['max']:.1f} ms"
