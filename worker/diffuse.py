@@ -7,8 +7,8 @@ reaches that bone first.
 
 A bone's heat is negligible beyond the bones around it, so each field is solved only on its
 neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it. All
-neighbourhoods go into one block-diagonal system, solved once with algebraic multigrid as the
-preconditioner of conjugate gradients.
+neighbourhoods go into one block-diagonal system, solved once by conjugate gradients
+preconditioned with a multigrid over the grid's own 2x2x2 blocks.
 """
 
 import math
@@ -21,11 +21,36 @@ from scipy.sparse import csgraph
 
 DIRECT_SOLVE_MAX_UNKNOWNS = 20_000
 """Below this many unknowns a sparse direct solve is faster than building a multigrid."""
+COARSEST_UNKNOWNS = 500
+"""The hierarchy stops coarsening at this many unknowns, solved by sparse LU."""
 MAX_CG_ITERATIONS = 200
 """Cap on preconditioned CG iterations (multigrid usually needs under 20)."""
 SOLVE_DTYPE = np.float32
 """The solve is memory-bound and its tolerance far above float32 precision: single precision
 took 25% less time at 256^3 with the same residual."""
+
+
+def neighbour_table(index: np.ndarray) -> np.ndarray:
+    """Each solid voxel's six face neighbours, in the order their rows run.
+
+    Parameters
+    ----------
+    index : (X, Y, Z) int32, row of each solid voxel, -1 outside
+
+    Returns
+    -------
+    (N, 6) int32: rows of the -x, -y, -z, +z, +y, +x neighbours (rows grow with the flat position,
+    so each row of the table is sorted), -1 where the neighbour is outside the solid or the grid.
+    """
+    padded = np.pad(index, 1, constant_values=-1)
+    inner = (slice(1, -1),) * 3
+    solid = padded[inner] >= 0
+    table = np.empty((int(solid.sum()), 6), dtype=np.int32)
+    for column, (axis, step) in enumerate([(0, -1), (1, -1), (2, -1), (2, 1), (1, 1), (0, 1)]):
+        window = list(inner)
+        window[axis] = slice(1 + step, padded.shape[axis] - 1 + step)
+        table[:, column] = padded[tuple(window)][solid]
+    return table
 
 
 def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
@@ -43,22 +68,14 @@ def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
     """
     index = np.full(solid.shape, -1, dtype=np.int32)  # int32: a 512^3 grid would take 1 GiB in int64
     index[solid] = np.arange(int(solid.sum()))
-    rows, cols = [], []
-    for axis in range(3):
-        lower = [slice(None)] * 3
-        upper = [slice(None)] * 3
-        lower[axis], upper[axis] = slice(0, -1), slice(1, None)
-        a, b = index[tuple(lower)], index[tuple(upper)]
-        both = (a >= 0) & (b >= 0)
-        rows.append(a[both])
-        cols.append(b[both])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    n = len(index[solid])
-    adjacency = sp.coo_matrix(
-        (np.ones(2 * len(r), dtype=np.float64), (np.concatenate([r, c]), np.concatenate([c, r]))),
-        shape=(n, n),
-    ).tocsr()
-    return index, adjacency
+    return index, _adjacency(neighbour_table(index))
+
+
+def _adjacency(table: np.ndarray) -> sp.csr_matrix:
+    """(N, N) csr of ones from a (N, 6) neighbour table, built row by row (no detour through COO)."""
+    inside = table >= 0
+    indptr = np.concatenate([[0], np.cumsum(inside.sum(axis=1))])
+    return sp.csr_matrix((np.ones(int(indptr[-1])), table[inside], indptr), shape=(len(table), len(table)))
 
 
 def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.ndarray) -> np.ndarray:
@@ -85,30 +102,80 @@ def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.
     return owner
 
 
-def neighbourhoods(adjacency: sp.csr_matrix, owner: np.ndarray, n_bones: int) -> np.ndarray:
+def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.ndarray:
     """Which bones' fields each bone's neighbourhood must hold.
+
+    Parameters
+    ----------
+    table : (N, 6) int32, from `neighbour_table`
+    owner : (N,) int64, from `nearest_bone`
+    n_bones : int
 
     Returns
     -------
     (B, B) bool: ``near[i, j]`` when cell j is cell i or touches it.
     """
-    coo = adjacency.tocoo()
-    a, b = owner[coo.row], owner[coo.col]
-    keep = (a >= 0) & (b >= 0)
     near = np.eye(n_bones, dtype=bool)
-    near[a[keep], b[keep]] = True
+    for column in range(3, 6):  # the +z, +y, +x columns hold every face once
+        b = np.append(owner, -1)[table[:, column]]  # the table's -1 reads the appended -1
+        keep = (owner >= 0) & (b >= 0) & (owner != b)
+        near[owner[keep], b[keep]] = True
+        near[b[keep], owner[keep]] = True
     return near
 
 
-def block_diagonal(blocks: list[sp.csr_matrix]) -> sp.csr_matrix:
-    """Stack square CSR blocks on the diagonal without scipy's detour through COO (1.4 s at 256^3)."""
-    starts = np.cumsum([0] + [b.shape[0] for b in blocks])
-    nnz = np.cumsum([0] + [b.nnz for b in blocks])
-    index_dtype = np.int32 if nnz[-1] < 2**31 else np.int64  # int64 indices would double the largest arrays
-    indptr = np.concatenate([[0]] + [(b.indptr[1:] + nnz[i]).astype(index_dtype) for i, b in enumerate(blocks)])
-    indices = np.concatenate([b.indices.astype(index_dtype) + index_dtype(starts[i]) for i, b in enumerate(blocks)])
-    data = np.concatenate([b.data for b in blocks])
-    return sp.csr_matrix((data, indices, indptr), shape=(starts[-1], starts[-1]))
+def block_system(
+    table: np.ndarray, bone_of: np.ndarray, owner: np.ndarray, near: np.ndarray
+) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray, np.ndarray]:
+    """One bone's field per diagonal block: the graph Laplacian on the bone's free neighbourhood.
+
+    Solid neighbours outside a field's neighbourhood, and other bones' filaments, count in a
+    voxel's degree and hold the field at 0; the bone's own filament holds it at 1 (the right-hand
+    side). Rows run bone by bone and, within a bone, in voxel order, so each row's columns are
+    sorted.
+
+    Parameters
+    ----------
+    table : (N, 6) int32, from `neighbour_table`
+    bone_of : (N,) int64, bone of each filament voxel, -1 elsewhere
+    owner : (N,) int64, from `nearest_bone`
+    near : (B, B) bool, from `neighbourhoods`
+
+    Returns
+    -------
+    matrix : (U, U) csr SOLVE_DTYPE, symmetric positive definite
+    rhs : (U,) SOLVE_DTYPE
+    voxel, bone : (U,) int64, the voxel row and the bone of each unknown
+    """
+    degree = (table >= 0).sum(axis=1).astype(SOLVE_DTYPE)
+    bone_of_neighbour = np.append(bone_of, -1)[table]
+    local = np.full(len(table) + 1, -1, dtype=np.int32)  # the extra slot answers the table's -1
+    by_owner = np.argsort(owner, kind="stable")
+    cell_starts = np.searchsorted(owner[by_owner], np.arange(near.shape[0] + 1))
+    rows, rhs, unknown_voxel, unknown_bone = [], [], [], []
+    offset = 0
+    for bone in np.unique(bone_of[bone_of >= 0]):
+        region = np.sort(
+            np.concatenate([by_owner[cell_starts[c] : cell_starts[c + 1]] for c in np.flatnonzero(near[bone])])
+        )
+        free = region[bone_of[region] < 0]
+        local[free] = np.arange(offset, offset + len(free))
+        # -x, -y, -z, self, +z, +y, +x: columns stay sorted
+        rows.append(np.concatenate([local[table[free, :3]], local[free, None], local[table[free, 3:]]], axis=1))
+        local[free] = -1
+        rhs.append((bone_of_neighbour[free] == bone).sum(axis=1).astype(SOLVE_DTYPE))
+        unknown_voxel.append(free)
+        unknown_bone.append(np.full(len(free), bone))
+        offset += len(free)
+    voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
+    columns = np.concatenate(rows)
+    inside = columns >= 0
+    indptr = np.concatenate([[0], np.cumsum(inside.sum(axis=1))])
+    data = np.full(int(indptr[-1]), -1, dtype=SOLVE_DTYPE)
+    data[indptr[:-1] + inside[:, :3].sum(axis=1)] = degree[voxel]
+    matrix = sp.csr_matrix((data, columns[inside], indptr.astype(np.int32)), shape=(len(voxel),) * 2)
+    matrix.has_sorted_indices = True
+    return matrix, np.concatenate(rhs), voxel, bone
 
 
 class _ResidualProgress(list):
@@ -126,15 +193,55 @@ class _ResidualProgress(list):
             self.report(self.best)
 
 
-def solve(
-    matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float, progress: Callable[[float], None] | None = None
-) -> np.ndarray:
-    """Solve the SPD system: direct when small, else CG preconditioned by smoothed aggregation.
+def grid_aggregates(cells: np.ndarray, max_coarse: int) -> list[sp.csr_matrix]:
+    """Aggregation operators of a geometric hierarchy: each coarse unknown is a 2x2x2 block of
+    voxels of one field, halving the grid per level until at most `max_coarse` unknowns remain.
 
     Parameters
     ----------
-    matrix : (U, U) csr, symmetric positive definite
+    cells : (U, 4) int64
+        Field (block of the matrix) and x, y, z voxel of each unknown.
+    max_coarse : int
+
+    Returns
+    -------
+    list of (U_l, U_l+1) csr float32, ones mapping each unknown of level l to its aggregate
+    """
+    aggregates = []
+    while len(cells) > max_coarse:
+        coarse = cells // [1, 2, 2, 2]
+        extent = coarse.max(axis=0) + 1
+        key = ((coarse[:, 0] * extent[1] + coarse[:, 1]) * extent[2] + coarse[:, 2]) * extent[3] + coarse[:, 3]
+        _, first, parent = np.unique(key, return_index=True, return_inverse=True)
+        if len(first) == len(cells):  # one voxel per field is left: no block to merge
+            break
+        n = len(cells)
+        aggregates.append(
+            sp.csr_matrix(
+                (np.ones(n, dtype=np.float32), parent.astype(np.int32), np.arange(n + 1, dtype=np.int32)),
+                shape=(n, len(first)),
+            )
+        )
+        cells = coarse[first]
+    return aggregates
+
+
+def solve(
+    matrix: sp.csr_matrix,
+    rhs: np.ndarray,
+    cells: np.ndarray,
+    tolerance: float,
+    progress: Callable[[float], None] | None = None,
+) -> np.ndarray:
+    """Solve the SPD system on voxels: direct when small, else CG preconditioned by a multigrid
+    W-cycle over the grid's own 2x2x2 hierarchy.
+
+    Parameters
+    ----------
+    matrix : (U, U) csr, symmetric positive definite, coupling only face neighbours of one field
     rhs : (U,) float
+    cells : (U, 4) int64
+        Field and x, y, z voxel of each unknown.
     tolerance : float, relative residual
     progress : called with the fraction of the solve done, after each CG iteration
 
@@ -144,21 +251,22 @@ def solve(
     """
     if matrix.shape[0] <= DIRECT_SOLVE_MAX_UNKNOWNS:
         return sp.linalg.spsolve(matrix.tocsc(), rhs)
-    # Measured on Soldier at 256^3 (2M unknowns), each choice against pyamg's defaults:
-    # - plain aggregation (no prolongation smoothing): 19 CG iterations against 6, but 0.5 s of
-    #   setup against 8 s;
-    # - no strength filter: every coupling of a voxel Laplacian is equally strong, so the
-    #   filter keeps them all and only costs time (1.3 s);
-    # - one forward Gauss-Seidel sweep before and one backward after: a symmetric V-cycle, as CG
+    # Measured on Soldier at 256^3 (2M unknowns), each choice against the alternatives:
+    # - aggregates are the grid's 2x2x2 blocks, not pyamg's: 12 CG iterations against 19
+    #   (its star-shaped aggregates interpolate a smooth field worse) and no aggregation pass;
+    # - no prolongation smoothing: 4 iterations instead of 12, but 9.6 s of setup against 0.5 s;
+    # - a W-cycle: 7 iterations against the V-cycle's 12, and each level holds a seventh of the
+    #   one above, so visiting the coarse levels twice costs a fifth more per cycle;
+    # - one forward Gauss-Seidel sweep before and one backward after: a symmetric cycle, as CG
     #   needs, at half the smoothing work of symmetric sweeps;
     # - a sparse LU on the small coarsest level beats the dense pseudo-inverse.
     hierarchy = pyamg.smoothed_aggregation_solver(
         matrix,
         symmetry="symmetric",
         strength=None,
+        aggregate=[("predefined", {"AggOp": a}) for a in grid_aggregates(cells, COARSEST_UNKNOWNS)],
         smooth=None,
         improve_candidates=None,
-        max_coarse=500,
         coarse_solver="splu",
         presmoother=("gauss_seidel", {"sweep": "forward"}),
         postsmoother=("gauss_seidel", {"sweep": "backward"}),
@@ -170,7 +278,7 @@ def solve(
         if hasattr(level, "P"):
             level.P, level.R = sp.csr_matrix(level.P), sp.csr_matrix(level.R)
     residuals = _ResidualProgress(tolerance, progress) if progress else None
-    return hierarchy.solve(rhs, tol=tolerance, accel="cg", maxiter=MAX_CG_ITERATIONS, residuals=residuals)
+    return hierarchy.solve(rhs, tol=tolerance, accel="cg", cycle="W", maxiter=MAX_CG_ITERATIONS, residuals=residuals)
 
 
 def heat(
@@ -199,32 +307,23 @@ def heat(
     fields : (N, n_bones) csr float64
         Heat in [0, 1]; rows of voxels that no filament reaches are empty.
     """
-    index, adjacency = voxel_graph(solid)
-    n = adjacency.shape[0]
-    bone_of = np.full(n, -1, dtype=np.int64)
+    index = np.full(solid.shape, -1, dtype=np.int32)
+    index[solid] = np.arange(int(solid.sum()))
+    table = neighbour_table(index)
+    adjacency = _adjacency(table)
+    bone_of = np.full(len(table), -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
     owner = nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
-    near = neighbourhoods(adjacency, owner, n_bones)
-    # Solid neighbours outside a field's neighbourhood count in the degree: held at 0 there.
-    laplacian = (sp.diags(np.diff(adjacency.indptr).astype(SOLVE_DTYPE)) - adjacency.astype(SOLVE_DTYPE)).tocsr()
-
-    blocks, rhs, unknown_voxel, unknown_bone = [], [], [], []
-    for bone in np.unique(bone_of[seed_rows]):
-        region = np.isin(owner, np.flatnonzero(near[bone]))
-        free = np.flatnonzero(region & (bone_of < 0))
-        rows = laplacian[free]
-        blocks.append(rows[:, free])
-        rhs.append(-(rows @ (bone_of == bone).astype(SOLVE_DTYPE)))
-        unknown_voxel.append(free)
-        unknown_bone.append(np.full(len(free), bone))
-    voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
-    values = solve(block_diagonal(blocks), np.concatenate(rhs), tolerance, progress) if len(voxel) else voxel
+    near = neighbourhoods(table, owner, n_bones)
+    matrix, rhs, voxel, bone = block_system(table, bone_of, owner, near)
+    cells = np.column_stack([bone, *np.unravel_index(np.flatnonzero(solid)[voxel], solid.shape)])
+    values = solve(matrix, rhs, cells, tolerance, progress) if len(voxel) else voxel
 
     fixed = seed_rows
     rows = np.concatenate([voxel, fixed])
     cols = np.concatenate([bone, bone_of[fixed]])
     data = np.concatenate([np.clip(values, 0, 1), np.ones(len(fixed))])
-    fields = sp.csr_matrix((data, (rows, cols)), shape=(n, n_bones))
+    fields = sp.csr_matrix((data, (rows, cols)), shape=(len(table), n_bones))
     fields.eliminate_zeros()
     return index, fields
