@@ -35,9 +35,29 @@ def test_unreached_island_gets_no_heat():
     assert fields[index[5, 2, 0]].nnz == 0
 
 
-def _grid_laplacian(solid: np.ndarray, shift: float) -> sp.csr_matrix:
-    _, adjacency = diffuse.voxel_graph(solid)
-    return (sp.diags(np.asarray(adjacency.sum(axis=1)).ravel() + shift) - adjacency).tocsr()
+def _grid_operator(solid: np.ndarray, field: int, shift: float) -> diffuse.GridOperator:
+    """The graph Laplacian of a solid plus `shift` on the diagonal, as one field."""
+    index = np.full(solid.shape, -1, dtype=np.int32)
+    index[solid] = np.arange(solid.sum())
+    table = diffuse.neighbour_table(index)
+    return diffuse.GridOperator(
+        neighbours=table,
+        couplings=np.where(table >= 0, -1.0, 0.0),
+        diagonal=(table >= 0).sum(axis=1) + shift,
+        cells=np.column_stack([np.full(len(table), field), np.argwhere(solid)]).astype(np.int32),
+    )
+
+
+def _stacked(operators: list[diffuse.GridOperator]) -> diffuse.GridOperator:
+    offsets = np.cumsum([0] + [len(o.diagonal) for o in operators])
+    return diffuse.GridOperator(
+        neighbours=np.concatenate(
+            [np.where(o.neighbours >= 0, o.neighbours + f, -1) for o, f in zip(operators, offsets[:-1], strict=True)]
+        ),
+        couplings=np.concatenate([o.couplings for o in operators]),
+        diagonal=np.concatenate([o.diagonal for o in operators]),
+        cells=np.concatenate([o.cells for o in operators]),
+    )
 
 
 def test_multigrid_matches_a_direct_solve():
@@ -45,32 +65,28 @@ def test_multigrid_matches_a_direct_solve():
     keep their unknowns apart."""
     rng = np.random.default_rng(3)
     solids = [rng.random((30, 30, 30)) < 0.9, rng.random((30, 30, 30)) < 0.8]
-    laplacian = sp.block_diag([_grid_laplacian(s, 1e-2) for s in solids], format="csr")
-    cells = np.concatenate([np.column_stack([np.full(s.sum(), f), np.argwhere(s)]) for f, s in enumerate(solids)])
-    rhs = rng.random(laplacian.shape[0])
-    assert laplacian.shape[0] > diffuse.DIRECT_SOLVE_MAX_UNKNOWNS, "must exercise the multigrid path"
-    expected = spla.spsolve(laplacian.tocsc(), rhs)
-    got = diffuse.solve(laplacian, rhs, cells, 1e-8)
+    operator = _stacked([_grid_operator(s, f, 1e-2) for f, s in enumerate(solids)])
+    rhs = rng.random(len(operator.diagonal))
+    assert len(rhs) > diffuse.DIRECT_SOLVE_MAX_UNKNOWNS, "must exercise the multigrid path"
+    expected = spla.spsolve(operator.to_csr().tocsc(), rhs)
+    got = diffuse.solve(operator, rhs, 1e-8)
     assert np.allclose(got, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
 
 
-def test_grid_aggregates_merge_2x2x2_blocks_of_one_field():
+def test_coarsening_is_galerkin_over_2x2x2_blocks_of_one_field():
     rng = np.random.default_rng(5)
-    cells = np.unique(np.column_stack([rng.integers(0, 3, 4000), rng.integers(0, 20, (4000, 3))]), axis=0)
-    aggregates = diffuse.grid_aggregates(cells, 50)
-    assert len(aggregates) >= 2 and aggregates[-1].shape[1] <= 50
-    scale = 1
-    for aggregate in aggregates:
-        assert np.all(aggregate.sum(axis=1) == 1), "every unknown in exactly one aggregate"
-        scale *= 2
-        parent = aggregate.indices
-        coarse = np.column_stack([cells[:, 0], cells[:, 1:] // scale])
-        for column in range(4):  # one field and one coarse block per aggregate
-            lo, hi = np.full(aggregate.shape[1], np.inf), np.full(aggregate.shape[1], -np.inf)
-            np.minimum.at(lo, parent, coarse[:, column])
-            np.maximum.at(hi, parent, coarse[:, column])
-            assert np.all(lo == hi)
-        cells = cells[np.unique(parent, return_index=True)[1]]  # one fine voxel stands for its aggregate
+    solids = [rng.random((9, 8, 7)) < 0.7, rng.random((9, 8, 7)) < 0.6]
+    fine = _stacked([_grid_operator(s, f, 0.5) for f, s in enumerate(solids)])
+    parent, coarse = fine.coarsened()
+    n = len(coarse.diagonal)
+    prolongation = sp.csr_matrix((np.ones(len(parent)), (np.arange(len(parent)), parent)), shape=(len(parent), n))
+    galerkin = (prolongation.T @ fine.to_csr() @ prolongation).toarray()
+    assert np.allclose(coarse.to_csr().toarray(), galerkin)
+    block = np.column_stack([fine.cells[:, 0], fine.cells[:, 1:] // 2])
+    assert np.array_equal(coarse.cells[parent], block), "each aggregate is one field's 2x2x2 block"
+    assert len(np.unique(block, axis=0)) == n
+    colour = coarse.cells[:, 1:].sum(axis=1) % 2
+    assert np.all(np.diff(colour) >= 0), "red aggregates first"
 
 
 def _slow_block_system(solid, seeds, n_bones):
@@ -109,9 +125,12 @@ def test_block_system_matches_a_slow_reference():
     bone_of[index[seeds >= 0]] = seeds[seeds >= 0]
     _, adjacency = diffuse.voxel_graph(solid)
     owner = diffuse.nearest_bone(adjacency, index[seeds >= 0], seeds[seeds >= 0])
-    matrix, rhs, voxel, bone = diffuse.block_system(table, bone_of, owner, diffuse.neighbourhoods(table, owner, 6))
-    expected = _slow_block_system(solid, seeds, 6)
-    assert len(np.unique(bone)) > 3, "several fields"
-    assert np.array_equal(voxel, expected[2]) and np.array_equal(bone, expected[3])
-    assert abs(matrix - expected[0]).max() == 0 and matrix.has_sorted_indices
-    assert np.array_equal(rhs, expected[1])
+    near = diffuse.neighbourhoods(table, owner, 6)
+    operator, rhs, voxel = diffuse.block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, near)
+    matrix, expected_rhs, expected_voxel, expected_bone = _slow_block_system(solid, seeds, 6)
+    assert len(np.unique(expected_bone)) > 3, "several fields"
+    order = np.lexsort((voxel, operator.cells[:, 0]))  # the reference runs bone by bone
+    assert np.array_equal(voxel[order], expected_voxel) and np.array_equal(operator.cells[order, 0], expected_bone)
+    assert np.array_equal(operator.cells[:, 1:], np.argwhere(solid)[voxel])
+    assert abs(operator.to_csr()[order][:, order] - matrix).max() == 0
+    assert np.array_equal(rhs[order], expected_rhs)

@@ -13,11 +13,12 @@ preconditioned with a multigrid over the grid's own 2x2x2 blocks.
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
-import pyamg
 import scipy.sparse as sp
 from scipy.sparse import csgraph
+from scipy.sparse.linalg import splu, spsolve
 
 DIRECT_SOLVE_MAX_UNKNOWNS = 20_000
 """Below this many unknowns a sparse direct solve is faster than building a multigrid."""
@@ -124,161 +125,283 @@ def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.nda
     return near
 
 
+def _row_counts(mask: np.ndarray) -> np.ndarray:
+    """(n,) int64: True entries per row of an (n, k) bool array (summing along rows of a bool
+    array is many times slower)."""
+    return np.diff(np.concatenate([[0], np.cumsum(mask)])[:: mask.shape[1]])
+
+
+@dataclass(frozen=True)
+class GridOperator:
+    """A symmetric positive definite operator that couples each voxel of a field only with the
+    face neighbours in the same field: a 7-point stencil on irregular regions of the grid. The
+    stencil survives coarsening (two aggregates of 2x2x2 voxels touch only through a face), so
+    every level of the multigrid is one of these.
+
+    Attributes
+    ----------
+    neighbours : (U, 6) int32
+        Unknown of the -x, -y, -z, +z, +y, +x neighbour, -1 where none is in the field.
+    couplings : (U, 6) float, 0 where there is no neighbour
+    diagonal : (U,) float, positive
+    cells : (U, 4) int32, field and x, y, z voxel of each unknown
+    """
+
+    neighbours: np.ndarray
+    couplings: np.ndarray
+    diagonal: np.ndarray
+    cells: np.ndarray
+
+    def to_csr(self) -> sp.csr_matrix:
+        """(U, U) csr of the operator."""
+        inside = self.neighbours >= 0
+        rows = np.repeat(np.arange(len(self.diagonal)), _row_counts(inside))
+        shape = (len(self.diagonal),) * 2
+        off = sp.csr_matrix((self.couplings[inside], (rows, self.neighbours[inside])), shape=shape)
+        return (off + sp.diags(self.diagonal)).tocsr()
+
+    def permuted(self, order: np.ndarray) -> "GridOperator":
+        """The same operator with unknown `order[i]` renumbered i."""
+        position = np.full(len(order) + 1, -1, dtype=np.int32)  # the extra slot answers -1
+        position[order] = np.arange(len(order))
+        return GridOperator(
+            position[self.neighbours[order]], self.couplings[order], self.diagonal[order], self.cells[order]
+        )
+
+    def coarsened(self) -> tuple[np.ndarray, "GridOperator"]:
+        """Galerkin coarse operator (P^T A P) over aggregates of one field's voxels in one 2x2x2
+        block, numbered with the red ones (even x + y + z) first.
+
+        Returns
+        -------
+        parent : (U,) int32, aggregate of each unknown
+        coarse : GridOperator of the aggregates
+        """
+        coarse_cells = self.cells // np.array([1, 2, 2, 2], dtype=self.cells.dtype)
+        extent = coarse_cells.max(axis=0).astype(np.int64) + 1
+        key = coarse_cells[:, 1:].sum(axis=1, dtype=np.int64) % 2  # red aggregates sort first
+        for axis, size in zip(range(4), extent, strict=True):
+            key = key * size + coarse_cells[:, axis]
+        order = np.argsort(key)
+        starts = np.flatnonzero(np.diff(key[order], prepend=-1))
+        parent = np.empty(len(key), dtype=np.int32)
+        parent[order] = np.cumsum(np.diff(key[order], prepend=-1) != 0) - 1
+        first, n = order[starts], len(starts)
+        neighbours = np.full((n, 6), -1, dtype=np.int32)
+        couplings = np.zeros((n, 6), dtype=self.couplings.dtype)
+        own = self.diagonal.astype(np.float64)
+        parent_of = np.append(parent, -1)  # the table's -1 reads the appended -1
+        for k in range(3, 6):  # each face once, from its -x, -y or -z side: the operator is symmetric
+            across = parent_of[self.neighbours[:, k]]
+            inner = across == parent
+            own += 2 * np.where(inner, self.couplings[:, k], 0)
+            crossing = np.flatnonzero((across >= 0) & ~inner)
+            here, there, weight = parent[crossing], across[crossing], self.couplings[crossing, k]
+            neighbours[here, k], neighbours[there, 5 - k] = there, here  # one aggregate lies across each face
+            couplings[:, k] = np.bincount(here, weights=weight, minlength=n)
+            couplings[:, 5 - k] = np.bincount(there, weights=weight, minlength=n)
+        diagonal = np.bincount(parent, weights=own, minlength=n).astype(self.diagonal.dtype)
+        return parent, GridOperator(neighbours, couplings, diagonal, coarse_cells[first])
+
+
 def block_system(
-    table: np.ndarray, bone_of: np.ndarray, owner: np.ndarray, near: np.ndarray
-) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray, np.ndarray]:
-    """One bone's field per diagonal block: the graph Laplacian on the bone's free neighbourhood.
+    table: np.ndarray, coordinates: np.ndarray, bone_of: np.ndarray, owner: np.ndarray, near: np.ndarray
+) -> tuple[GridOperator, np.ndarray, np.ndarray]:
+    """One bone's field per block: the graph Laplacian on the bone's free neighbourhood.
 
     Solid neighbours outside a field's neighbourhood, and other bones' filaments, count in a
     voxel's degree and hold the field at 0; the bone's own filament holds it at 1 (the right-hand
-    side). Rows run bone by bone and, within a bone, in voxel order, so each row's columns are
-    sorted.
+    side). Unknowns run red voxels (even x + y + z) first, as the multigrid's sweeps want them,
+    then bone by bone, then in voxel order.
 
     Parameters
     ----------
     table : (N, 6) int32, from `neighbour_table`
+    coordinates : (N, 3) int32, voxel of each solid row
     bone_of : (N,) int64, bone of each filament voxel, -1 elsewhere
     owner : (N,) int64, from `nearest_bone`
     near : (B, B) bool, from `neighbourhoods`
 
     Returns
     -------
-    matrix : (U, U) csr SOLVE_DTYPE, symmetric positive definite
+    operator : GridOperator of U unknowns, SOLVE_DTYPE; its cells' field is the bone
     rhs : (U,) SOLVE_DTYPE
-    voxel, bone : (U,) int64, the voxel row and the bone of each unknown
+    voxel : (U,) int64, the solid row of each unknown
     """
-    degree = (table >= 0).sum(axis=1).astype(SOLVE_DTYPE)
-    bone_of_neighbour = np.append(bone_of, -1)[table]
-    local = np.full(len(table) + 1, -1, dtype=np.int32)  # the extra slot answers the table's -1
     by_owner = np.argsort(owner, kind="stable")
     cell_starts = np.searchsorted(owner[by_owner], np.arange(near.shape[0] + 1))
-    rows, rhs, unknown_voxel, unknown_bone = [], [], [], []
-    offset = 0
-    for bone in np.unique(bone_of[bone_of >= 0]):
-        region = np.sort(
-            np.concatenate([by_owner[cell_starts[c] : cell_starts[c + 1]] for c in np.flatnonzero(near[bone])])
-        )
+    red = coordinates.sum(axis=1) % 2 == 0
+    bones = np.unique(bone_of[bone_of >= 0])
+    free_of_bone = []
+    for bone in bones:
+        cells = np.flatnonzero(near[bone])
+        region = np.sort(np.concatenate([by_owner[cell_starts[c] : cell_starts[c + 1]] for c in cells]))
         free = region[bone_of[region] < 0]
-        local[free] = np.arange(offset, offset + len(free))
-        # -x, -y, -z, self, +z, +y, +x: columns stay sorted
-        rows.append(np.concatenate([local[table[free, :3]], local[free, None], local[table[free, 3:]]], axis=1))
-        local[free] = -1
-        rhs.append((bone_of_neighbour[free] == bone).sum(axis=1).astype(SOLVE_DTYPE))
-        unknown_voxel.append(free)
-        unknown_bone.append(np.full(len(free), bone))
-        offset += len(free)
-    voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
-    columns = np.concatenate(rows)
-    inside = columns >= 0
-    indptr = np.concatenate([[0], np.cumsum(inside.sum(axis=1))])
-    data = np.full(int(indptr[-1]), -1, dtype=SOLVE_DTYPE)
-    data[indptr[:-1] + inside[:, :3].sum(axis=1)] = degree[voxel]
-    matrix = sp.csr_matrix((data, columns[inside], indptr.astype(np.int32)), shape=(len(voxel),) * 2)
-    matrix.has_sorted_indices = True
-    return matrix, np.concatenate(rhs), voxel, bone
+        free_of_bone.append((free[red[free]], free[~red[free]]))
+    # Every red unknown before every black one, as the multigrid's sweeps want them.
+    voxel = np.concatenate([f[colour] for colour in (0, 1) for f in free_of_bone])
+    bone = np.concatenate(
+        [
+            np.full(len(f[colour]), b, dtype=np.int32)
+            for colour in (0, 1)
+            for b, f in zip(bones, free_of_bone, strict=True)
+        ]
+    )
+    neighbours = np.empty((len(voxel), table.shape[1]), dtype=np.int32)
+    rhs = np.zeros(len(voxel), dtype=SOLVE_DTYPE)
+    local = np.full(len(table) + 1, -1, dtype=np.int32)  # the extra slot answers the table's -1
+    starts = np.cumsum([0] + [len(f[colour]) for colour in (0, 1) for f in free_of_bone])
+    seed_rows = np.flatnonzero(bone_of >= 0)
+    for i, (b, (red_free, black_free)) in enumerate(zip(bones, free_of_bone, strict=True)):
+        red_span = slice(starts[i], starts[i + 1])
+        black_span = slice(starts[len(bones) + i], starts[len(bones) + i + 1])
+        local[red_free] = np.arange(red_span.start, red_span.stop)
+        local[black_free] = np.arange(black_span.start, black_span.stop)
+        neighbours[red_span] = local[table[red_free]]
+        neighbours[black_span] = local[table[black_free]]
+        # The bone's own filament voxels feed each free face neighbour one unit of heat.
+        touched = local[table[seed_rows[bone_of[seed_rows] == b]]]
+        np.add.at(rhs, touched[touched >= 0], 1)
+        local[red_free] = -1
+        local[black_free] = -1
+    degree = _row_counts(table >= 0).astype(SOLVE_DTYPE)
+    operator = GridOperator(
+        neighbours=neighbours,
+        couplings=np.where(neighbours >= 0, SOLVE_DTYPE(-1), SOLVE_DTYPE(0)),
+        diagonal=degree[voxel],
+        cells=np.column_stack([bone, coordinates[voxel]]).astype(np.int32),
+    )
+    return operator, rhs, voxel
 
 
-class _ResidualProgress(list):
-    """pyamg's residual history, reporting each CG iteration as the share of the way, in orders of
-    magnitude, from the first residual to the tolerance."""
+class _Level:
+    """One level of the multigrid, its unknowns red (even x + y + z) first: a red voxel's face
+    neighbours are all black and a black one's all red, so a Gauss-Seidel sweep is two
+    half-size products, each colour from the other's latest values.
 
-    def __init__(self, tolerance: float, report: Callable[[float], None]) -> None:
-        super().__init__()
-        self.tolerance, self.report, self.best = tolerance, report, 0.0
-
-    def append(self, norm: float) -> None:
-        super().append(norm)
-        if self[0] > 0 and norm > 0:
-            self.best = max(self.best, min(1.0, math.log(norm / self[0]) / math.log(self.tolerance)))
-            self.report(self.best)
-
-
-def grid_aggregates(cells: np.ndarray, max_coarse: int) -> list[sp.csr_matrix]:
-    """Aggregation operators of a geometric hierarchy: each coarse unknown is a 2x2x2 block of
-    voxels of one field, halving the grid per level until at most `max_coarse` unknowns remain.
-
-    Parameters
+    Attributes
     ----------
-    cells : (U, 4) int64
-        Field (block of the matrix) and x, y, z voxel of each unknown.
-    max_coarse : int
-
-    Returns
-    -------
-    list of (U_l, U_l+1) csr float32, ones mapping each unknown of level l to its aggregate
+    red_rows : (R, U - R) csr, couplings of the red unknowns to the black
+    black_rows : (U - R, R) csr
+    parent : (U,) int32, aggregate of each unknown on the next level, of which there are n_coarse
     """
-    aggregates = []
-    while len(cells) > max_coarse:
-        coarse = cells // [1, 2, 2, 2]
-        extent = coarse.max(axis=0) + 1
-        key = ((coarse[:, 0] * extent[1] + coarse[:, 1]) * extent[2] + coarse[:, 2]) * extent[3] + coarse[:, 3]
-        _, first, parent = np.unique(key, return_index=True, return_inverse=True)
-        if len(first) == len(cells):  # one voxel per field is left: no block to merge
-            break
-        n = len(cells)
-        aggregates.append(
-            sp.csr_matrix(
-                (np.ones(n, dtype=np.float32), parent.astype(np.int32), np.arange(n + 1, dtype=np.int32)),
-                shape=(n, len(first)),
-            )
-        )
-        cells = coarse[first]
-    return aggregates
+
+    def __init__(self, operator: GridOperator, parent: np.ndarray, n_coarse: int) -> None:
+        n, self.n_red = len(operator.diagonal), int(np.count_nonzero(operator.cells[:, 1:].sum(axis=1) % 2 == 0))
+        self.red_rows = self._rows(operator, slice(0, self.n_red), self.n_red, n - self.n_red)
+        self.black_rows = self._rows(operator, slice(self.n_red, n), 0, self.n_red)
+        self.diagonal, self.inverse_diagonal = operator.diagonal, 1 / operator.diagonal
+        self.parent, self.n_coarse = parent, n_coarse
+
+    @staticmethod
+    def _rows(operator: GridOperator, rows: slice, first_column: int, n_columns: int) -> sp.csr_matrix:
+        neighbours = operator.neighbours[rows]
+        inside = neighbours >= 0
+        indptr = np.concatenate([[0], np.cumsum(inside)])[:: inside.shape[1]]
+        data = operator.couplings[rows][inside]
+        return sp.csr_matrix((data, neighbours[inside] - first_column, indptr), shape=(len(neighbours), n_columns))
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        n = self.n_red
+        return self.diagonal * x + np.concatenate([self.red_rows @ x[n:], self.black_rows @ x[:n]])
+
+    def sweep(self, x: np.ndarray, rhs: np.ndarray, red_first: bool) -> None:
+        n, inverse = self.n_red, self.inverse_diagonal
+        for red in (True, False) if red_first else (False, True):
+            if red:
+                x[:n] = (rhs[:n] - self.red_rows @ x[n:]) * inverse[:n]
+            else:
+                x[n:] = (rhs[n:] - self.black_rows @ x[:n]) * inverse[n:]
+
+    def restrict_residual(self, x: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """The coarse level's share of rhs - A x, right after a red-then-black sweep (which
+        leaves no residual on the black unknowns)."""
+        n = self.n_red
+        red = rhs[:n] - self.diagonal[:n] * x[:n] - self.red_rows @ x[n:]
+        return np.bincount(self.parent[:n], weights=red, minlength=self.n_coarse).astype(rhs.dtype)
+
+
+class _Multigrid:
+    """Geometric multigrid on a GridOperator: aggregates of 2x2x2 voxels, one forward red-black
+    Gauss-Seidel sweep before the coarse correction and one backward after (a symmetric cycle,
+    as CG needs), sparse LU on the coarsest level."""
+
+    def __init__(self, operator: GridOperator) -> None:
+        self.levels: list[_Level] = []
+        while len(operator.diagonal) > COARSEST_UNKNOWNS:
+            parent, coarse = operator.coarsened()
+            if len(coarse.diagonal) == len(operator.diagonal):  # one voxel per field is left
+                break
+            self.levels.append(_Level(operator, parent, len(coarse.diagonal)))
+            operator = coarse
+        self.coarsest = splu(operator.to_csr().tocsc().astype(np.float64))
+
+    def cycle(self, rhs: np.ndarray, depth: int = 0) -> np.ndarray:
+        """Approximate solution of level `depth`'s system from a zero start (a V-cycle)."""
+        if depth == len(self.levels):
+            return self.coarsest.solve(rhs.astype(np.float64)).astype(rhs.dtype)
+        level = self.levels[depth]
+        x = np.zeros_like(rhs)
+        level.sweep(x, rhs, red_first=True)
+        x += self.cycle(level.restrict_residual(x, rhs), depth + 1)[level.parent]
+        level.sweep(x, rhs, red_first=False)
+        return x
+
+
+def _progress_share(first: float, norm: float, tolerance: float) -> float:
+    """Share of the way, in orders of magnitude, from the first residual to the tolerance."""
+    return min(1.0, math.log(norm / first) / math.log(tolerance)) if first > 0 and norm > 0 else 0.0
 
 
 def solve(
-    matrix: sp.csr_matrix,
-    rhs: np.ndarray,
-    cells: np.ndarray,
-    tolerance: float,
-    progress: Callable[[float], None] | None = None,
+    operator: GridOperator, rhs: np.ndarray, tolerance: float, progress: Callable[[float], None] | None = None
 ) -> np.ndarray:
-    """Solve the SPD system on voxels: direct when small, else CG preconditioned by a multigrid
-    W-cycle over the grid's own 2x2x2 hierarchy.
+    """Solve the SPD system: direct when small, else CG preconditioned by the grid multigrid.
 
     Parameters
     ----------
-    matrix : (U, U) csr, symmetric positive definite, coupling only face neighbours of one field
+    operator : GridOperator of U unknowns
     rhs : (U,) float
-    cells : (U, 4) int64
-        Field and x, y, z voxel of each unknown.
-    tolerance : float, relative residual
+    tolerance : float, residual relative to the rhs
     progress : called with the fraction of the solve done, after each CG iteration
 
     Returns
     -------
     (U,), the dtype of rhs
     """
-    if matrix.shape[0] <= DIRECT_SOLVE_MAX_UNKNOWNS:
-        return sp.linalg.spsolve(matrix.tocsc(), rhs)
-    # Measured on Soldier at 256^3 (2M unknowns), each choice against the alternatives:
-    # - aggregates are the grid's 2x2x2 blocks, not pyamg's: 12 CG iterations against 19
-    #   (its star-shaped aggregates interpolate a smooth field worse) and no aggregation pass;
-    # - no prolongation smoothing: 4 iterations instead of 12, but 9.6 s of setup against 0.5 s;
-    # - a W-cycle: 7 iterations against the V-cycle's 12, and each level holds a seventh of the
-    #   one above, so visiting the coarse levels twice costs a fifth more per cycle;
-    # - one forward Gauss-Seidel sweep before and one backward after: a symmetric cycle, as CG
-    #   needs, at half the smoothing work of symmetric sweeps;
-    # - a sparse LU on the small coarsest level beats the dense pseudo-inverse.
-    hierarchy = pyamg.smoothed_aggregation_solver(
-        matrix,
-        symmetry="symmetric",
-        strength=None,
-        aggregate=[("predefined", {"AggOp": a}) for a in grid_aggregates(cells, COARSEST_UNKNOWNS)],
-        smooth=None,
-        improve_candidates=None,
-        coarse_solver="splu",
-        presmoother=("gauss_seidel", {"sweep": "forward"}),
-        postsmoother=("gauss_seidel", {"sweep": "backward"}),
-    )
-    # pyamg keeps coarse levels as BSR with 1x1 blocks, where its Gauss-Seidel and the
-    # transfers run at half the speed of CSR (V-cycle 0.23 s -> 0.16 s at 256^3).
-    for level in hierarchy.levels:
-        level.A = sp.csr_matrix(level.A)
-        if hasattr(level, "P"):
-            level.P, level.R = sp.csr_matrix(level.P), sp.csr_matrix(level.R)
-    residuals = _ResidualProgress(tolerance, progress) if progress else None
-    return hierarchy.solve(rhs, tol=tolerance, accel="cg", cycle="W", maxiter=MAX_CG_ITERATIONS, residuals=residuals)
+    if len(rhs) <= DIRECT_SOLVE_MAX_UNKNOWNS:
+        return spsolve(operator.to_csr().tocsc(), rhs).astype(rhs.dtype)
+    # Measured on Soldier at 256^3 (2M unknowns) against pyamg's smoothed aggregation solver
+    # with plain aggregation (19 CG iterations): the grid's 2x2x2 aggregates interpolate a
+    # smooth field better than pyamg's stars (12), a W-cycle costs a fifth more than a V-cycle
+    # since each level is a seventh of the one above (8), and red-black sweeps need no sparse
+    # triangular solve. Smoothing the prolongation took 4 iterations but 9.6 s of setup.
+    red_first = np.argsort(operator.cells[:, 1:].sum(axis=1) % 2, kind="stable")
+    in_order = np.array_equal(red_first, np.arange(len(rhs)))  # block_system numbers them so
+    multigrid = _Multigrid(operator if in_order else operator.permuted(red_first))
+    fine = multigrid.levels[0]
+    b = rhs[red_first]
+    x, r = np.zeros_like(b), b.copy()
+    z = multigrid.cycle(r)
+    direction, rz = z.copy(), float(r @ z)
+    target, first = tolerance * float(np.linalg.norm(b)), float(np.linalg.norm(r))
+    for _ in range(MAX_CG_ITERATIONS):
+        product = fine.matvec(direction)
+        step = rz / float(direction @ product)
+        x += step * direction
+        r -= step * product
+        norm = float(np.linalg.norm(r))
+        if progress:
+            progress(_progress_share(first, norm, tolerance))
+        if norm <= target:
+            break
+        z = multigrid.cycle(r)
+        rz, previous = float(r @ z), rz
+        direction *= rz / previous
+        direction += z
+    out = np.empty_like(x)
+    out[red_first] = x
+    return out
 
 
 def heat(
@@ -316,9 +439,9 @@ def heat(
     bone_of[seed_rows] = seeds[seeds >= 0]
     owner = nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
     near = neighbourhoods(table, owner, n_bones)
-    matrix, rhs, voxel, bone = block_system(table, bone_of, owner, near)
-    cells = np.column_stack([bone, *np.unravel_index(np.flatnonzero(solid)[voxel], solid.shape)])
-    values = solve(matrix, rhs, cells, tolerance, progress) if len(voxel) else voxel
+    operator, rhs, voxel = block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, near)
+    bone = operator.cells[:, 0]
+    values = solve(operator, rhs, tolerance, progress) if len(voxel) else rhs
 
     fixed = seed_rows
     rows = np.concatenate([voxel, fixed])
