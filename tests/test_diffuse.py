@@ -134,3 +134,17 @@ def test_block_system_matches_a_slow_reference():
     assert np.array_equal(operator.cells[:, 1:], np.argwhere(solid)[voxel])
     assert abs(operator.to_csr()[order][:, order] - matrix).max() == 0
     assert np.array_equal(rhs[order], expected_rhs)
+
+
+def test_fields_of_one_voxel_each_are_solved_directly():
+    """Coarsening stalls at once when no 2x2x2 block holds two unknowns of one field."""
+    n = diffuse.DIRECT_SOLVE_MAX_UNKNOWNS + 5
+    rng = np.random.default_rng(9)
+    operator = diffuse.GridOperator(
+        neighbours=np.full((n, 6), -1, dtype=np.int32),
+        couplings=np.zeros((n, 6)),
+        diagonal=rng.random(n) + 1,
+        cells=np.column_stack([np.arange(n), rng.integers(0, 64, (n, 3))]).astype(np.int32),
+    )
+    rhs = rng.random(n)
+    assert np.allclose(diffuse.solve(operator, rhs, 1e-3), rhs / operator.diagonal)

@@ -330,7 +330,7 @@ class _Multigrid:
         self.levels: list[_Level] = []
         while len(operator.diagonal) > COARSEST_UNKNOWNS:
             parent, coarse = operator.coarsened()
-            if len(coarse.diagonal) == len(operator.diagonal):  # one voxel per field is left
+            if len(coarse.diagonal) == len(operator.diagonal):  # no block holds two unknowns of a field
                 break
             self.levels.append(_Level(operator, parent, len(coarse.diagonal)))
             operator = coarse
@@ -372,15 +372,28 @@ def solve(
     if len(rhs) <= DIRECT_SOLVE_MAX_UNKNOWNS:
         return spsolve(operator.to_csr().tocsc(), rhs).astype(rhs.dtype)
     # Measured on Soldier at 256^3 (2M unknowns) against pyamg's smoothed aggregation solver
-    # with plain aggregation (19 CG iterations): the grid's 2x2x2 aggregates interpolate a
-    # smooth field better than pyamg's stars (12), a W-cycle costs a fifth more than a V-cycle
-    # since each level is a seventh of the one above (8), and red-black sweeps need no sparse
-    # triangular solve. Smoothing the prolongation took 4 iterations but 9.6 s of setup.
-    red_first = np.argsort(operator.cells[:, 1:].sum(axis=1) % 2, kind="stable")
-    in_order = np.array_equal(red_first, np.arange(len(rhs)))  # block_system numbers them so
+    # with plain aggregation (19 CG iterations, 4.0 s of CPU with its setup): the grid's own
+    # 2x2x2 aggregates interpolate a smooth field better than pyamg's stars, red-black sweeps
+    # smooth better than lexicographic ones and the hierarchy is built by bincounts, not sparse
+    # products (13 iterations, 2.5 s). A W-cycle took 8 iterations but longer; smoothing the
+    # prolongation 4 iterations but 9.6 s of setup; over-correcting the coarse level no fewer.
+    colour = operator.cells[:, 1:].sum(axis=1) % 2
+    in_order = bool(np.all(colour[:-1] <= colour[1:]))  # block_system numbers them red first
+    red_first = np.arange(len(rhs)) if in_order else np.argsort(colour, kind="stable")
     multigrid = _Multigrid(operator if in_order else operator.permuted(red_first))
-    fine = multigrid.levels[0]
     b = rhs[red_first]
+    # With no level above the coarsest (coarsening stalled at once) its direct solve is exact.
+    x = _conjugate_gradients(multigrid, b, tolerance, progress) if multigrid.levels else multigrid.cycle(b)
+    out = np.empty_like(x)
+    out[red_first] = x
+    return out
+
+
+def _conjugate_gradients(
+    multigrid: _Multigrid, b: np.ndarray, tolerance: float, progress: Callable[[float], None] | None
+) -> np.ndarray:
+    """CG on the finest level's system, preconditioned by one multigrid cycle per iteration."""
+    fine = multigrid.levels[0]
     x, r = np.zeros_like(b), b.copy()
     z = multigrid.cycle(r)
     direction, rz = z.copy(), float(r @ z)
@@ -399,9 +412,7 @@ def solve(
         rz, previous = float(r @ z), rz
         direction *= rz / previous
         direction += z
-    out = np.empty_like(x)
-    out[red_first] = x
-    return out
+    return x
 
 
 def heat(
