@@ -73,7 +73,7 @@ def _peak_memory_mib() -> float:
     """Peak resident memory of the process since the last reset (elsewhere: since it started).
 
     Read from the kernel rather than tracemalloc, which slowed the engine by 10-20% and could not
-    see what pyamg and SuperLU allocate in C++.
+    see what SuperLU allocates in C++.
     """
     with suppress(OSError):
         found = re.search(r"VmHWM:\s+(\d+) kB", Path("/proc/self/status").read_text())
