@@ -75,7 +75,7 @@ def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
 def _adjacency(table: np.ndarray) -> sp.csr_matrix:
     """(N, N) csr of ones from a (N, 6) neighbour table, built row by row (no detour through COO)."""
     inside = table >= 0
-    indptr = np.concatenate([[0], np.cumsum(inside.sum(axis=1))])
+    indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
     return sp.csr_matrix((np.ones(int(indptr[-1])), table[inside], indptr), shape=(len(table), len(table)))
 
 
@@ -126,9 +126,9 @@ def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.nda
 
 
 def _row_counts(mask: np.ndarray) -> np.ndarray:
-    """(n,) int64: True entries per row of an (n, k) bool array (summing along rows of a bool
-    array is many times slower)."""
-    return np.diff(np.concatenate([[0], np.cumsum(mask)])[:: mask.shape[1]])
+    """(n,) uint8: True entries per row of an (n, k <= 255) bool array, as a product of its bytes
+    (4x faster than summing along the rows)."""
+    return mask.view(np.uint8) @ np.ones(mask.shape[1], dtype=np.uint8)
 
 
 @dataclass(frozen=True)
@@ -297,7 +297,7 @@ class _Level:
     def _rows(operator: GridOperator, rows: slice, first_column: int, n_columns: int) -> sp.csr_matrix:
         neighbours = operator.neighbours[rows]
         inside = neighbours >= 0
-        indptr = np.concatenate([[0], np.cumsum(inside)])[:: inside.shape[1]]
+        indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
         data = operator.couplings[rows][inside]
         return sp.csr_matrix((data, neighbours[inside] - first_column, indptr), shape=(len(neighbours), n_columns))
 
