@@ -444,11 +444,10 @@ def heat(
     index = np.full(solid.shape, -1, dtype=np.int32)
     index[solid] = np.arange(int(solid.sum()))
     table = neighbour_table(index)
-    adjacency = _adjacency(table)
     bone_of = np.full(len(table), -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
-    owner = nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    owner = nearest_bone(_adjacency(table), seed_rows, bone_of[seed_rows])  # not held through the solve
     near = neighbourhoods(table, owner, n_bones)
     operator, rhs, voxel = block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, near)
     bone = operator.cells[:, 0]
