@@ -20,7 +20,7 @@ from worker.local import skin_files
 from worker.params import SkinParams
 
 PORT = 18999
-BASE = f"http://127.0.0.1:{PORT}"
+"""Default port of the private server; --port picks another (sessions sharing a machine)."""
 WORKERS = 2
 
 
@@ -78,9 +78,10 @@ def _studio(client: httpx.Client) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--uploads", type=int, default=15)
+    parser.add_argument("--port", type=int, default=PORT)
     args = parser.parse_args()
     results: dict = {}
-    with serving(PORT, WORKERS), httpx.Client(base_url=BASE, timeout=60) as client:
+    with serving(args.port, WORKERS), httpx.Client(base_url=f"http://127.0.0.1:{args.port}", timeout=60) as client:
         soldier = next(p for p in model_paths() if p.stem == "Soldier")
         data = soldier.read_bytes()
         overhead, ids = [], []
