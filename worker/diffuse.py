@@ -183,24 +183,26 @@ class GridOperator:
         for axis, size in zip(range(4), extent, strict=True):
             key = key * size + coarse_cells[:, axis]
         order = np.argsort(key)
-        starts = np.flatnonzero(np.diff(key[order], prepend=-1))
+        new_block = np.diff(key[order], prepend=-1) != 0
         parent = np.empty(len(key), dtype=np.int32)
-        parent[order] = np.cumsum(np.diff(key[order], prepend=-1) != 0) - 1
-        first, n = order[starts], len(starts)
+        parent[order] = np.cumsum(new_block) - 1
+        first = order[new_block]
+        n = len(first)
         neighbours = np.full((n, 6), -1, dtype=np.int32)
         couplings = np.zeros((n, 6), dtype=self.couplings.dtype)
-        own = self.diagonal.astype(np.float64)
         parent_of = np.append(parent, -1)  # the table's -1 reads the appended -1
         for k in range(3, 6):  # each face once, from its -x, -y or -z side: the operator is symmetric
             across = parent_of[self.neighbours[:, k]]
-            inner = across == parent
-            own += 2 * np.where(inner, self.couplings[:, k], 0)
-            crossing = np.flatnonzero((across >= 0) & ~inner)
+            crossing = np.flatnonzero((across >= 0) & (across != parent))
             here, there, weight = parent[crossing], across[crossing], self.couplings[crossing, k]
             neighbours[here, k], neighbours[there, 5 - k] = there, here  # one aggregate lies across each face
             couplings[:, k] = np.bincount(here, weights=weight, minlength=n)
             couplings[:, 5 - k] = np.bincount(there, weights=weight, minlength=n)
-        diagonal = np.bincount(parent, weights=own, minlength=n).astype(self.diagonal.dtype)
+        # P^T A P sums A's row sums over each aggregate (each row of P holds one 1), so the
+        # diagonal is what the aggregate's row sum leaves after its couplings.
+        row_sums = self.diagonal.astype(np.float64) + self.couplings.sum(axis=1, dtype=np.float64)
+        diagonal = np.bincount(parent, weights=row_sums, minlength=n) - couplings.sum(axis=1, dtype=np.float64)
+        diagonal = diagonal.astype(self.diagonal.dtype)
         return parent, GridOperator(neighbours, couplings, diagonal, coarse_cells[first])
 
 
