@@ -10,18 +10,18 @@ from pathlib import PurePath
 
 from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
-from worker.formats import bvh, gltf, mesh, skeleton_json, smd
+from worker.formats import bvh, fbx, gltf, mesh, skeleton_json, smd
 from worker.limits import Limits
 
-MESH_FORMATS = ("gltf", "smd", *mesh.MESH_TYPES)
+MESH_FORMATS = ("gltf", "fbx", "smd", *mesh.MESH_TYPES)
 SKELETON_FORMATS = ("bvh", "smd", "skeleton_json")
-OUTPUT_FORMATS = ("glb", "smd", "json")
+OUTPUT_FORMATS = ("glb", "fbx", "smd", "json")
 
 
 def detect(filename: str, data: bytes) -> str:
     """Name the format of a file from its content (the extension only breaks ties).
 
-    Returns one of "gltf", "smd", "bvh", "skeleton_json", "obj", "ply", "stl", "off".
+    Returns one of "gltf", "fbx", "smd", "bvh", "skeleton_json", "obj", "ply", "stl", "off".
     """
     if not data:
         raise InvalidAsset(f"{filename or 'the file'} is empty")
@@ -30,6 +30,8 @@ def detect(filename: str, data: bytes) -> str:
     text = head.decode("utf-8", errors="ignore").lstrip().lower()
     if head[:4] == gltf.GLB_MAGIC:
         return "gltf"
+    if fbx.is_fbx(head):
+        return "fbx"
     if text.startswith("{"):
         return "gltf" if '"asset"' in text or suffix == "gltf" else "skeleton_json"
     if text.startswith("hierarchy"):
@@ -45,8 +47,8 @@ def detect(filename: str, data: bytes) -> str:
     if suffix == "obj" or any(line.startswith(("v ", "f ")) for line in text.splitlines()[:200]):
         return "obj"
     raise UnsupportedFormat(
-        f"{filename or 'the file'} is not a format Heatskin reads; meshes: .glb/.gltf, .obj, .ply, .stl, .off, .smd; "
-        "skeletons: .bvh, .smd, .json"
+        f"{filename or 'the file'} is not a format Heatskin reads; meshes: .glb/.gltf, .fbx, .obj, .ply, .stl, .off, "
+        ".smd; skeletons: .bvh, .smd, .json"
     )
 
 
@@ -103,6 +105,8 @@ def read_asset(
         if skeleton is None:
             raise InvalidAsset(f"a .{kind} mesh has no skeleton: send a .bvh, .smd or .json skeleton with it")
         asset = gltf.read(mesh.to_glb(data, kind), skeleton=skeleton, limits=limits)
+    elif kind == "fbx":
+        asset = fbx.read(data, skeleton=skeleton, limits=limits)
     elif kind == "gltf":
         asset = gltf.read(data, resources, skeleton=skeleton, skeleton_root=skeleton_root, limits=limits)
     else:
@@ -119,10 +123,14 @@ def check_asset(asset: Asset, limits: Limits) -> None:
 
 
 def output_formats(asset: Asset) -> tuple[str, ...]:
-    """Formats this asset can be written in, its own kind first."""
+    """Formats this asset can be written in, its own kind first (an FBX's glb and FBX come from
+    Blender, and without it an FBX gets json and smd only)."""
     smd_ok = len(asset.skeleton) <= smd.MAX_BONES
     if asset.kind == "smd":
         return ("smd", "json")
+    if asset.kind == "fbx":
+        written = ("fbx", "glb") if fbx.can_write() else ()
+        return (*written, "json", "smd") if smd_ok else (*written, "json")
     return ("glb", "json", "smd") if smd_ok else ("glb", "json")
 
 
@@ -151,14 +159,21 @@ def cap_influences(weights: PartWeights, most: int) -> PartWeights:
 
 
 def check_output(asset: Asset, fmt: str) -> None:
-    """Raise UnsupportedFormat unless `asset` can be written as `fmt`."""
+    """Raise UnsupportedFormat unless `asset` can be written as `fmt`: one of its output formats, or
+    FBX on request for a glTF (Blender converts the skinned glb)."""
+    if fmt == "fbx" and asset.kind == "gltf" and fbx.can_write():
+        return
     if fmt not in output_formats(asset):
         raise UnsupportedFormat(f"this asset cannot be written as {fmt}; it can be: {', '.join(output_formats(asset))}")
 
 
 def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
-    """The skinned asset in `fmt` ("glb", "smd" or "json")."""
+    """The skinned asset in `fmt` ("glb", "fbx", "smd" or "json")."""
     check_output(asset, fmt)
+    if asset.kind == "fbx" and fmt in ("fbx", "glb"):
+        return fbx.write(asset, weights, fmt)
+    if fmt == "fbx":
+        return fbx.from_glb(gltf.write(asset, weights))
     if fmt == "glb":
         return gltf.write(asset, weights)
     if fmt == "smd":

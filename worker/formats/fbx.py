@@ -1,0 +1,192 @@
+"""Autodesk FBX (binary and ASCII, 6.1 and 7.x): read with ufbx, written by Blender's exporter.
+
+Reading runs ufbx (`worker.formats.fbx_scene`) in a child process capped in address space and
+time, so a hostile file costs a bounded amount and a crash in the native parser fails the read
+with a reason instead of killing the worker. Writing hands the original file and the new weights
+to Blender's FBX importer and exporter (`worker.formats.fbx_blender`, run by the bpy Python in
+``.venv-blender`` or ``$HEATSKIN_BLENDER_PYTHON``): the one free FBX writer that Blender, Unity
+and Unreal all read skinned. The Asset's model space is right-handed, Y up, in meters.
+"""
+
+import io
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+
+from worker.asset import Asset, MeshPart, PartWeights, Skeleton
+from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
+from worker.formats import fbx_scene
+from worker.formats.ceilings import MAX_DEPTH, check_coordinates
+from worker.limits import Limits
+
+BINARY_MAGIC = b"Kaydara FBX Binary  \x00"
+ASCII_MARKERS = (b"FBXHeaderExtension", b"; FBX ")
+"""Text every ASCII FBX starts with (after comments): its header block, or the exporter's comment."""
+READ_TIMEOUT_S = 60
+"""Wall time the ufbx child may take; ufbx reads a 100 MB file in about a second."""
+READ_MEMORY_FACTOR = 40
+"""Address space the ufbx child may take, in multiples of the file size (ufbx's scene is a few
+times the file; numpy and the interpreter need a fixed base besides)."""
+READ_MEMORY_BASE_MB = 1024
+"""Address space of the ufbx child before the file's share, in MiB."""
+WRITE_TIMEOUT_S = 300
+"""Wall time Blender may take to import, re-weight and export one file."""
+BLENDER_PYTHON_ENV = "HEATSKIN_BLENDER_PYTHON"
+"""Environment variable naming the Python that has bpy (default: the checkout's .venv-blender)."""
+DEFAULT_BLENDER_PYTHON = Path(__file__).resolve().parents[2] / ".venv-blender" / "bin" / "python"
+WRITER_SCRIPT = Path(__file__).with_name("fbx_blender.py")
+
+
+@dataclass(frozen=True)
+class Source:
+    """What the writer needs besides the weights: the file itself, and the node name of each part."""
+
+    data: bytes
+    parts: tuple[str, ...]
+
+
+def is_fbx(head: bytes) -> bool:
+    """Whether the first bytes of a file are those of a binary or ASCII FBX."""
+    if head.startswith(BINARY_MAGIC):
+        return True
+    text = head.lstrip(b"\xef\xbb\xbf \t\r\n")
+    return text.startswith(ASCII_MARKERS[1]) or (text.startswith(b";") and ASCII_MARKERS[0] in head)
+
+
+def _cap_child(memory_bytes: int) -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+
+
+def _scene(data: bytes, limits: Limits) -> dict[str, np.ndarray]:
+    """Run ufbx on `data` in a capped child; its arrays, or the reason it refused."""
+    caps = {
+        "max_joints": limits.max_joints,
+        "max_vertices": limits.max_vertices,
+        "max_triangles": limits.max_triangles,
+        "max_depth": MAX_DEPTH,
+    }
+    memory = READ_MEMORY_BASE_MB * 2**20 + READ_MEMORY_FACTOR * len(data)
+    try:
+        child = subprocess.run(
+            [sys.executable, "-I", fbx_scene.__file__, json.dumps(caps)],
+            input=data,
+            capture_output=True,
+            timeout=READ_TIMEOUT_S,
+            preexec_fn=lambda: _cap_child(memory),
+            check=False,
+        )
+    except subprocess.TimeoutExpired as exc:
+        raise LimitExceeded(f"the FBX took longer than {READ_TIMEOUT_S} s to read") from exc
+    reason = child.stderr.decode("utf-8", errors="replace").strip().splitlines()
+    if child.returncode == fbx_scene.EXIT_LIMIT:
+        raise LimitExceeded(reason[-1])
+    if child.returncode == fbx_scene.EXIT_INVALID:
+        raise InvalidAsset(reason[-1])
+    if child.returncode != 0:
+        why = "ran out of memory" if any("MemoryError" in line for line in reason) else "crashed"
+        raise InvalidAsset(f"the FBX reader {why} on this file (status {child.returncode}): it is not a readable FBX")
+    with np.load(io.BytesIO(child.stdout), allow_pickle=False) as archive:
+        return {key: archive[key] for key in archive.files}
+
+
+def read(data: bytes, skeleton: Skeleton | None = None, limits: Limits | None = None) -> Asset:
+    """Read an FBX into an Asset (kind "fbx").
+
+    With bones, the skeleton is the file's: bind matrices from the skin clusters when it is
+    skinned, else the rest pose. Without bones, `skeleton` (a separate file, in meters, Y up)
+    is used.
+    """
+    arrays = _scene(data, limits or Limits())
+    meta = json.loads(str(arrays["meta"]))
+    names = tuple(meta["joint_names"])
+    if names and skeleton is not None:
+        raise InvalidAsset("this FBX has its own bones; a separate skeleton file is only for a mesh without one")
+    if not names and skeleton is None:
+        raise InvalidAsset("this FBX has no bones: send a .bvh, .smd or .json skeleton with it")
+    if skeleton is None:
+        check_coordinates(arrays["joint_bind"], "FBX bind pose")
+        skeleton = Skeleton(names, arrays["joint_parents"], arrays["joint_bind"], arrays["joint_deform"])
+    parts = []
+    for i, name in enumerate(meta["parts"]):
+        vertices, mask = arrays[f"part{i}_vertices"], arrays[f"part{i}_mask"]
+        check_coordinates(vertices, f"FBX mesh {name!r}")
+        parts.append(
+            MeshPart(
+                vertices=vertices,
+                faces=arrays[f"part{i}_faces"],
+                joint_mask=mask if mask.any() else None,
+                source=i,
+                name=name,
+            )
+        )
+    document = Source(data, tuple(meta["parts"]))
+    return Asset(tuple(parts), skeleton, "fbx", document, tuple(meta["warnings"]))
+
+
+def blender_python() -> Path:
+    """The Python that has bpy, from $HEATSKIN_BLENDER_PYTHON or the checkout's .venv-blender."""
+    return Path(os.environ.get(BLENDER_PYTHON_ENV) or DEFAULT_BLENDER_PYTHON)
+
+
+@cache
+def can_write() -> bool:
+    """Whether Blender's bpy can be run here to write FBX (checked once per process)."""
+    python = blender_python()
+    if not python.exists():
+        return False
+    probe = subprocess.run([str(python), "-c", "import bpy"], capture_output=True, timeout=WRITE_TIMEOUT_S, check=False)
+    return probe.returncode == 0
+
+
+def _blender(source: bytes, suffix: str, weights: dict[str, np.ndarray] | None, fmt: str) -> bytes:
+    """Run the Blender writer on `source` (an .fbx with the `weights` arrays to put on it, or a skinned
+    .glb to convert) and return the file it wrote as `fmt`."""
+    if not can_write():
+        raise UnsupportedFormat(
+            f"writing {fmt} here needs Blender's bpy ({blender_python()} with bpy, or set {BLENDER_PYTHON_ENV})"
+        )
+    with tempfile.TemporaryDirectory(prefix="heatskin-fbx-") as work:
+        folder = Path(work)
+        (folder / f"in.{suffix}").write_bytes(source)
+        weights_arg = "-"
+        if weights is not None:
+            weights_arg = str(folder / "weights.npz")
+            np.savez(weights_arg, **weights)
+        out = folder / f"out.{fmt}"
+        command = [str(blender_python()), "-I", str(WRITER_SCRIPT), str(folder / f"in.{suffix}"), weights_arg]
+        try:
+            done = subprocess.run(
+                [*command, str(out), fmt], capture_output=True, timeout=WRITE_TIMEOUT_S, cwd=work, check=False
+            )
+        except subprocess.TimeoutExpired as exc:
+            raise LimitExceeded(f"Blender took longer than {WRITE_TIMEOUT_S} s to write the {fmt}") from exc
+        if done.returncode != 0 or not out.exists():
+            lines = done.stderr.decode("utf-8", errors="replace").strip().splitlines() or ["no reason given"]
+            raise InvalidAsset(f"Blender could not write this asset as {fmt}: {lines[-1]}")
+        return out.read_bytes()
+
+
+def write(asset: Asset, weights: list[PartWeights], fmt: str = "fbx") -> bytes:
+    """The FBX asset re-skinned, written by Blender as `fmt` ("fbx" or "glb")."""
+    source: Source = asset.document
+    skeleton = asset.skeleton
+    meta = {"joint_names": list(skeleton.names), "parts": list(source.parts)}
+    arrays = {"meta": np.array(json.dumps(meta)), "joint_parents": skeleton.parents, "joint_heads": skeleton.heads}
+    for part, part_weights in zip(asset.parts, weights, strict=True):
+        arrays[f"part{part.source}_vertices"] = part.vertices
+        arrays[f"part{part.source}_joints"] = part_weights.joints
+        arrays[f"part{part.source}_weights"] = part_weights.weights
+    return _blender(source.data, "fbx", arrays, fmt)
+
+
+def from_glb(glb: bytes) -> bytes:
+    """A skinned glb converted to FBX by Blender (output format "fbx" for a glTF input)."""
+    return _blender(glb, "glb", None, "fbx")
