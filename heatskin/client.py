@@ -38,7 +38,7 @@ POLL_INTERVAL_S = 0.5
 TIMEOUT_S = 60.0
 NO_WORKER_AFTER_S = 5.0
 """How long a job may sit queued before the client asks the server whether any worker is alive."""
-MODEL_SUFFIXES = frozenset((".glb", ".gltf", ".obj", ".ply", ".stl", ".off", ".smd", ".bvh", ".json"))
+MODEL_SUFFIXES = frozenset((".glb", ".gltf", ".fbx", ".obj", ".ply", ".stl", ".off", ".smd", ".bvh", ".json"))
 """The files a folder batch sends (meshes and skeletons); anything else is skipped and reported."""
 SHOWN_FIELDS = ("status", "stage", "progress", "queue_position", "counts")
 

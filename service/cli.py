@@ -306,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     skin = commands.add_parser("skin", help="skin a file on this machine, no server needed")
-    skin.add_argument("input", help="mesh: .glb/.gltf, .obj, .ply, .stl, .off or a reference .smd")
+    skin.add_argument("input", help="mesh: .glb/.gltf, .fbx, .obj, .ply, .stl, .off or a reference .smd")
     skin.add_argument("--skeleton", help="skeleton file for a mesh without one: .bvh, .smd or .json")
     skin.add_argument("-o", "--output", help="output file (default: INPUT.skinned.<format>)")
     skin.add_argument(

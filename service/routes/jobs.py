@@ -23,7 +23,12 @@ from worker.storage import BlobStore, result_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
-MEDIA_TYPES = {"glb": "model/gltf-binary", "smd": "text/plain", "json": "application/json"}
+MEDIA_TYPES = {
+    "glb": "model/gltf-binary",
+    "fbx": "application/octet-stream",
+    "smd": "text/plain",
+    "json": "application/json",
+}
 
 
 def _record(redis: RedisDep, job_id: str, owner: str | None) -> dict:
@@ -74,7 +79,7 @@ UPLOAD_BODY = {
                         "mesh": {
                             "type": "string",
                             "format": "binary",
-                            "description": ".glb .gltf .obj .ply .stl .off .smd",
+                            "description": ".glb .gltf .fbx .obj .ply .stl .off .smd",
                         },
                         "skeleton": {"type": "string", "format": "binary", "description": ".bvh .smd .json"},
                         "params": {"type": "string", "description": "SkinParams as a JSON object (see /v1/params)"},
@@ -173,7 +178,7 @@ def result(
     store: StoreDep,
     settings: SettingsDep,
     owner: OwnerDep,
-    format: Annotated[str | None, Query(pattern="^(glb|smd|json)$")] = None,
+    format: Annotated[str | None, Query(pattern="^(glb|fbx|smd|json)$")] = None,
 ) -> Response:
     record = _record(redis, job_id, owner)
     view = queue.view(redis, record)

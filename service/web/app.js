@@ -1,7 +1,7 @@
 // The upload page: files, parameters, progress, preview, downloads. Uses only the public API.
 import { Viewer } from '/static/viewer.js';
 
-const MESH_EXT = ['glb', 'gltf', 'obj', 'ply', 'stl', 'off', 'smd'];
+const MESH_EXT = ['glb', 'gltf', 'fbx', 'obj', 'ply', 'stl', 'off', 'smd'];
 const SKELETON_EXT = ['bvh', 'smd', 'json'];
 const MAIN_PARAMS = ['resolution', 'sharpness', 'max_influences', 'min_weight', 'exclude_bones'];
 const RECENT_KEY = 'heatskin.recent';

@@ -62,7 +62,10 @@ def is_fbx(head: bytes) -> bool:
 
 
 def _cap_child(memory_bytes: int) -> None:
-    resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+    """Cap the child's address space (never above a cap the worker itself runs under)."""
+    _, hard = resource.getrlimit(resource.RLIMIT_AS)
+    cap = memory_bytes if hard == resource.RLIM_INFINITY else min(memory_bytes, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
 
 
 def _scene(data: bytes, limits: Limits) -> dict[str, np.ndarray]:

@@ -1,0 +1,73 @@
+"""FBX files for tests/test_fbx.py, made and read back by Blender: run by bpy's Python.
+
+    python blender_fbx.py make MODEL.glb FOLDER    FOLDER/skinned.fbx, bare.fbx (bones, no weights,
+                                                   rest pose, no animation), mesh.fbx (no bones)
+    python blender_fbx.py inspect FILE.fbx         one JSON line: Blender's import of FILE
+
+Blender's glTF importer adds display shapes for bones (objects outside the scene's collections
+that the glTF exporter skips); they are deleted so the FBX holds the model's own meshes only.
+"""
+
+import json
+import sys
+
+import bpy
+import numpy as np
+
+
+def _load_gltf(path: str) -> None:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=path)
+    in_scene = set(bpy.context.scene.collection.all_objects)
+    for obj in [o for o in bpy.data.objects if o not in in_scene or o.name.startswith("Icosphere")]:
+        bpy.data.objects.remove(obj)
+
+
+def _export(path: str) -> None:
+    bpy.ops.export_scene.fbx(filepath=path, add_leaf_bones=False, bake_anim=False)
+
+
+def make(model: str, folder: str) -> None:
+    _load_gltf(model)
+    _export(f"{folder}/skinned.fbx")
+    for obj in bpy.data.objects:
+        obj.animation_data_clear()
+        if obj.type == "ARMATURE":
+            for bone in obj.pose.bones:
+                bone.matrix_basis.identity()
+        if obj.type == "MESH":
+            obj.vertex_groups.clear()
+            for modifier in [m for m in obj.modifiers if m.type == "ARMATURE"]:
+                obj.modifiers.remove(modifier)
+    _export(f"{folder}/bare.fbx")
+    for obj in [o for o in bpy.data.objects if o.type == "MESH"]:
+        placed = obj.matrix_world.copy()
+        obj.parent = None
+        obj.matrix_world = placed
+    for obj in [o for o in bpy.data.objects if o.type == "ARMATURE"]:
+        bpy.data.objects.remove(obj)
+    _export(f"{folder}/mesh.fbx")
+
+
+def inspect(path: str) -> None:
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.import_scene.fbx(filepath=path)
+    meshes = {}
+    for obj in [o for o in bpy.data.objects if o.type == "MESH"]:
+        local = np.zeros(len(obj.data.vertices) * 3)
+        obj.data.vertices.foreach_get("co", local)
+        names = [g.name for g in obj.vertex_groups]
+        weights = [{names[g.group]: g.weight for g in v.groups if g.weight > 0} for v in obj.data.vertices]
+        deformed = [m.object.name for m in obj.modifiers if m.type == "ARMATURE" and m.object is not None]
+        meshes[obj.name] = {"vertices": local.reshape(-1, 3).tolist(), "weights": weights, "armatures": deformed}
+    bones = {
+        b.name: b.parent.name if b.parent else None
+        for a in bpy.data.objects
+        if a.type == "ARMATURE"
+        for b in a.data.bones
+    }
+    print(json.dumps({"meshes": meshes, "bones": bones}))
+
+
+if __name__ == "__main__":
+    {"make": make, "inspect": inspect}[sys.argv[1]](*sys.argv[2:])
