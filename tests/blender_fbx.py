@@ -2,25 +2,26 @@
 
     python blender_fbx.py make MODEL.glb FOLDER    FOLDER/skinned.fbx, bare.fbx (bones, no weights,
                                                    rest pose, no animation), mesh.fbx (no bones)
-    python blender_fbx.py inspect FILE.fbx         one JSON line: Blender's import of FILE
+    python blender_fbx.py inspect FILE.fbx...      a JSON line per FILE: Blender's import of it
 
-Blender's glTF importer adds display shapes for bones (objects outside the scene's collections
-that the glTF exporter skips); they are deleted so the FBX holds the model's own meshes only.
+The glTF importer's display shapes for bones are left out (`fbx_blender.import_gltf`), so the FBX
+holds the model's own meshes only.
 """
 
+import importlib.util
 import json
 import sys
+from pathlib import Path
 
 import bpy
 import numpy as np
 
-
-def _load_gltf(path: str) -> None:
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    bpy.ops.import_scene.gltf(filepath=path)
-    in_scene = set(bpy.context.scene.collection.all_objects)
-    for obj in [o for o in bpy.data.objects if o not in in_scene or o.name.startswith("Icosphere")]:
-        bpy.data.objects.remove(obj)
+# the writer's own helpers, loaded by path: the worker package needs more than bpy's Python has
+_spec = importlib.util.spec_from_file_location(
+    "fbx_blender", Path(__file__).resolve().parents[1] / "worker" / "formats" / "fbx_blender.py"
+)
+fbx_blender = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(fbx_blender)
 
 
 def _export(path: str) -> None:
@@ -28,7 +29,8 @@ def _export(path: str) -> None:
 
 
 def make(model: str, folder: str) -> None:
-    _load_gltf(model)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    fbx_blender.import_gltf(model)
     _export(f"{folder}/skinned.fbx")
     for obj in bpy.data.objects:
         obj.animation_data_clear()
@@ -49,7 +51,12 @@ def make(model: str, folder: str) -> None:
     _export(f"{folder}/mesh.fbx")
 
 
-def inspect(path: str) -> None:
+def inspect(*paths: str) -> None:
+    for path in paths:
+        _inspect(path)
+
+
+def _inspect(path: str) -> None:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.import_scene.fbx(filepath=path)
     meshes = {}

@@ -123,14 +123,14 @@ def check_asset(asset: Asset, limits: Limits) -> None:
 
 
 def output_formats(asset: Asset) -> tuple[str, ...]:
-    """Formats this asset can be written in, its own kind first (an FBX's glb and FBX come from
-    Blender, and without it an FBX gets json and smd only)."""
+    """Formats this asset can be written in, its own kind first (an FBX needs Blender to be written
+    as FBX)."""
     smd_ok = len(asset.skeleton) <= smd.MAX_BONES
     if asset.kind == "smd":
         return ("smd", "json")
     if asset.kind == "fbx":
-        written = ("fbx", "glb") if fbx.can_write() else ()
-        return (*written, "json", "smd") if smd_ok else (*written, "json")
+        blender = ("fbx",) if fbx.can_write() else ()
+        return (*blender, "glb", "json", "smd") if smd_ok else (*blender, "glb", "json")
     return ("glb", "json", "smd") if smd_ok else ("glb", "json")
 
 

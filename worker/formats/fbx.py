@@ -5,7 +5,10 @@ time, so a hostile file costs a bounded amount and a crash in the native parser 
 with a reason instead of killing the worker. Writing hands the original file and the new weights
 to Blender's FBX importer and exporter (`worker.formats.fbx_blender`, run by the bpy Python in
 ``.venv-blender`` or ``$HEATSKIN_BLENDER_PYTHON``): the one free FBX writer that Blender, Unity
-and Unreal all read skinned. The Asset's model space is right-handed, Y up, in meters.
+and Unreal all read skinned. Blender imports binary FBX 7.1 and later only; an ASCII or 6.x file
+is written from its arrays instead (a glb of the parts on a skeleton of their own, skinned by the
+glTF writer, which Blender converts when FBX is asked for), without its materials.
+The Asset's model space is right-handed, Y up, in meters.
 """
 
 import io
@@ -23,7 +26,7 @@ import numpy as np
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
-from worker.formats import fbx_scene
+from worker.formats import fbx_scene, gltf
 from worker.formats.ceilings import MAX_DEPTH, check_coordinates
 from worker.limits import Limits
 
@@ -43,6 +46,8 @@ BLENDER_PYTHON_ENV = "HEATSKIN_BLENDER_PYTHON"
 """Environment variable naming the Python that has bpy (default: the checkout's .venv-blender)."""
 DEFAULT_BLENDER_PYTHON = Path(__file__).resolve().parents[2] / ".venv-blender" / "bin" / "python"
 WRITER_SCRIPT = Path(__file__).with_name("fbx_blender.py")
+BLENDER_MIN_VERSION = 7100
+"""Oldest FBX version Blender's importer reads (and only binary files)."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +56,7 @@ class Source:
 
     data: bytes
     parts: tuple[str, ...]
+    blender_reads: bool
 
 
 def is_fbx(head: bytes) -> bool:
@@ -130,7 +136,8 @@ def read(data: bytes, skeleton: Skeleton | None = None, limits: Limits | None = 
                 name=name,
             )
         )
-    document = Source(data, tuple(meta["parts"]))
+    blender_reads = not meta["ascii"] and meta["version"] >= BLENDER_MIN_VERSION
+    document = Source(data, tuple(meta["parts"]), blender_reads)
     return Asset(tuple(parts), skeleton, "fbx", document, tuple(meta["warnings"]))
 
 
@@ -177,9 +184,23 @@ def _blender(source: bytes, suffix: str, weights: dict[str, np.ndarray] | None, 
         return out.read_bytes()
 
 
+def plain_glb(asset: Asset, weights: list[PartWeights]) -> bytes:
+    """The parts, vertex order kept, on the asset's skeleton as a skinned glb with nothing else."""
+    import trimesh  # a third of a second to import, and only FBX files Blender cannot read need it
+
+    # zero-padded names keep the parts in order through trimesh's scene
+    meshes = {f"part{i:06d}": trimesh.Trimesh(p.vertices, p.faces, process=False) for i, p in enumerate(asset.parts)}
+    plain = gltf.read(trimesh.Scene(meshes).export(file_type="glb"), skeleton=asset.skeleton)
+    return gltf.write(plain, weights)
+
+
 def write(asset: Asset, weights: list[PartWeights], fmt: str = "fbx") -> bytes:
-    """The FBX asset re-skinned, written by Blender as `fmt` ("fbx" or "glb")."""
+    """The FBX asset re-skinned as `fmt` ("fbx" or "glb"): Blender re-weights the file itself when it
+    reads it, else the plain glb stands in (converted by Blender for "fbx")."""
     source: Source = asset.document
+    if not (source.blender_reads and can_write()):
+        glb = plain_glb(asset, weights)
+        return glb if fmt == "glb" else from_glb(glb)
     skeleton = asset.skeleton
     meta = {"joint_names": list(skeleton.names), "parts": list(source.parts)}
     arrays = {"meta": np.array(json.dumps(meta)), "joint_parents": skeleton.parents, "joint_heads": skeleton.heads}

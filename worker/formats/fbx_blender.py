@@ -98,6 +98,15 @@ def bind(obj: bpy.types.Object, armature: bpy.types.Object, names: list[str], jo
         obj.matrix_world = world
 
 
+def import_gltf(path: str) -> None:
+    """Import a glTF without the display shapes Blender's importer makes for bones (meshes the
+    FBX exporter would write as the model's own)."""
+    bpy.ops.import_scene.gltf(filepath=path)
+    shapes = {b.custom_shape for o in bpy.data.objects if o.type == "ARMATURE" for b in o.pose.bones}
+    for obj in shapes - {None}:
+        bpy.data.objects.remove(obj)
+
+
 def export(out: str, fmt: str) -> None:
     if fmt == "fbx":
         bpy.ops.export_scene.fbx(filepath=out, add_leaf_bones=False, use_armature_deform_only=False)
@@ -108,7 +117,7 @@ def export(out: str, fmt: str) -> None:
 def main(source: str, weights_path: str, out: str, fmt: str) -> None:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     if weights_path == "-":
-        bpy.ops.import_scene.gltf(filepath=source)
+        import_gltf(source)
         export(out, fmt)
         return
     bpy.ops.import_scene.fbx(filepath=source)
