@@ -2,7 +2,7 @@
 
     python blender_fbx.py make MODEL.glb FOLDER    FOLDER/skinned.fbx, bare.fbx (bones, no weights,
                                                    rest pose, no animation), mesh.fbx (no bones)
-    python blender_fbx.py inspect FILE.fbx...      a JSON line per FILE: Blender's import of it
+    python blender_fbx.py inspect FILE...          a JSON line per FILE (.fbx or .glb): Blender's import
 
 The glTF importer's display shapes for bones are left out (`fbx_blender.import_gltf`), so the FBX
 holds the model's own meshes only.
@@ -14,7 +14,6 @@ import sys
 from pathlib import Path
 
 import bpy
-import numpy as np
 
 # the writer's own helpers, loaded by path: the worker package needs more than bpy's Python has
 _spec = importlib.util.spec_from_file_location(
@@ -58,15 +57,17 @@ def inspect(*paths: str) -> None:
 
 def _inspect(path: str) -> None:
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    bpy.ops.import_scene.fbx(filepath=path)
+    if path.endswith(".glb"):
+        fbx_blender.import_gltf(path)
+    else:
+        bpy.ops.import_scene.fbx(filepath=path)
     meshes = {}
     for obj in [o for o in bpy.data.objects if o.type == "MESH"]:
-        local = np.zeros(len(obj.data.vertices) * 3)
-        obj.data.vertices.foreach_get("co", local)
         names = [g.name for g in obj.vertex_groups]
         weights = [{names[g.group]: g.weight for g in v.groups if g.weight > 0} for v in obj.data.vertices]
         deformed = [m.object.name for m in obj.modifiers if m.type == "ARMATURE" and m.object is not None]
-        meshes[obj.name] = {"vertices": local.reshape(-1, 3).tolist(), "weights": weights, "armatures": deformed}
+        vertices = fbx_blender.world_vertices(obj).tolist()
+        meshes[obj.name] = {"vertices": vertices, "weights": weights, "armatures": deformed}
     bones = {
         b.name: b.parent.name if b.parent else None
         for a in bpy.data.objects

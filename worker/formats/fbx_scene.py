@@ -169,7 +169,8 @@ def read_scene(data: bytes, caps: dict[str, int]) -> bytes:
             node_depth_limit=caps["max_depth"],
         )
     except ufbx.UfbxError as exc:
-        raise Refused(EXIT_INVALID, f"the FBX could not be read: {exc}") from exc
+        kind = type(exc).__name__.removesuffix("Error")
+        raise Refused(EXIT_INVALID, f"the FBX could not be read ({kind}: {exc})") from exc
     keep: list[Any] = [scene]
     nodes = joint_nodes(scene, keep)
     check_cap("joints", len(nodes), caps["max_joints"])

@@ -1,0 +1,366 @@
+"""FBX in and out (issue 13): files made from a shared glTF model by Blender, skinned, and read back
+by ufbx (tests/ufbx_skin.py) and by Blender's importer (tests/blender_fbx.py).
+
+ASCII FBX 7.4 and 6.1 have no free writer to make them with, so two small boxes are written out
+here as text; hostile files are the fuzz target "fbx" (tests/fuzzing.py) plus the cases below.
+"""
+
+import contextlib
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from tests.conftest import ROOT, serving, shared_model
+from worker import formats
+from worker.errors import InvalidAsset, LimitExceeded
+from worker.formats import fbx
+from worker.limits import Limits
+from worker.local import skin_files
+from worker.params import SkinParams
+
+BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
+PARAMS = SkinParams(resolution=64)
+MODEL = "CesiumMan"
+WEIGHT_TOLERANCE = 1e-3
+"""Largest difference allowed between two copies of one weight (FBX, glb, JSON)."""
+POSITION_TOLERANCE_M = 1e-5
+"""Largest move of a vertex through a read and a write, in meters (FBX stores float32 or float64)."""
+
+_BOX_VERTICES = "-10,0,-10,10,0,-10,10,0,10,-10,0,10,-10,100,-10,10,100,-10,10,100,10,-10,100,10"
+_BOX_POLYGONS = "0,1,2,-4,4,7,6,-6,0,4,5,-2,1,5,6,-3,2,6,7,-4,3,7,4,-1"
+BOX_74 = f"""; FBX 7.4.0 project file
+FBXHeaderExtension:  {{
+\tFBXHeaderVersion: 1003
+\tFBXVersion: 7400
+}}
+GlobalSettings:  {{
+\tVersion: 1000
+\tProperties70:  {{
+\t\tP: "UpAxis", "int", "Integer", "",1
+\t\tP: "UpAxisSign", "int", "Integer", "",1
+\t\tP: "FrontAxis", "int", "Integer", "",2
+\t\tP: "FrontAxisSign", "int", "Integer", "",1
+\t\tP: "CoordAxis", "int", "Integer", "",0
+\t\tP: "CoordAxisSign", "int", "Integer", "",1
+\t\tP: "UnitScaleFactor", "double", "Number", "",1
+\t}}
+}}
+Objects:  {{
+\tGeometry: 1000, "Geometry::Body", "Mesh" {{
+\t\tVertices: *24 {{
+\t\t\ta: {_BOX_VERTICES}
+\t\t}}
+\t\tPolygonVertexIndex: *24 {{
+\t\t\ta: {_BOX_POLYGONS}
+\t\t}}
+\t}}
+\tModel: 2000, "Model::Body", "Mesh" {{
+\t\tVersion: 232
+\t}}
+\tNodeAttribute: 3000, "NodeAttribute::Hip", "LimbNode" {{
+\t\tTypeFlags: "Skeleton"
+\t}}
+\tModel: 3001, "Model::Hip", "LimbNode" {{
+\t\tVersion: 232
+\t\tProperties70:  {{
+\t\t\tP: "Lcl Translation", "Lcl Translation", "", "A",0,20,0
+\t\t}}
+\t}}
+\tNodeAttribute: 4000, "NodeAttribute::Chest", "LimbNode" {{
+\t\tTypeFlags: "Skeleton"
+\t}}
+\tModel: 4001, "Model::Chest", "LimbNode" {{
+\t\tVersion: 232
+\t\tProperties70:  {{
+\t\t\tP: "Lcl Translation", "Lcl Translation", "", "A",0,50,0
+\t\t}}
+\t}}
+}}
+Connections:  {{
+\tC: "OO",2000,0
+\tC: "OO",1000,2000
+\tC: "OO",3001,0
+\tC: "OO",3000,3001
+\tC: "OO",4001,3001
+\tC: "OO",4000,4001
+}}
+"""
+"""A box 1 m tall (in centimeters, Y up) with a hip and a chest bone, as ASCII FBX 7.4."""
+BOX_61 = f"""; FBX 6.1.0 project file
+FBXHeaderExtension:  {{
+\tFBXHeaderVersion: 1003
+\tFBXVersion: 6100
+}}
+Objects:  {{
+\tModel: "Model::Body", "Mesh" {{
+\t\tVersion: 232
+\t\tVertices: {_BOX_VERTICES}
+\t\tPolygonVertexIndex: {_BOX_POLYGONS}
+\t\tGeometryVersion: 124
+\t}}
+\tModel: "Model::Hip", "Limb" {{
+\t\tVersion: 232
+\t\tProperties60:  {{
+\t\t\tProperty: "Lcl Translation", "Lcl Translation", "A+",0,20,0
+\t\t}}
+\t\tTypeFlags: "Skeleton"
+\t}}
+\tModel: "Model::Chest", "Limb" {{
+\t\tVersion: 232
+\t\tProperties60:  {{
+\t\t\tProperty: "Lcl Translation", "Lcl Translation", "A+",0,50,0
+\t\t}}
+\t\tTypeFlags: "Skeleton"
+\t}}
+}}
+Connections:  {{
+\tConnect: "OO", "Model::Body", "Model::Scene"
+\tConnect: "OO", "Model::Hip", "Model::Scene"
+\tConnect: "OO", "Model::Chest", "Model::Hip"
+}}
+"""
+"""The same box as ASCII FBX 6.1."""
+
+
+def _z_up(text: str) -> str:
+    """The 7.4 box turned to Z up: vertices and bone offsets rotated, the axis settings to match."""
+    rotated = ",".join(
+        ",".join(str(c) for c in (x, -z, y))
+        for x, y, z in np.array(_BOX_VERTICES.split(","), dtype=int).reshape(-1, 3).tolist()
+    )
+    text = text.replace(_BOX_VERTICES, rotated).replace('"A",0,20,0', '"A",0,0,20').replace('"A",0,50,0', '"A",0,0,50')
+    text = text.replace('"UpAxis", "int", "Integer", "",1', '"UpAxis", "int", "Integer", "",2')
+    text = text.replace('"FrontAxis", "int", "Integer", "",2', '"FrontAxis", "int", "Integer", "",1')
+    return text.replace('"FrontAxisSign", "int", "Integer", "",1', '"FrontAxisSign", "int", "Integer", "",-1')
+
+
+# --- without Blender -----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text", [BOX_74, BOX_61], ids=["7.4", "6.1"])
+def test_ascii_fbx_reads_mesh_bones_units_and_hierarchy(text):
+    asset = formats.read_asset("box.fbx", text.encode())
+    assert asset.kind == "fbx" and formats.detect("box.bin", text.encode()) == "fbx"
+    (part,) = asset.parts
+    assert part.vertices.shape == (8, 3) and part.faces.shape == (12, 3)
+    # centimeters to meters, control points in file order
+    expected = np.array(_BOX_VERTICES.split(","), dtype=float).reshape(-1, 3) / 100
+    assert np.allclose(part.vertices, expected)
+    assert asset.skeleton.names == ("Hip", "Chest") and asset.skeleton.parents.tolist() == [-1, 0]
+    assert np.allclose(asset.skeleton.heads, [[0, 0.2, 0], [0, 0.7, 0]])
+
+
+def test_a_z_up_fbx_is_read_y_up():
+    upright = formats.read_asset("box.fbx", BOX_74.encode())
+    turned = formats.read_asset("box.fbx", _z_up(BOX_74).encode())
+    assert np.allclose(turned.parts[0].vertices, upright.parts[0].vertices, atol=1e-9)
+    assert np.allclose(turned.skeleton.heads, upright.skeleton.heads, atol=1e-9)
+
+
+def test_ascii_fbx_skins_to_glb_without_blender(validator):
+    outcome = skin_files(("box.fbx", BOX_74.encode()), SkinParams(resolution=32), "glb")
+    validator(outcome.data)
+    glb = formats.read_asset("box.glb", outcome.data)
+    assert glb.skeleton.names == ("Hip", "Chest") and len(glb.parts[0].vertices) == 8
+
+
+@pytest.mark.parametrize(
+    "data",
+    [
+        fbx.BINARY_MAGIC + b"\x1a\x00" + bytes(range(256)) * 8,
+        fbx.BINARY_MAGIC + b"\x1a\x00\xe8\x1c\x00\x00" + b"\xff" * 4000,
+        b'; FBX 7.4.0 project file\nObjects:  {\n\tGeometry: 1, "G", "Mesh" {\n\t\tVertices: *99999999999 {\n',
+        BOX_74.replace("a: 0,1,2,-4", "a: 0,1,99,-4").encode(),
+        BOX_74[: len(BOX_74) // 2].encode(),
+        BOX_74.replace('C: "OO",3001,0', 'C: "OO",3001,4001').encode(),
+        BOX_74.replace("a: -10,0,-10", "a: nan,0,-10").encode(),
+    ],
+    ids=["binary-noise", "binary-huge-offsets", "ascii-huge-array", "index-past-end", "truncated", "cycle", "nan"],
+)
+def test_garbage_fbx_is_a_clear_invalid_asset_in_bounded_time(data):
+    start = time.perf_counter()
+    with pytest.raises((InvalidAsset, LimitExceeded)) as caught:
+        formats.read_asset("bad.fbx", data)
+    assert "FBX" in caught.value.message
+    assert time.perf_counter() - start < fbx.READ_TIMEOUT_S
+
+
+def test_fbx_over_the_vertex_cap_is_refused_before_its_arrays_are_copied():
+    with pytest.raises(LimitExceeded, match="8 vertices"):
+        formats.read_asset("box.fbx", BOX_74.encode(), limits=Limits(max_vertices=7))
+
+
+def test_a_boneless_fbx_asks_for_a_skeleton():
+    boneless = (
+        BOX_74.split("\tNodeAttribute: 3000")[0] + '}\nConnections:  {\n\tC: "OO",2000,0\n\tC: "OO",1000,2000\n}\n'
+    )
+    with pytest.raises(InvalidAsset, match="no bones"):
+        formats.read_asset("box.fbx", boneless.encode())
+
+
+# --- made and read back by Blender -----------------------------------------------------------
+
+
+def _blender(*args: str) -> list[dict]:
+    if not BLENDER_PYTHON.exists():
+        pytest.skip("bpy is not installed in .venv-blender (scripts/bootstrap installs it)")
+    run = subprocess.run(
+        [str(BLENDER_PYTHON), str(ROOT / "tests" / "blender_fbx.py"), *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert run.returncode == 0, run.stderr[-2000:]
+    return [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
+
+
+def _ufbx(path: Path) -> dict:
+    run = subprocess.run([sys.executable, str(ROOT / "tests" / "ufbx_skin.py"), str(path)], capture_output=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return json.loads(run.stdout)
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory, shared_models) -> Path:
+    """skinned.fbx, bare.fbx, mesh.fbx (see tests/blender_fbx.py) and skeleton.json (the bare file's
+    skeleton, for the mesh without bones), made once per session."""
+    folder = tmp_path_factory.mktemp("fbx-made")
+    _blender("make", str(shared_model(shared_models, MODEL)), str(folder))
+    bare = formats.read_asset("bare.fbx", (folder / "bare.fbx").read_bytes())
+    skeleton = bare.skeleton
+    joints = [
+        {"name": name, "parent": skeleton.names[p] if p >= 0 else None, "head": head.tolist()}
+        for name, p, head in zip(skeleton.names, skeleton.parents, skeleton.heads, strict=True)
+    ]
+    (folder / "skeleton.json").write_text(json.dumps({"joints": joints}))
+    return folder
+
+
+CASES = {"skinned": ("fbx", "glb", "json"), "bare": ("fbx", "json"), "mesh": ("fbx", "json")}
+"""Each input made from the model, and the formats its job writes."""
+
+
+@pytest.fixture(scope="module")
+def skinned(made) -> dict[str, dict]:
+    """Each case skinned once: its outputs on disk, and Blender's import of input and outputs."""
+    results: dict[str, dict] = {}
+    for case, wanted in CASES.items():
+        skeleton = ("skeleton.json", (made / "skeleton.json").read_bytes()) if case == "mesh" else None
+        outcome = skin_files(
+            (f"{case}.fbx", (made / f"{case}.fbx").read_bytes()), PARAMS, lambda _a, w=wanted: w, skeleton
+        )
+        for fmt, data in outcome.files.items():
+            (made / f"{case}.out.{fmt}").write_bytes(data)
+        results[case] = {"files": outcome.files, "report": outcome.report}
+    paths = [str(made / f"{case}.fbx") for case in CASES] + [str(made / f"{case}.out.fbx") for case in CASES]
+    paths.append(str(made / "skinned.out.glb"))
+    imported = _blender("inspect", *paths)
+    for k, case in enumerate(CASES):
+        results[case]["blender_in"], results[case]["blender_out"] = imported[k], imported[len(CASES) + k]
+    results["skinned"]["blender_glb"] = imported[-1]
+    return results
+
+
+def _engine_weights(json_output: bytes) -> list[dict[str, float]]:
+    (part,) = json.loads(json_output)["parts"]
+    return [dict(zip(j, w, strict=True)) for j, w in zip(part["joints"], part["weights"], strict=True)]
+
+
+def _largest_difference(a: list[dict[str, float]], b: list[dict[str, float]]) -> float:
+    assert len(a) == len(b)
+    return max(abs(x.get(k, 0.0) - y.get(k, 0.0)) for x, y in zip(a, b, strict=True) for k in x.keys() | y.keys())
+
+
+@pytest.mark.blender
+@pytest.mark.parametrize("case", list(CASES))
+def test_skinned_fbx_imports_skinned_in_blender_with_every_vertex_weighted(skinned, made, case):
+    result = skinned[case]
+    before, after = result["blender_in"]["meshes"]["Cesium_Man"], result["blender_out"]["meshes"]["Cesium_Man"]
+    assert after["armatures"], "Blender sees no armature deforming the mesh"
+    assert all(after["weights"]), "a vertex has no weight in Blender"
+    # vertex count and order kept
+    assert len(after["vertices"]) == len(before["vertices"])
+    assert np.abs(np.array(after["vertices"]) - np.array(before["vertices"])).max() < POSITION_TOLERANCE_M
+    assert _largest_difference(after["weights"], _engine_weights(result["files"]["json"])) < WEIGHT_TOLERANCE
+    expected_bones = result["blender_in"]["bones"]
+    if case == "mesh":
+        joints = json.loads((made / "skeleton.json").read_text())["joints"]
+        expected_bones = {j["name"]: j["parent"] for j in joints}
+    assert result["blender_out"]["bones"] == expected_bones
+
+
+@pytest.mark.blender
+@pytest.mark.parametrize("case", list(CASES))
+def test_skinned_fbx_reads_back_in_ufbx_with_the_engines_weights(skinned, made, case):
+    source = _ufbx(made / f"{case}.fbx")
+    written = _ufbx(made / f"{case}.out.fbx")
+    mesh = written["meshes"]["Cesium_Man"]
+    assert mesh["count"] == source["meshes"]["Cesium_Man"]["count"]
+    assert all(mesh["weights"]), "a vertex has no weight in ufbx"
+    assert _largest_difference(mesh["weights"], _engine_weights(skinned[case]["files"]["json"])) < WEIGHT_TOLERANCE
+    if case != "mesh":
+        assert written["bones"] == source["bones"]
+
+
+@pytest.mark.blender
+def test_the_glb_of_an_fbx_job_carries_the_same_weights(skinned, validator):
+    """The glb and the FBX of one job, matched vertex to vertex by position (Blender's glTF
+    exporter splits vertices at seams, so the glb has more)."""
+    result = skinned["skinned"]
+    validator(result["files"]["glb"])
+    glb, fbx_mesh = result["blender_glb"]["meshes"]["Cesium_Man"], result["blender_out"]["meshes"]["Cesium_Man"]
+    distance, nearest = cKDTree(np.array(fbx_mesh["vertices"])).query(np.array(glb["vertices"]))
+    assert distance.max() < POSITION_TOLERANCE_M * 10
+    assert _largest_difference(glb["weights"], [fbx_mesh["weights"][i] for i in nearest]) < WEIGHT_TOLERANCE
+
+
+@pytest.mark.blender
+def test_a_glb_skinned_to_fbx_on_request(shared_models, tmp_path):
+    source = shared_model(shared_models, "SimpleSkin").read_bytes()
+    outcome = skin_files(("SimpleSkin.glb", source), SkinParams(resolution=32), "fbx")
+    (tmp_path / "out.fbx").write_bytes(outcome.data)
+    (written,) = _blender("inspect", str(tmp_path / "out.fbx"))
+    (mesh,) = written["meshes"].values()
+    assert mesh["armatures"] and all(mesh["weights"]) and len(mesh["vertices"]) == 10
+
+
+@pytest.mark.blender
+def test_truncated_and_bit_flipped_fbx_fail_cleanly(made):
+    data = (made / "skinned.fbx").read_bytes()
+    rng = np.random.default_rng(13)
+    mutants = [data[:n] for n in (27, 1000, len(data) // 2)]
+    for _ in range(4):
+        flipped = bytearray(data)
+        for offset in rng.integers(27, len(data), 40):
+            flipped[offset] ^= 0xFF
+        mutants.append(bytes(flipped))
+    for mutant in mutants:
+        with contextlib.suppress(InvalidAsset, LimitExceeded):
+            formats.read_asset("bad.fbx", mutant)
+
+
+@pytest.mark.blender
+def test_fbx_job_through_the_api(made, tmp_path):
+    import httpx
+
+    with serving(tmp_path / "data", 19301) as base:
+        upload = {"mesh": ("skinned.fbx", (made / "skinned.fbx").read_bytes())}
+        created = httpx.post(f"{base}/v1/jobs", files=upload, data={"params": json.dumps({"resolution": 48})})
+        assert created.status_code == 202, created.text
+        location = f"{base}{created.headers['location']}"
+        for _ in range(240):
+            view = httpx.get(location).json()
+            if view["status"] in ("succeeded", "failed"):
+                break
+            time.sleep(0.5)
+        assert view["status"] == "succeeded", view
+        assert view["formats"][:2] == ["fbx", "glb"]
+        result = httpx.get(f"{location}/result", params={"format": "fbx"})
+        assert result.status_code == 200 and result.content.startswith(fbx.BINARY_MAGIC)
+        assert 'skinned.skinned.fbx"' in result.headers["content-disposition"]
