@@ -26,6 +26,7 @@ import select
 import signal
 import struct
 import sys
+import tempfile
 import time
 import traceback
 import zipfile
@@ -40,7 +41,7 @@ from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
 from bench.models import MODELS_DIR
-from tests import synthetic
+from tests import fbx_samples, synthetic
 from worker import formats, pipeline
 from worker.asset import PartWeights
 from worker.errors import HeatskinError
@@ -430,6 +431,18 @@ def glb_seeds() -> list[Seed]:
     return [(name, (MODELS_DIR / name).read_bytes()) for name in ("SimpleSkin.glb", "RiggedSimple.glb", "Fox.glb")]
 
 
+@functools.cache
+def fbx_seeds() -> list[Seed]:
+    """The ASCII 7.4 and 6.1 boxes, and SimpleSkin as binary FBX when Blender is here to make it."""
+    seeds = [("box74.fbx", fbx_samples.BOX_74.encode()), ("box61.fbx", fbx_samples.BOX_61.encode())]
+    if fbx_samples.BLENDER_PYTHON.exists():
+        with tempfile.TemporaryDirectory(prefix="fuzz-fbx-") as folder:
+            made = fbx_samples.blender_fbx("make", str(MODELS_DIR / "SimpleSkin.glb"), folder)
+            if made.returncode == 0:
+                seeds.append(("simple.fbx", (Path(folder) / "skinned.fbx").read_bytes()))
+    return seeds
+
+
 def zip_seed() -> Seed:
     """A batch upload: a mesh, its JSON skeleton, and a GLB."""
     buffer = io.BytesIO()
@@ -529,6 +542,7 @@ TARGETS = {
         Target("bvh", lambda: [bvh_seed()], mutated_text, read_skeleton),
         Target("smd", lambda: [smd_seed()], mutated_text, read_mesh),
         Target("skeleton-json", lambda: [skeleton_json_seed()], _json_text, read_skeleton),
+        Target("fbx", fbx_seeds, _text_or_bytes, read_mesh),
         Target("zip", lambda: [zip_seed()], lambda d: mutated_bytes(d, (14, 18, 22, 26, 28)), read_batch),
         Target(
             "skin",

@@ -1,8 +1,8 @@
 """FBX in and out (issue 13): files made from a shared glTF model by Blender, skinned, and read back
 by ufbx (tests/ufbx_skin.py) and by Blender's importer (tests/blender_fbx.py).
 
-ASCII FBX 7.4 and 6.1 have no free writer to make them with, so two small boxes are written out
-here as text; hostile files are the fuzz target "fbx" (tests/fuzzing.py) plus the cases below.
+ASCII FBX 7.4 and 6.1 have no free writer to make them with: two small boxes are kept as text in
+tests/fbx_samples.py. Hostile files are the fuzz target "fbx" (tests/fuzzing.py) plus the cases below.
 """
 
 import contextlib
@@ -17,6 +17,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from tests.conftest import ROOT, serving, shared_model
+from tests.fbx_samples import BLENDER_PYTHON, BOX_61, BOX_74, BOX_VERTICES, blender_fbx, box_points
 from worker import formats
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.formats import fbx
@@ -24,7 +25,6 @@ from worker.limits import Limits
 from worker.local import skin_files
 from worker.params import SkinParams
 
-BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
 PARAMS = SkinParams(resolution=64)
 MODEL = "CesiumMan"
 WEIGHT_TOLERANCE = 1e-3
@@ -32,109 +32,11 @@ WEIGHT_TOLERANCE = 1e-3
 POSITION_TOLERANCE_M = 1e-5
 """Largest move of a vertex through a read and a write, in meters (FBX stores float32 or float64)."""
 
-_BOX_VERTICES = "-10,0,-10,10,0,-10,10,0,10,-10,0,10,-10,100,-10,10,100,-10,10,100,10,-10,100,10"
-_BOX_POLYGONS = "0,1,2,-4,4,7,6,-6,0,4,5,-2,1,5,6,-3,2,6,7,-4,3,7,4,-1"
-BOX_74 = f"""; FBX 7.4.0 project file
-FBXHeaderExtension:  {{
-\tFBXHeaderVersion: 1003
-\tFBXVersion: 7400
-}}
-GlobalSettings:  {{
-\tVersion: 1000
-\tProperties70:  {{
-\t\tP: "UpAxis", "int", "Integer", "",1
-\t\tP: "UpAxisSign", "int", "Integer", "",1
-\t\tP: "FrontAxis", "int", "Integer", "",2
-\t\tP: "FrontAxisSign", "int", "Integer", "",1
-\t\tP: "CoordAxis", "int", "Integer", "",0
-\t\tP: "CoordAxisSign", "int", "Integer", "",1
-\t\tP: "UnitScaleFactor", "double", "Number", "",1
-\t}}
-}}
-Objects:  {{
-\tGeometry: 1000, "Geometry::Body", "Mesh" {{
-\t\tVertices: *24 {{
-\t\t\ta: {_BOX_VERTICES}
-\t\t}}
-\t\tPolygonVertexIndex: *24 {{
-\t\t\ta: {_BOX_POLYGONS}
-\t\t}}
-\t}}
-\tModel: 2000, "Model::Body", "Mesh" {{
-\t\tVersion: 232
-\t}}
-\tNodeAttribute: 3000, "NodeAttribute::Hip", "LimbNode" {{
-\t\tTypeFlags: "Skeleton"
-\t}}
-\tModel: 3001, "Model::Hip", "LimbNode" {{
-\t\tVersion: 232
-\t\tProperties70:  {{
-\t\t\tP: "Lcl Translation", "Lcl Translation", "", "A",0,20,0
-\t\t}}
-\t}}
-\tNodeAttribute: 4000, "NodeAttribute::Chest", "LimbNode" {{
-\t\tTypeFlags: "Skeleton"
-\t}}
-\tModel: 4001, "Model::Chest", "LimbNode" {{
-\t\tVersion: 232
-\t\tProperties70:  {{
-\t\t\tP: "Lcl Translation", "Lcl Translation", "", "A",0,50,0
-\t\t}}
-\t}}
-}}
-Connections:  {{
-\tC: "OO",2000,0
-\tC: "OO",1000,2000
-\tC: "OO",3001,0
-\tC: "OO",3000,3001
-\tC: "OO",4001,3001
-\tC: "OO",4000,4001
-}}
-"""
-"""A box 1 m tall (in centimeters, Y up) with a hip and a chest bone, as ASCII FBX 7.4."""
-BOX_61 = f"""; FBX 6.1.0 project file
-FBXHeaderExtension:  {{
-\tFBXHeaderVersion: 1003
-\tFBXVersion: 6100
-}}
-Objects:  {{
-\tModel: "Model::Body", "Mesh" {{
-\t\tVersion: 232
-\t\tVertices: {_BOX_VERTICES}
-\t\tPolygonVertexIndex: {_BOX_POLYGONS}
-\t\tGeometryVersion: 124
-\t}}
-\tModel: "Model::Hip", "Limb" {{
-\t\tVersion: 232
-\t\tProperties60:  {{
-\t\t\tProperty: "Lcl Translation", "Lcl Translation", "A+",0,20,0
-\t\t}}
-\t\tTypeFlags: "Skeleton"
-\t}}
-\tModel: "Model::Chest", "Limb" {{
-\t\tVersion: 232
-\t\tProperties60:  {{
-\t\t\tProperty: "Lcl Translation", "Lcl Translation", "A+",0,50,0
-\t\t}}
-\t\tTypeFlags: "Skeleton"
-\t}}
-}}
-Connections:  {{
-\tConnect: "OO", "Model::Body", "Model::Scene"
-\tConnect: "OO", "Model::Hip", "Model::Scene"
-\tConnect: "OO", "Model::Chest", "Model::Hip"
-}}
-"""
-"""The same box as ASCII FBX 6.1."""
-
 
 def _z_up(text: str) -> str:
     """The 7.4 box turned to Z up: vertices and bone offsets rotated, the axis settings to match."""
-    rotated = ",".join(
-        ",".join(str(c) for c in (x, -z, y))
-        for x, y, z in np.array(_BOX_VERTICES.split(","), dtype=int).reshape(-1, 3).tolist()
-    )
-    text = text.replace(_BOX_VERTICES, rotated).replace('"A",0,20,0', '"A",0,0,20').replace('"A",0,50,0', '"A",0,0,50')
+    rotated = ",".join(",".join(str(c) for c in (x, -z, y)) for x, y, z in box_points().astype(int).tolist())
+    text = text.replace(BOX_VERTICES, rotated).replace('"A",0,20,0', '"A",0,0,20').replace('"A",0,50,0', '"A",0,0,50')
     text = text.replace('"UpAxis", "int", "Integer", "",1', '"UpAxis", "int", "Integer", "",2')
     text = text.replace('"FrontAxis", "int", "Integer", "",2', '"FrontAxis", "int", "Integer", "",1')
     return text.replace('"FrontAxisSign", "int", "Integer", "",1', '"FrontAxisSign", "int", "Integer", "",-1')
@@ -150,7 +52,7 @@ def test_ascii_fbx_reads_mesh_bones_units_and_hierarchy(text):
     (part,) = asset.parts
     assert part.vertices.shape == (8, 3) and part.faces.shape == (12, 3)
     # centimeters to meters, control points in file order
-    expected = np.array(_BOX_VERTICES.split(","), dtype=float).reshape(-1, 3) / 100
+    expected = box_points() / 100
     assert np.allclose(part.vertices, expected)
     assert asset.skeleton.names == ("Hip", "Chest") and asset.skeleton.parents.tolist() == [-1, 0]
     assert np.allclose(asset.skeleton.heads, [[0, 0.2, 0], [0, 0.7, 0]])
@@ -210,12 +112,7 @@ def test_a_boneless_fbx_asks_for_a_skeleton():
 def _blender(*args: str) -> list[dict]:
     if not BLENDER_PYTHON.exists():
         pytest.skip("bpy is not installed in .venv-blender (scripts/bootstrap installs it)")
-    run = subprocess.run(
-        [str(BLENDER_PYTHON), str(ROOT / "tests" / "blender_fbx.py"), *args],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    run = blender_fbx(*args)
     assert run.returncode == 0, run.stderr[-2000:]
     return [json.loads(line) for line in run.stdout.splitlines() if line.startswith("{")]
 
