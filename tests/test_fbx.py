@@ -261,3 +261,26 @@ def test_fbx_job_through_the_api(made, tmp_path):
         result = httpx.get(f"{location}/result", params={"format": "fbx"})
         assert result.status_code == 200 and result.content.startswith(fbx.BINARY_MAGIC)
         assert 'skinned.skinned.fbx"' in result.headers["content-disposition"]
+
+
+def test_a_folder_batch_sends_fbx_files(tmp_path):
+    from heatskin.client import folder_inputs
+
+    (tmp_path / "box.FBX").write_text(BOX_74)
+    (tmp_path / "notes.txt").write_text("not a model")
+    sent, skipped = folder_inputs(tmp_path)
+    assert [p.name for p in sent] == ["box.FBX"] and [p.name for p in skipped] == ["notes.txt"]
+
+
+@pytest.mark.blender
+def test_heatskin_skin_writes_fbx_for_an_fbx(made, tmp_path):
+    source = tmp_path / "hero.fbx"
+    source.write_bytes((made / "skinned.fbx").read_bytes())
+    run = subprocess.run(
+        [sys.executable, "-m", "service.cli", "skin", str(source), "--resolution", "48", "-q"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
+    assert run.returncode == 0, run.stderr
+    assert (tmp_path / "hero.skinned.fbx").read_bytes().startswith(fbx.BINARY_MAGIC)
