@@ -24,7 +24,7 @@ import os
 import re
 import time
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePath
 from typing import Any
@@ -38,8 +38,6 @@ POLL_INTERVAL_S = 0.5
 TIMEOUT_S = 60.0
 NO_WORKER_AFTER_S = 5.0
 """How long a job may sit queued before the client asks the server whether any worker is alive."""
-MODEL_SUFFIXES = frozenset((".glb", ".gltf", ".obj", ".ply", ".stl", ".off", ".smd", ".bvh", ".json"))
-"""The files a folder batch sends (meshes and skeletons); anything else is skipped and reported."""
 SHOWN_FIELDS = ("status", "stage", "progress", "queue_position", "counts")
 
 Progress = Callable[[dict[str, Any]], None]
@@ -158,10 +156,11 @@ def output_target(target: Path | str) -> tuple[Path, bool]:
     return path, is_folder
 
 
-def folder_inputs(folder: Path) -> tuple[list[Path], list[Path]]:
-    """A folder's files split into (models to send, files skipped: hidden or not a model)."""
+def folder_inputs(folder: Path, suffixes: Collection[str]) -> tuple[list[Path], list[Path]]:
+    """A folder's files split into (models to send: those with one of `suffixes`, files skipped:
+    hidden or not a model)."""
     files = sorted(p for p in folder.iterdir() if p.is_file())
-    models = [p for p in files if not p.name.startswith(".") and p.suffix.lower() in MODEL_SUFFIXES]
+    models = [p for p in files if not p.name.startswith(".") and p.suffix.lower() in suffixes]
     return models, [p for p in files if p not in models]
 
 
@@ -219,6 +218,11 @@ class Client:
     def batch_status(self, batch_id: str) -> dict[str, Any]:
         """The batch's counts by status and each job's status, plus an overall "status"."""
         return batch_state(self._call("GET", f"/v1/batches/{batch_id}").json())
+
+    def model_suffixes(self) -> set[str]:
+        """The file suffixes the server reads, meshes and skeletons (its format registry)."""
+        registry = self._call("GET", "/v1/formats").json()
+        return {*registry["mesh_extensions"], *registry["skeleton_extensions"]}
 
     def workers(self) -> int:
         """How many workers the server has alive (its /healthz)."""
@@ -309,7 +313,7 @@ class Client:
 
         Returns the batch id and the files skipped as not models (hidden files, other extensions).
         """
-        models, skipped = folder_inputs(Path(folder))
+        models, skipped = folder_inputs(Path(folder), self.model_suffixes())
         if not models:
             raise FileNotFoundError(errno.ENOENT, "no model files in the folder", str(folder))
         files = [("mesh", (p.name, p.read_bytes())) for p in models]

@@ -10,8 +10,9 @@ from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
+from worker import registry
 from worker.errors import HeatskinError, first_error
-from worker.formats import OUTPUT_FORMATS, skeleton_json
+from worker.formats import skeleton_json
 from worker.local import skin_files
 from worker.params import SkinParams
 
@@ -71,8 +72,9 @@ def _params(args: argparse.Namespace) -> SkinParams:
 def cmd_skin(args: argparse.Namespace) -> int:
     params = _params(args)
     mesh_path = Path(args.input)
-    suffix = Path(args.output).suffix.lstrip(".").lower() if args.output else ""
-    fmt = args.format or {"gltf": "glb"}.get(suffix, suffix) or None
+    suffix = Path(args.output).suffix if args.output else ""
+    # A suffix that names no output format is passed on as asked, to be refused with the choices.
+    fmt = args.format or registry.output_named_by(suffix) or suffix.lstrip(".").lower() or None
     skeleton = (Path(args.skeleton).name, Path(args.skeleton).read_bytes()) if args.skeleton else None
     outcome = skin_files(
         (mesh_path.name, mesh_path.read_bytes()),
@@ -306,11 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     commands = parser.add_subparsers(dest="command", required=True)
 
     skin = commands.add_parser("skin", help="skin a file on this machine, no server needed")
-    skin.add_argument("input", help="mesh: .glb/.gltf, .obj, .ply, .stl, .off or a reference .smd")
-    skin.add_argument("--skeleton", help="skeleton file for a mesh without one: .bvh, .smd or .json")
+    skin.add_argument("input", help=f"mesh: {' '.join(registry.extensions_for('mesh'))}")
+    skeletons = " ".join(registry.extensions_for("skeleton"))
+    skin.add_argument("--skeleton", help=f"skeleton file for a mesh without one: {skeletons}")
     skin.add_argument("-o", "--output", help="output file (default: INPUT.skinned.<format>)")
     skin.add_argument(
-        "--format", choices=OUTPUT_FORMATS, help="output format (default: from -o, else the input's kind)"
+        "--format", choices=registry.OUTPUT_NAMES, help="output format (default: from -o, else the input's kind)"
     )
     skin.add_argument("--report", help="write the JSON report here")
     skin.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -324,7 +327,7 @@ def build_parser() -> argparse.ArgumentParser:
     submit.add_argument(
         "-o", "--output", help="output file, or folder (an existing one or a name ending in /); default: by the input"
     )
-    submit.add_argument("--format", choices=OUTPUT_FORMATS, help="result format (default: the input's kind)")
+    submit.add_argument("--format", choices=registry.OUTPUT_NAMES, help="result format (default: the input's kind)")
     submit.add_argument("--batch", action="store_true", help="send every model file of the folder as one batch")
     submit.add_argument("--resume", metavar="ID", help="follow and download a job or batch submitted before")
     submit.add_argument("--timeout", type=float, metavar="S", help="give up waiting after S seconds (the job goes on)")

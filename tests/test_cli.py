@@ -45,7 +45,7 @@ def test_quiet_mesh_and_skeleton_to_json(tmp_path):
         (["skin", __file__, "-o", "x.glb"], "not a format"),
         (["skin", "MODEL", "--resolution", "1024", "-o", "x.glb"], "resolution"),
         (["skin", "MODEL", "--max-influences", "9", "-o", "x.glb"], "max_influences"),
-        (["skin", "MODEL", "-o", "x.fbx"], "output format must be one of glb, smd, json"),
+        (["skin", "MODEL", "-o", "x.fbx"], "output format must be one of glb, json, smd"),
     ],
 )
 def test_bad_input_exits_nonzero_with_one_line(args, message, shared_models, tmp_path):

@@ -470,3 +470,13 @@ def test_result_in_a_format_the_asset_cannot_take_is_422(client, worker, shared_
     answer = client.get(f"/v1/jobs/{job['id']}/result?format=glb")
     assert answer.status_code == 422 and "smd, json" in answer.json()["error"]["message"]
     assert client.get(f"/v1/jobs/{job['id']}/result").headers["content-disposition"].endswith("''simple.skinned.smd")
+
+
+def test_formats_endpoint_is_the_registry_uploads_are_checked_against(client):
+    listed = client.get("/v1/formats").json()
+    assert {"glb", "json", "smd"} <= {f["name"] for f in listed["outputs"]}
+    assert all(f["media_type"] for f in listed["outputs"])
+    mesh_kinds = [f for f in listed["inputs"] if "mesh" in f["roles"]]
+    assert {".glb", ".obj", ".smd"} <= set(listed["mesh_extensions"]) == {e for f in mesh_kinds for e in f["extensions"]}
+    refused = client.post("/v1/jobs", files={"mesh": ("notes.txt", b"just some text")}).json()["error"]["message"]
+    assert all(ext in refused for ext in listed["mesh_extensions"] + listed["skeleton_extensions"])

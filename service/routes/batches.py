@@ -21,7 +21,7 @@ from service.filenames import clean_upload_name, content_disposition, unique_nam
 from service.limits import check_rate
 from service.settings import Settings
 from service.submit import create_job, parse_params
-from worker import formats
+from worker import formats, registry
 from worker.errors import HeatskinError
 from worker.params import SkinParams
 from worker.storage import BlobStore, result_key
@@ -41,8 +41,8 @@ def _pair_inputs(
             kinds[name] = formats.detect(name, data)
         except HeatskinError as exc:
             skipped.append({"input": name, "job_id": None, "status": "skipped", "error": exc.as_dict()})
-    skeletons = {PurePath(n).stem: (n, d) for n, d in files if kinds.get(n) in ("bvh", "skeleton_json")}
-    meshes = [(n, d) for n, d in files if n in kinds and kinds[n] not in ("bvh", "skeleton_json")]
+    skeletons = {PurePath(n).stem: (n, d) for n, d in files if n in kinds and registry.is_skeleton_only(kinds[n])}
+    meshes = [(n, d) for n, d in files if n in kinds and not registry.is_skeleton_only(kinds[n])]
     if not meshes:
         reason = f" ({len(skipped)} files skipped: {skipped[0]['error']['message']})" if skipped else ""
         raise BadRequest(f"the batch holds no mesh files{reason}")

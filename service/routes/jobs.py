@@ -18,12 +18,12 @@ from service.filenames import clean_upload_name, content_disposition
 from service.limits import check_rate
 from service.settings import Settings
 from service.submit import create_job, describe, idempotent, parse_params
+from worker import registry
 from worker.params import SkinParams
 from worker.storage import BlobStore, result_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
-MEDIA_TYPES = {"glb": "model/gltf-binary", "smd": "text/plain", "json": "application/json"}
 
 
 def _record(redis: RedisDep, job_id: str, owner: str | None) -> dict:
@@ -74,9 +74,13 @@ UPLOAD_BODY = {
                         "mesh": {
                             "type": "string",
                             "format": "binary",
-                            "description": ".glb .gltf .obj .ply .stl .off .smd",
+                            "description": " ".join(registry.extensions_for("mesh")),
                         },
-                        "skeleton": {"type": "string", "format": "binary", "description": ".bvh .smd .json"},
+                        "skeleton": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": " ".join(registry.extensions_for("skeleton")),
+                        },
                         "params": {"type": "string", "description": "SkinParams as a JSON object (see /v1/params)"},
                     },
                 }
@@ -173,7 +177,7 @@ def result(
     store: StoreDep,
     settings: SettingsDep,
     owner: OwnerDep,
-    format: Annotated[str | None, Query(pattern="^(glb|smd|json)$")] = None,
+    format: Annotated[str | None, Query(pattern=f"^({'|'.join(registry.OUTPUT_NAMES)})$")] = None,
 ) -> Response:
     record = _record(redis, job_id, owner)
     view = queue.view(redis, record)
@@ -192,7 +196,7 @@ def result(
     stem = PurePath(record["inputs"]["mesh"]).stem
     return Response(
         store.get(result_key(job_id, fmt)),
-        media_type=MEDIA_TYPES[fmt],
+        media_type=registry.output_format(fmt).media_type,
         headers={"Content-Disposition": content_disposition(f"{stem}.skinned.{fmt}")},
     )
 

@@ -8,14 +8,13 @@ import json
 from collections.abc import Mapping
 from pathlib import PurePath
 
+from worker import registry
 from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import bvh, gltf, mesh, skeleton_json, smd
 from worker.limits import Limits
 
-MESH_FORMATS = ("gltf", "smd", *mesh.MESH_TYPES)
-SKELETON_FORMATS = ("bvh", "smd", "skeleton_json")
-OUTPUT_FORMATS = ("glb", "smd", "json")
+OUTPUT_FORMATS = registry.OUTPUT_NAMES
 
 
 def detect(filename: str, data: bytes) -> str:
@@ -44,10 +43,7 @@ def detect(filename: str, data: bytes) -> str:
         return "stl"
     if suffix == "obj" or any(line.startswith(("v ", "f ")) for line in text.splitlines()[:200]):
         return "obj"
-    raise UnsupportedFormat(
-        f"{filename or 'the file'} is not a format Heatskin reads; meshes: .glb/.gltf, .obj, .ply, .stl, .off, .smd; "
-        "skeletons: .bvh, .smd, .json"
-    )
+    raise UnsupportedFormat(f"{filename or 'the file'} is not a format Heatskin reads ({registry.summary()})")
 
 
 def check_upload(filename: str, data: bytes, role: str, limits: Limits | None = None) -> str:
@@ -56,8 +52,7 @@ def check_upload(filename: str, data: bytes, role: str, limits: Limits | None = 
     (nothing is decoded). Returns the kind.
     """
     kind = detect(filename, data)
-    allowed = MESH_FORMATS if role == "mesh" else SKELETON_FORMATS
-    if kind not in allowed:
+    if kind not in registry.kinds_for(role):
         raise UnsupportedFormat(f"{filename} looks like a {kind} file, which is not a {role} Heatskin reads")
     if kind == "gltf":
         gltf.check(data, limits=limits)
@@ -120,10 +115,13 @@ def check_asset(asset: Asset, limits: Limits) -> None:
 
 def output_formats(asset: Asset) -> tuple[str, ...]:
     """Formats this asset can be written in, its own kind first."""
-    smd_ok = len(asset.skeleton) <= smd.MAX_BONES
-    if asset.kind == "smd":
-        return ("smd", "json")
-    return ("glb", "json", "smd") if smd_ok else ("glb", "json")
+    own = registry.input_format(asset.kind).written_as or "glb"
+    others = tuple(name for name in OUTPUT_FORMATS if name != own)
+    if asset.kind == "smd":  # the glTF writer edits the document a glTF asset came in; an SMD has none
+        others = tuple(name for name in others if name != "glb")
+    if len(asset.skeleton) > smd.MAX_BONES:
+        others = tuple(name for name in others if name != "smd")
+    return (own, *others)
 
 
 def to_json(asset: Asset, weights: list[PartWeights]) -> bytes:

@@ -12,10 +12,11 @@ import struct
 
 import numpy as np
 
+from worker import registry
 from worker.errors import InvalidAsset
 from worker.formats.ceilings import MAX_FACES, MAX_VERTICES, check_coordinates, check_count, is_small_count
 
-MESH_TYPES = ("obj", "ply", "stl", "off")
+MESH_TYPES = registry.plain_mesh_kinds()
 PLY_MAX_HEADER = 65_536
 """Bytes a PLY header may take before `end_header`."""
 PLY_TYPE_BYTES = {
