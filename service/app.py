@@ -15,7 +15,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import queue
 from service.cleanup import sweep_expired
-from service.errors import RateLimited
+from service.errors import RateLimited, http_status
 from service.limits import BodySizeLimit
 from service.routes import batches, health, jobs, page
 from service.settings import Settings
@@ -31,8 +31,7 @@ def error_response(status: int, code: str, message: str, headers: dict[str, str]
 
 def heatskin_error_response(exc: HeatskinError) -> JSONResponse:
     headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, RateLimited) else None
-    status = exc.http_status if 400 <= exc.http_status < 500 else 422
-    return error_response(status, exc.code, exc.message, headers)
+    return error_response(http_status(exc), exc.code, exc.message, headers)
 
 
 async def _janitor(app: FastAPI) -> None:

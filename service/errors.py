@@ -1,52 +1,65 @@
-"""HTTP-side errors; together with the engine's HeatskinError they map to JSON in one handler."""
+"""HTTP-side errors, and the one table from an error's code to its HTTP status: together with
+the engine's HeatskinError they map to JSON in one handler (`service.app`)."""
 
-from worker.errors import HeatskinError
+from worker.errors import HeatskinError, InvalidAsset, LimitExceeded, UnsupportedFormat
 
 
 class NotFound(HeatskinError):
     code = "not_found"
-    http_status = 404
 
 
 class Conflict(HeatskinError):
     code = "not_ready"
-    http_status = 409
 
 
 class Gone(HeatskinError):
     code = "expired"
-    http_status = 410
 
 
 class Unauthorized(HeatskinError):
     code = "unauthorized"
-    http_status = 401
 
 
 class TooLarge(HeatskinError):
     code = "too_large"
-    http_status = 413
 
 
 class BodyStalled(HeatskinError):
     code = "request_timeout"
-    http_status = 408
 
 
 class BadRequest(HeatskinError):
     code = "bad_request"
-    http_status = 400
 
 
 class Unprocessable(HeatskinError):
     code = "invalid_params"
-    http_status = 422
 
 
 class RateLimited(HeatskinError):
     code = "rate_limited"
-    http_status = 429
 
     def __init__(self, message: str, retry_after_s: int) -> None:
         super().__init__(message)
         self.retry_after_s = retry_after_s
+
+
+HTTP_STATUS = {
+    InvalidAsset.code: 422,
+    UnsupportedFormat.code: 415,
+    LimitExceeded.code: 413,
+    NotFound.code: 404,
+    Conflict.code: 409,
+    Gone.code: 410,
+    Unauthorized.code: 401,
+    TooLarge.code: 413,
+    BodyStalled.code: 408,
+    BadRequest.code: 400,
+    Unprocessable.code: 422,
+    RateLimited.code: 429,
+}
+"""Each error code's HTTP status; a code not listed is a 400."""
+
+
+def http_status(exc: HeatskinError) -> int:
+    return HTTP_STATUS.get(exc.code, 400)

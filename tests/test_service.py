@@ -477,6 +477,7 @@ def test_formats_endpoint_is_the_registry_uploads_are_checked_against(client):
     assert {"glb", "json", "smd"} <= {f["name"] for f in listed["outputs"]}
     assert all(f["media_type"] for f in listed["outputs"])
     mesh_kinds = [f for f in listed["inputs"] if "mesh" in f["roles"]]
-    assert {".glb", ".obj", ".smd"} <= set(listed["mesh_extensions"]) == {e for f in mesh_kinds for e in f["extensions"]}
+    mesh_extensions = {e for f in mesh_kinds for e in f["extensions"]}
+    assert {".glb", ".obj", ".smd"} <= set(listed["mesh_extensions"]) == mesh_extensions
     refused = client.post("/v1/jobs", files={"mesh": ("notes.txt", b"just some text")}).json()["error"]["message"]
     assert all(ext in refused for ext in listed["mesh_extensions"] + listed["skeleton_extensions"])

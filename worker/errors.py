@@ -1,7 +1,7 @@
 """Errors that carry a stable code and a message a user can act on.
 
-The service maps them to HTTP responses in one place, the CLI prints the message, and a
-failed job stores both.
+The engine knows nothing of HTTP: the service maps codes to statuses in one place
+(`service.errors.HTTP_STATUS`), the CLI prints the message, and a failed job stores both.
 """
 
 from typing import Any
@@ -18,7 +18,6 @@ class HeatskinError(Exception):
     """Base class: ``code`` is stable for clients, ``message`` is for people."""
 
     code = "heatskin_error"
-    http_status = 400
 
     def __init__(self, message: str) -> None:
         super().__init__(message)
@@ -33,18 +32,15 @@ class InvalidAsset(HeatskinError):
     """The uploaded files cannot be read or hold nothing we can skin."""
 
     code = "invalid_asset"
-    http_status = 422
 
 
 class UnsupportedFormat(HeatskinError):
     """A file type we do not read, or an output format that cannot hold this asset."""
 
     code = "unsupported_format"
-    http_status = 415
 
 
 class LimitExceeded(HeatskinError):
     """The asset is larger than the configured caps (vertices, joints, resolution...)."""
 
     code = "limit_exceeded"
-    http_status = 413
