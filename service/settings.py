@@ -6,15 +6,18 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from worker.limits import Limits
-from worker.params import MAX_RESOLUTION
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
-class Settings(BaseSettings):
-    """Every operational knob, with its unit in the name. Built explicitly: no global instance."""
+class Settings(BaseSettings, Limits):
+    """Every operational knob, with its unit in the name. Built explicitly: no global instance.
 
-    model_config = SettingsConfigDict(env_prefix="HEATSKIN_", extra="ignore")
+    The caps of one job (max_vertices, max_resolution, ...) are `Limits`' fields, inherited, so
+    each is defined once and set like any other knob (HEATSKIN_MAX_VERTICES).
+    """
+
+    model_config = SettingsConfigDict(env_prefix="HEATSKIN_", extra="ignore", frozen=False)
 
     redis_url: str | None = Field(None, description="Redis to use; none starts a private one (embedded mode).")
     data_dir: Path = Field(Path("heatskin-data"), description="Uploads, results and the embedded Redis live here.")
@@ -23,17 +26,6 @@ class Settings(BaseSettings):
     require_api_key: bool = Field(False, description="Single jobs need an X-API-Key too (batches always do).")
     api_key_hashes: list[str] = Field(default_factory=list, description="SHA-256 hex digests of accepted keys.")
     rate_limit_per_minute: int = Field(60, ge=1, description="Job submissions per key (or IP) per minute.")
-    max_vertices: int = Field(2_000_000, ge=1, description="Vertices per job, checked before voxelizing.")
-    max_triangles: int = Field(4_000_000, ge=1, description="Triangles per job.")
-    max_joints: int = Field(1024, ge=1, description="Joints per skeleton.")
-    max_resolution: int = Field(
-        MAX_RESOLUTION, ge=32, le=MAX_RESOLUTION, description="Highest resolution a job may ask."
-    )
-    max_job_memory_mb: int = Field(
-        8192,
-        ge=256,
-        description="Estimated memory one job may use; a bigger job fails at once, naming a resolution that fits.",
-    )
     job_timeout_s: int = Field(600, ge=10, description="Job time limit at resolution 128; scales with resolution^3.")
     web_vendor_dir: Path = Field(
         PROJECT_ROOT / "node_modules" / "three", description="three.js from npm, served to the page (no CDN)."
@@ -75,13 +67,7 @@ class Settings(BaseSettings):
     @property
     def limits(self) -> Limits:
         """The caps one job may reach, as the engine checks them."""
-        return Limits(
-            max_vertices=self.max_vertices,
-            max_triangles=self.max_triangles,
-            max_joints=self.max_joints,
-            max_resolution=self.max_resolution,
-            max_job_memory_mb=self.max_job_memory_mb,
-        )
+        return Limits(**self.model_dump(include=set(Limits.model_fields)))
 
     @property
     def max_upload_bytes(self) -> int:

@@ -60,10 +60,7 @@ def create_job(
     formats.check_upload(*mesh, role="mesh", limits=settings.limits)
     if skeleton is not None:
         formats.check_upload(*skeleton, role="skeleton", limits=settings.limits)
-    if params.resolution > settings.max_resolution:
-        raise Unprocessable(
-            f"params.resolution: at most {settings.max_resolution} on this service, got {params.resolution}"
-        )
+    settings.limits.check_resolution(params.resolution)
     record: dict[str, Any] = {
         "id": queue.new_id(),
         "created_at": time.time(),

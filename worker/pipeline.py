@@ -159,8 +159,7 @@ def skin(
     limits = limits or Limits()
     skeleton = asset.skeleton
     limits.check("joints", len(skeleton), "max_joints")
-    if params.resolution > limits.max_resolution:
-        raise LimitExceeded(f"resolution {params.resolution} is over this service's limit of {limits.max_resolution}")
+    limits.check_resolution(params.resolution)
     names = set(skeleton.names)
     unknown = sorted(
         p for p in {*params.exclude_bones, *params.bone_sharpness} if not any(joint_matches(p, n) for n in names)
