@@ -12,8 +12,8 @@ import secrets
 
 from redis import Redis
 
-KEYS_HASH = "heatskin:api_keys"
-"""Redis hash: key name -> SHA-256 hex digest."""
+from worker import keyspace
+
 KEY_BYTES = 24
 OWNER_ID_HEX = 16
 """Hex digits of the digest that make an owner id (64 bits: no two keys collide in practice)."""
@@ -34,16 +34,16 @@ def owner_id(key_digest: str) -> str:
 def add(redis: Redis, name: str) -> str:
     """Create a key called `name` (replacing any key of that name); returns the key itself, which is not stored."""
     key = "hsk_" + secrets.token_urlsafe(KEY_BYTES)
-    redis.hset(KEYS_HASH, name, digest(key))
+    redis.hset(keyspace.API_KEYS, name, digest(key))
     return key
 
 
 def names(redis: Redis) -> list[str]:
-    return sorted(n.decode() for n in redis.hkeys(KEYS_HASH))
+    return sorted(n.decode() for n in redis.hkeys(keyspace.API_KEYS))
 
 
 def revoke(redis: Redis, name: str) -> bool:
-    return bool(redis.hdel(KEYS_HASH, name))
+    return bool(redis.hdel(keyspace.API_KEYS, name))
 
 
 def identify(redis: Redis, key: str, configured: list[str]) -> str | None:
@@ -53,6 +53,6 @@ def identify(redis: Redis, key: str, configured: list[str]) -> str | None:
     whichever key matches.
     """
     presented = digest(key)
-    stored = [d.decode() for d in redis.hvals(KEYS_HASH)]
+    stored = [d.decode() for d in redis.hvals(keyspace.API_KEYS)]
     matches = [hmac.compare_digest(presented, known) for known in stored + configured]
     return owner_id(presented) if any(matches) else None

@@ -12,9 +12,9 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from service.errors import BodyStalled, RateLimited, TooLarge
+from worker import keyspace
 from worker.errors import HeatskinError
 
-RATE_KEY = "heatskin:rate:{}:{}"
 RATE_WINDOW_S = 60
 
 
@@ -144,7 +144,7 @@ def check_rate(redis: Redis, client: str, per_minute: int) -> None:
     """Fixed one-minute windows per client; raises RateLimited with the seconds to wait."""
     now = time.time()
     window = int(now // RATE_WINDOW_S)
-    key = RATE_KEY.format(client, window)
+    key = keyspace.rate(client, window)
     count = redis.incr(key)
     if count == 1:
         redis.expire(key, RATE_WINDOW_S * 2)

@@ -1,19 +1,18 @@
-"""Job records, the RQ queues, and the status a client sees.
+"""The RQ queues, and the status a client sees.
 
-A job's own fields (inputs, params, times, batch) live in a small JSON record in Redis; what
-the worker reports (stage, progress, report, error) lives in the RQ job's meta. RQ jobs carry
-ids and file names, never mesh bytes.
+A job's own fields (inputs, params, times, batch) live in its record (`service.records`); what
+the worker reports (stage, progress, report, error) lives in the RQ job's meta
+(`worker.jobs.JobOutcome`). RQ jobs carry a `JobPayload`: ids and file names, never mesh bytes.
 """
 
 import contextlib
-import json
 import os
 import socket
 import time
 import uuid
 from datetime import timedelta
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel
 from redis import Redis
@@ -28,14 +27,14 @@ from rq.registry import StartedJobRegistry
 from rq.serializers import JSONSerializer
 from rq.utils import now
 
+from service import records
+from service.records import JobRecord, Status
 from service.settings import Settings
-from worker import jobs
+from worker import jobs, keyspace
+from worker.jobs import JobError, JobOutcome, JobPayload
+from worker.params import SkinParams
 
-SINGLE_QUEUE = "heatskin"
-"""Uploads from people and tools; workers drain it before the batch queue."""
-BATCH_QUEUE = "heatskin-batch"
 RETRIES_AFTER_WORKER_DEATH = 1
-RECORD_KEY = "heatskin:job:{}"
 STATUS_GRACE_S = 7 * 24 * 3600
 """RQ keeps a job's status this long after its result expired, so clients get 410, not 404."""
 
@@ -44,13 +43,6 @@ API_REDIS_RETRIES = 1
 """Retries of one API call to Redis: enough for a pooled connection that a Redis restart closed."""
 WORKER_REDIS_RETRIES = 10
 """Retries of a worker's call to Redis, about 13 s in all: a running job outlasts a Redis restart."""
-
-Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
-
-
-class JobError(BaseModel):
-    code: str
-    message: str
 
 
 class JobView(BaseModel):
@@ -64,7 +56,7 @@ class JobView(BaseModel):
     created_at: float
     started_at: float | None
     finished_at: float | None
-    params: dict[str, Any]
+    params: SkinParams
     error: JobError | None
     report: dict[str, Any] | None
     formats: list[str]
@@ -96,29 +88,25 @@ def new_id() -> str:
 
 def queues(redis: Redis) -> list[Queue]:
     """The queues in the order workers serve them."""
-    return [Queue(name, connection=redis, serializer=JSONSerializer) for name in (SINGLE_QUEUE, BATCH_QUEUE)]
+    names = (keyspace.SINGLE_QUEUE, keyspace.BATCH_QUEUE)
+    return [Queue(name, connection=redis, serializer=JSONSerializer) for name in names]
 
 
-def save_record(redis: Redis, record: dict[str, Any]) -> None:
-    redis.set(RECORD_KEY.format(record["id"]), json.dumps(record))
-
-
-def load_record(redis: Redis, job_id: str) -> dict[str, Any] | None:
-    raw = redis.get(RECORD_KEY.format(job_id))
-    return json.loads(raw) if raw else None
-
-
-def enqueue(
-    redis: Redis, settings: Settings, record: dict[str, Any], batch: bool = False, pipeline: Pipeline | None = None
-) -> None:
+def enqueue(redis: Redis, settings: Settings, record: JobRecord, pipeline: Pipeline | None = None) -> None:
     """Queue the skinning of a stored upload (as part of `pipeline`, when given, which the caller executes)."""
-    limits = settings.limits.model_dump()
-    queue = queues(redis)[1 if batch else 0]
+    payload = JobPayload(
+        job_id=record.id,
+        store=str(settings.data_dir / "blobs"),
+        inputs=record.inputs,
+        params=record.params,
+        limits=settings.limits,
+    )
+    queue = queues(redis)[1 if record.batch_id else 0]
     queue.enqueue(
         jobs.run_job,
-        args=(record["id"], str(settings.data_dir / "blobs"), record["inputs"], record["params"], limits),
-        job_id=record["id"],
-        job_timeout=settings.timeout_for(record["params"].get("resolution", 128)),
+        args=(payload.model_dump(mode="json"),),
+        job_id=record.id,
+        job_timeout=settings.timeout_for(record.params.resolution),
         result_ttl=settings.result_ttl_s + STATUS_GRACE_S,
         failure_ttl=settings.result_ttl_s + STATUS_GRACE_S,
         retry=Retry(max=RETRIES_AFTER_WORKER_DEATH),
@@ -133,49 +121,50 @@ def _fetch(redis: Redis, job_id: str) -> Job | None:
         return None
 
 
+EXPIRED = "this job is too old: its status and result were removed"
 WORKER_FAILED = "the job stopped unexpectedly: the worker crashed, ran out of memory or hit the time limit"
 
 
-def view(redis: Redis, record: dict[str, Any]) -> JobView:
+def view(redis: Redis, record: JobRecord) -> JobView:
     """Combine the record, the RQ job and its meta into the client's view."""
-    job_id = record["id"]
+    job_id = record.id
     fields: dict[str, Any] = {
         "id": job_id,
-        "status": record.get("status") or "failed",
-        "progress": 0.0,
+        "status": record.status or "failed",
+        "progress": 1.0 if record.status == "succeeded" else 0.0,
         "stage": None,
         "queue_position": None,
-        "created_at": record["created_at"],
+        "created_at": record.created_at,
         "started_at": None,
-        "finished_at": record.get("finished_at"),
-        "params": record["params"],
-        "error": record.get("error"),
-        "report": record.get("report"),
-        "formats": record.get("formats", []),
+        "finished_at": record.finished_at,
+        "params": record.params,
+        "error": None,
+        "report": record.report,
+        "formats": record.formats,
         "links": links(job_id),
     }
-    job = None if record.get("status") else _fetch(redis, job_id)
-    if job is None and not record.get("status"):
-        fields["error"] = {"code": "expired", "message": "this job is too old: its status and result were removed"}
+    job = None if record.status else _fetch(redis, job_id)
     if job is None:
-        if fields["status"] == "succeeded":
-            fields["progress"] = 1.0
+        if not record.status:
+            fields["error"] = JobError(
+                code="expired", message="this job is too old: its status and result were removed"
+            )
         return JobView(**fields)
-    meta = job.get_meta(refresh=True)
+    outcome = JobOutcome.model_validate(job.get_meta(refresh=True))
     fields.update(
-        progress=float(meta.get("progress", 0.0)),
-        stage=meta.get("stage"),
+        progress=outcome.progress,
+        stage=outcome.stage,
         started_at=job.started_at.timestamp() if job.started_at else None,
         finished_at=job.ended_at.timestamp() if job.ended_at else None,
-        report=meta.get("report"),
-        formats=meta.get("formats", []),
-        error=meta.get("error"),
+        report=outcome.report,
+        formats=outcome.formats,
+        error=outcome.error,
     )
     rq_status = job.get_status(refresh=False)
     if rq_status == JobStatus.FINISHED:
         fields["status"] = "failed" if fields["error"] else "succeeded"
     elif rq_status == JobStatus.FAILED:
-        fields.update(status="failed", error={"code": "worker_failed", "message": WORKER_FAILED})
+        fields.update(status="failed", error=JobError(code="worker_failed", message=WORKER_FAILED))
     elif rq_status in (JobStatus.CANCELED, JobStatus.STOPPED):
         fields["status"] = "canceled"
     elif rq_status == JobStatus.STARTED:
@@ -186,9 +175,9 @@ def view(redis: Redis, record: dict[str, Any]) -> JobView:
     return JobView(**fields)
 
 
-def cancel(redis: Redis, record: dict[str, Any]) -> None:
+def cancel(redis: Redis, record: JobRecord) -> None:
     """Stop a queued or running job; its record says canceled from then on."""
-    job = _fetch(redis, record["id"])
+    job = _fetch(redis, record.id)
     if job is not None:
         if job.get_status() == JobStatus.STARTED:
             with contextlib.suppress(InvalidJobOperation):
@@ -196,7 +185,7 @@ def cancel(redis: Redis, record: dict[str, Any]) -> None:
         else:
             with contextlib.suppress(InvalidJobOperation):
                 job.cancel()
-    save_record(redis, record | {"status": "canceled", "finished_at": time.time()})
+    records.save_job(redis, record.model_copy(update={"status": "canceled", "finished_at": time.time()}))
 
 
 def sweep_dead_workers(redis: Redis, after_interrupted_sweep: bool = False) -> None:

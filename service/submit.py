@@ -7,19 +7,17 @@ from typing import Any
 from pydantic import ValidationError
 from redis import Redis
 
-from service import queue
+from service import queue, records
 from service.errors import Unprocessable
+from service.records import JobRecord
 from service.settings import Settings
-from worker import formats
+from worker import formats, keyspace
 from worker.errors import first_error
 from worker.params import SkinParams
-from worker.storage import BlobStore, upload_key
+from worker.storage import BlobStore, result_key, upload_key
 
-CACHE_KEY = "heatskin:cache:{}:{}"
-"""Redis string per (owner, content hash) -> the job id that made that result."""
 ANONYMOUS_OWNER = "anonymous"
 """Cache scope of jobs made without a key (those jobs are open to whoever holds their id)."""
-IDEMPOTENCY_KEY = "heatskin:idempotency:{}:{}"
 IDEMPOTENCY_TTL_S = 24 * 3600
 
 
@@ -50,7 +48,7 @@ def create_job(
     params: SkinParams,
     batch_id: str | None = None,
     owner: str | None = None,
-) -> dict[str, Any]:
+) -> JobRecord:
     """Store and queue one skinning job (or copy a cached result); returns its record.
 
     A job with an `owner` (an API key's owner id) is visible to that key only, and the content
@@ -61,39 +59,42 @@ def create_job(
     if skeleton is not None:
         formats.check_upload(*skeleton, role="skeleton", limits=settings.limits)
     settings.limits.check_resolution(params.resolution)
-    record: dict[str, Any] = {
-        "id": queue.new_id(),
-        "created_at": time.time(),
-        "inputs": {"mesh": mesh[0]} | ({"skeleton": skeleton[0]} if skeleton else {}),
-        "params": params.model_dump(),
-        "batch_id": batch_id,
-        "owner": owner,
-        "content_hash": content_hash(mesh, skeleton, params),
-    }
-    cache_key = CACHE_KEY.format(owner or ANONYMOUS_OWNER, record["content_hash"])
+    uploads = {"mesh": mesh} | ({"skeleton": skeleton} if skeleton else {})
+    record = JobRecord(
+        id=queue.new_id(),
+        created_at=time.time(),
+        inputs={role: name for role, (name, _) in uploads.items()},
+        params=params,
+        batch_id=batch_id,
+        owner=owner,
+        content_hash=content_hash(mesh, skeleton, params),
+    )
+    # Every job keeps its uploads, a cached one too: other formats are written from them on demand.
+    for role, (_, data) in uploads.items():
+        store.put(upload_key(record.id, role), data)
+    cache_key = keyspace.content_cache(owner or ANONYMOUS_OWNER, record.content_hash)
     cached_id = redis.get(cache_key)
-    cached = queue.load_record(redis, cached_id.decode()) if cached_id else None
+    cached = records.load_job(redis, cached_id.decode()) if cached_id else None
     if cached is not None:
         view = queue.view(redis, cached)
-        if view.status == "succeeded" and all(store.exists(f"results/{cached['id']}/result.{f}") for f in view.formats):
-            store.copy_prefix(f"results/{cached['id']}", f"results/{record['id']}")
-            record |= {
-                "status": "succeeded",
-                "finished_at": time.time(),
-                "report": view.report,
-                "formats": view.formats,
-                "cached_from": cached["id"],
-            }
-            queue.save_record(redis, record)
+        if view.status == "succeeded" and store.exists(result_key(cached.id, view.formats[0])):
+            store.copy_prefix(f"results/{cached.id}", f"results/{record.id}")
+            record = record.model_copy(
+                update={
+                    "status": "succeeded",
+                    "finished_at": time.time(),
+                    "report": view.report,
+                    "formats": view.formats,
+                    "cached_from": cached.id,
+                }
+            )
+            records.save_job(redis, record)
             return record
-    store.put(upload_key(record["id"], "mesh"), mesh[1])
-    if skeleton is not None:
-        store.put(upload_key(record["id"], "skeleton"), skeleton[1])
     with redis.pipeline() as transaction:  # one round trip, and never a record without its queued job
         transaction.multi()  # explicitly, as RQ expects of a pipeline it is given
-        queue.save_record(transaction, record)
-        queue.enqueue(redis, settings, record, batch=batch_id is not None, pipeline=transaction)
-        transaction.set(cache_key, record["id"], ex=settings.result_ttl_s)
+        records.save_job(transaction, record)
+        queue.enqueue(redis, settings, record, pipeline=transaction)
+        transaction.set(cache_key, record.id, ex=settings.result_ttl_s)
         transaction.execute()
     return record
 
@@ -102,7 +103,7 @@ def idempotent(redis: Redis, client: str, key: str | None, job_id: str | None = 
     """With `job_id`: remember it for (client, key). Without: the job already made for them, if any."""
     if key is None:
         return None
-    name = IDEMPOTENCY_KEY.format(client, hashlib.sha256(key.encode()).hexdigest())
+    name = keyspace.idempotency(client, hashlib.sha256(key.encode()).hexdigest())
     if job_id is None:
         found = redis.get(name)
         return found.decode() if found else None
@@ -110,10 +111,6 @@ def idempotent(redis: Redis, client: str, key: str | None, job_id: str | None = 
     return None
 
 
-def describe(record: dict[str, Any]) -> dict[str, Any]:
+def describe(record: JobRecord) -> dict[str, Any]:
     """The 202 body for a new job."""
-    return {
-        "id": record["id"],
-        "status": record.get("status", "queued"),
-        "links": queue.links(record["id"]),
-    }
+    return {"id": record.id, "status": record.status or "queued", "links": queue.links(record.id)}

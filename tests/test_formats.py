@@ -12,7 +12,7 @@ from tests.conftest import shared_model
 from worker import formats
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import gltf, smd
-from worker.local import skin_files
+from worker.local import pack_weights, skin_files, unpack_weights, write_later
 from worker.params import SkinParams
 
 FAST = SkinParams(resolution=48)
@@ -231,8 +231,18 @@ def test_more_than_four_influences_write_joints_1_and_stay_valid(shared_models, 
 
 def test_the_smd_cap_is_a_warning_only_when_smd_is_asked_for(shared_models):
     cesium = shared_model(shared_models, "CesiumMan")
-    every = skin_files((cesium.name, cesium.read_bytes()), FAST, formats.output_formats)
-    assert set(every.files) == {"glb", "json", "smd"} and every.fmt == "glb"
-    assert "smd" in every.report["format_notes"] and not any("SMD" in w for w in every.report["warnings"])
+    own = skin_files((cesium.name, cesium.read_bytes()), FAST)
+    assert set(own.files) == {"glb"} and own.formats == ("glb", "json", "smd")
+    assert "smd" in own.report["format_notes"] and not any("SMD" in w for w in own.report["warnings"])
     smd_only = skin_files((cesium.name, cesium.read_bytes()), FAST, "smd")
     assert any("capped at 3 in the SMD" in w for w in smd_only.report["warnings"])
+
+
+def test_only_the_asked_format_is_written_and_others_later_give_the_same_bytes(shared_models):
+    cesium = shared_model(shared_models, "CesiumMan")
+    files = (cesium.name, cesium.read_bytes())
+    every = skin_files(files, FAST, ("glb", "json", "smd"))
+    assert list(every.files) == ["glb", "json", "smd"]
+    kept = unpack_weights(pack_weights(every.weights))
+    for fmt in every.formats:
+        assert write_later(files, FAST, kept, fmt) == every.files[fmt]

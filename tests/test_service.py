@@ -22,6 +22,7 @@ from service.app import create_app
 from service.settings import Settings
 from tests import synthetic
 from tests.conftest import serving, shared_model
+from worker import keyspace
 
 TERMINAL = ("succeeded", "failed", "canceled")
 
@@ -253,8 +254,8 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
     with service(redis_url, tmp_path, require_api_key=True, rate_limit_per_minute=3) as client:
         redis = client.app.state.redis
         key = keys.add(redis, "studio")
-        assert keys.digest(key).encode() in redis.hvals(keys.KEYS_HASH)
-        assert key.encode() not in redis.hvals(keys.KEYS_HASH)
+        assert keys.digest(key).encode() in redis.hvals(keyspace.API_KEYS)
+        assert key.encode() not in redis.hvals(keyspace.API_KEYS)
         mesh = {"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
         assert client.post("/v1/jobs", files=mesh).status_code == 401
         assert client.get("/v1/jobs/anything").status_code == 401
@@ -481,3 +482,21 @@ def test_formats_endpoint_is_the_registry_uploads_are_checked_against(client):
     assert {".glb", ".obj", ".smd"} <= set(listed["mesh_extensions"]) == mesh_extensions
     refused = client.post("/v1/jobs", files={"mesh": ("notes.txt", b"just some text")}).json()["error"]["message"]
     assert all(ext in refused for ext in listed["mesh_extensions"] + listed["skeleton_extensions"])
+
+
+def test_other_formats_are_written_when_first_downloaded_even_for_a_cached_job(client, worker, settings, shared_models):
+    data = shared_model(shared_models, "CesiumMan").read_bytes()
+    params = {"params": json.dumps({"resolution": 48})}
+    first = client.post("/v1/jobs", files={"mesh": ("man.glb", data)}, data=params).json()
+    body = wait(client, first["id"])
+    assert body["formats"] == ["glb", "json", "smd"] and body["report"]["format"] == "glb"
+    results = settings.data_dir / "blobs" / "results" / first["id"]
+    assert sorted(p.name for p in results.iterdir()) == ["result.glb", "weights.npz"]
+    smd = client.get(f"/v1/jobs/{first['id']}/result?format=smd")
+    assert smd.status_code == 200 and smd.text.startswith("version 1")
+    assert (results / "result.smd").read_bytes() == smd.content  # kept for the next download
+    cached = client.post("/v1/jobs", files={"mesh": ("man.glb", data)}, data=params).json()
+    assert cached["status"] == "succeeded"
+    weights = client.get(f"/v1/jobs/{cached['id']}/result?format=json").json()
+    assert weights == client.get(f"/v1/jobs/{first['id']}/result?format=json").json()
+    assert all(abs(sum(row) - 1) < 1e-5 for part in weights["parts"] for row in part["weights"])

@@ -1,8 +1,10 @@
-"""RQ entry point: fetch the inputs, check the caps, run the pipeline, store every result format.
+"""RQ entry point: fetch the inputs, skin them along the one path (`worker.local`), store the
+result in the format the asset came in plus the weights, from which the service writes any
+other format when it is first downloaded.
 
-Progress and the outcome travel in the RQ job's meta: ``stage``, ``progress`` (0..1),
-``report``, ``error`` ({code, message}) and ``formats`` (what was written). A bad asset is a
-finished job with an error, not an exception, so RQ does not retry what cannot succeed.
+What travels: the job's `JobPayload` as RQ's one argument, and its `JobOutcome` in the RQ job's
+meta (stage and progress while it runs). A bad asset is a finished job with an error, not an
+exception, so RQ does not retry what cannot succeed.
 """
 
 import contextlib
@@ -11,24 +13,54 @@ import resource
 from pathlib import Path
 from typing import Any
 
+from pydantic import BaseModel, ConfigDict
 from rq import get_current_job
 
-from worker import formats
+from worker import keyspace
 from worker.errors import HeatskinError, LimitExceeded
 from worker.limits import Limits
-from worker.local import skin_files
+from worker.local import pack_weights, skin_files
 from worker.params import SkinParams
-from worker.storage import LocalStore, result_key, upload_key
+from worker.storage import LocalStore, result_key, upload_key, weights_key
 
-STAGE_SECONDS_KEY = "heatskin:metrics:stage_seconds"
-"""Redis hash: stage name -> total seconds spent in it by succeeded jobs."""
-STAGE_COUNT_KEY = "heatskin:metrics:stage_count"
 ADDRESS_SPACE_FACTOR = 1.5
 """Address space a job may reserve per MiB of its memory limit: the estimate is no exact science."""
 ADDRESS_SPACE_BASE_MB = 2048
 """Address space of the interpreter with numpy, scipy and pyamg loaded (0.5 GiB measured), with room."""
 OUT_OF_MEMORY = "the job ran out of memory; ask for a lower resolution or send a smaller mesh"
 log = logging.getLogger("heatskin.worker")
+
+
+class JobPayload(BaseModel):
+    """Everything a worker needs to run one job (the upload's bytes stay in the store)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    job_id: str
+    store: str
+    """Where the blobs are: the local blob directory."""
+    inputs: dict[str, str]
+    """Upload role ("mesh", "skeleton") -> the file's name as uploaded."""
+    params: SkinParams
+    limits: Limits
+
+
+class JobError(BaseModel):
+    code: str
+    message: str
+
+
+class JobOutcome(BaseModel):
+    """What a job reports in its RQ meta: progress while it runs, then the outcome."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    stage: str | None = None
+    progress: float = 0.0
+    report: dict[str, Any] | None = None
+    error: JobError | None = None
+    formats: list[str] = []
+    """Every format the result can be downloaded in; the first is stored, the others written on demand."""
 
 
 def preload() -> None:
@@ -52,39 +84,44 @@ def _cap_address_space(limits: Limits) -> None:
             resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
 
 
-def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str, Any], limits: dict[str, int]) -> str:
-    """Skin the uploaded files of `job_id`; returns "succeeded" or "failed" (details in meta)."""
+def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
+    """Skin the job's uploads and store the result; a bad asset is an outcome with its error."""
+    store = LocalStore(Path(payload.store))
+    try:
+        _cap_address_space(payload.limits)
+        progress("load", 0.0)
+        inputs = {role: (name, store.get(upload_key(payload.job_id, role))) for role, name in payload.inputs.items()}
+        skinned = skin_files(
+            inputs["mesh"], payload.params, skeleton=inputs.get("skeleton"), progress=progress, limits=payload.limits
+        )
+        store.put(result_key(payload.job_id, skinned.fmt), skinned.data)
+        store.put(weights_key(payload.job_id), pack_weights(skinned.weights))
+        return JobOutcome(report=skinned.report, formats=list(skinned.formats))
+    except HeatskinError as exc:
+        return JobOutcome(error=JobError(**exc.as_dict()))
+    except MemoryError:
+        return JobOutcome(error=JobError(code=LimitExceeded.code, message=OUT_OF_MEMORY))
+    except Exception as exc:  # a file that reaches a case no check foresaw fails once, with its reason
+        log.exception("job %s failed unexpectedly", payload.job_id)
+        message = f"Heatskin could not skin this file ({type(exc).__name__}: {exc}); please report it with the file"
+        return JobOutcome(error=JobError(code="internal_error", message=message))
+
+
+def run_job(payload: dict[str, Any]) -> str:
+    """Skin the uploaded files a `JobPayload` names; returns "succeeded" or "failed" (details in meta)."""
     job = get_current_job()
-    store = LocalStore(Path(data_dir))
+    job_payload = JobPayload.model_validate(payload)
 
     def progress(stage: str, fraction: float) -> None:
         if job is not None:
             job.meta.update(stage=stage, progress=round(fraction, 3))
             job.save_meta()
 
-    try:
-        skin_params = SkinParams.model_validate(params)
-        job_limits = Limits.model_validate(limits)
-        _cap_address_space(job_limits)
-        skeleton = (inputs["skeleton"], store.get(upload_key(job_id, "skeleton"))) if "skeleton" in inputs else None
-        progress("load", 0.0)
-        mesh = (inputs["mesh"], store.get(upload_key(job_id, "mesh")))
-        skinned = skin_files(mesh, skin_params, formats.output_formats, skeleton, progress=progress, limits=job_limits)
-        for fmt, data in skinned.files.items():
-            store.put(result_key(job_id, fmt), data)
-        outcome: dict[str, Any] = {"report": skinned.report, "formats": list(skinned.files), "error": None}
-    except HeatskinError as exc:
-        outcome = {"error": exc.as_dict(), "report": None, "formats": []}
-    except MemoryError:
-        outcome = {"error": {"code": LimitExceeded.code, "message": OUT_OF_MEMORY}, "report": None, "formats": []}
-    except Exception as exc:  # a file that reaches a case no check foresaw fails once, with its reason
-        log.exception("job %s failed unexpectedly", job_id)
-        message = f"Heatskin could not skin this file ({type(exc).__name__}: {exc}); please report it with the file"
-        outcome = {"error": {"code": "internal_error", "message": message}, "report": None, "formats": []}
+    outcome = _skin(job_payload, progress)
     if job is not None:
-        job.meta.update(outcome, stage="done", progress=1.0)
+        job.meta.update(outcome.model_dump(mode="json"), stage="done", progress=1.0)
         job.save_meta()
-        for stage, timing in (outcome["report"] or {}).get("stages", {}).items():
-            job.connection.hincrbyfloat(STAGE_SECONDS_KEY, stage, timing["seconds"])
-            job.connection.hincrby(STAGE_COUNT_KEY, stage, 1)
-    return "failed" if outcome["error"] else "succeeded"
+        for stage, timing in (outcome.report or {}).get("stages", {}).items():
+            job.connection.hincrbyfloat(keyspace.STAGE_SECONDS, stage, timing["seconds"])
+            job.connection.hincrby(keyspace.STAGE_COUNT, stage, 1)
+    return "failed" if outcome.error else "succeeded"

@@ -1,13 +1,17 @@
 """Files in, skinned files out: read, check the limits, run the pipeline, write. The one
-orchestration: `heatskin skin`, the RQ job (`worker.jobs`) and the benchmarks all call it."""
+orchestration: `heatskin skin`, the RQ job (`worker.jobs`) and the benchmarks all call it, and
+`write_later` writes another format from the same upload and the weights it kept."""
 
+import io
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from worker import formats, pipeline
-from worker.asset import Asset
+from worker.asset import Asset, PartWeights
 from worker.errors import UnsupportedFormat
 from worker.limits import Limits
 from worker.params import SkinParams
@@ -18,10 +22,13 @@ SMD_CAP_WARNING = "influences capped at 3 in the SMD: studiomdl takes at most 3 
 
 @dataclass
 class Outcome:
-    """The written files (format -> bytes, the first one asked for first) and the report of one skinning."""
+    """One skinning: the files written (format -> bytes, the first one asked for first), the
+    report, the weights (to write other formats from later) and every format the asset can take."""
 
     files: dict[str, bytes]
     report: dict[str, Any]
+    weights: list[PartWeights]
+    formats: tuple[str, ...]
 
     @property
     def fmt(self) -> str:
@@ -32,15 +39,22 @@ class Outcome:
         return self.files[self.fmt]
 
 
-def own_format(asset: Asset) -> tuple[str, ...]:
-    """The format an asset came in (glb for any glTF or plain mesh, smd for an SMD)."""
-    return formats.output_formats(asset)[:1]
+def _read(
+    mesh: tuple[str, bytes],
+    params: SkinParams,
+    skeleton: tuple[str, bytes] | None,
+    resources: dict[str, bytes] | None,
+    limits: Limits | None,
+) -> Asset:
+    return formats.read_asset(
+        *mesh, skeleton_file=skeleton, resources=resources, skeleton_root=params.skeleton_root, limits=limits
+    )
 
 
 def skin_files(
     mesh: tuple[str, bytes],
     params: SkinParams,
-    fmt: str | Callable[[Asset], Sequence[str]] | None = None,
+    fmt: str | Sequence[str] | None = None,
     skeleton: tuple[str, bytes] | None = None,
     resources: dict[str, bytes] | None = None,
     progress: Progress | None = None,
@@ -48,31 +62,30 @@ def skin_files(
 ) -> Outcome:
     """The one path from uploaded files to skinned files, for `heatskin skin`, the RQ job and the
     benchmarks: read the mesh file (plus an optional skeleton file) within `limits`, skin it, and
-    write it in `fmt` (default: the format it came in), or in each format that `fmt(asset)` names
-    (the job asks for every format the asset can take: `formats.output_formats`).
+    write it in `fmt` (a format, several, or by default the one it came in). Other formats are
+    written on demand by `write_later`, from the same files and `Outcome.weights`.
 
-    Writing SMD caps max_influences at 3 (studiomdl's limit), noted in the report's
-    `format_notes` (and among its warnings when SMD is the first format asked for).
+    SMD caps max_influences at 3 (studiomdl's limit), noted in the report's `format_notes`
+    (and among its warnings when SMD is the first format asked for).
     """
     start = time.perf_counter()
-    asset = formats.read_asset(
-        *mesh, skeleton_file=skeleton, resources=resources, skeleton_root=params.skeleton_root, limits=limits
-    )
+    asset = _read(mesh, params, skeleton, resources, limits)
     loaded = time.perf_counter()
-    wanted = (fmt,) if isinstance(fmt, str) else tuple((fmt or own_format)(asset))
+    available = formats.output_formats(asset)
+    wanted = (fmt,) if isinstance(fmt, str) else tuple(fmt or available[:1])
     for name in wanted:
         if name not in formats.OUTPUT_FORMATS:
             raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {name!r}")
         formats.check_output(asset, name)
     result = pipeline.skin(asset, params, progress, limits)
     if progress is not None:
-        progress("write", 1.0)  # the stage a client sees while large outputs are written
+        progress("write", 1.0)  # the stage a client sees while the output is written
     written = time.perf_counter()
     files = {name: formats.write(asset, result.weights, name) for name in wanted}
     report = result.report
-    if "smd" in files and params.max_influences > formats.smd.MAX_LINKS:
-        # A note on that format, and a warning only when it is the one asked for: a job writes an
-        # SMD beside every GLB, and its cap means nothing to someone who downloads the GLB.
+    if "smd" in available and params.max_influences > formats.smd.MAX_LINKS:
+        # A note on that format, and a warning only when it is the one asked for: the cap means
+        # nothing to someone who downloads the GLB.
         report["format_notes"] = {"smd": SMD_CAP_WARNING}
         if wanted[0] == "smd":
             report["warnings"].append(SMD_CAP_WARNING)
@@ -80,4 +93,31 @@ def skin_files(
     report["stages"]["write"] = {"seconds": round(time.perf_counter() - written, 4)}
     report["engine_seconds"] = round(time.perf_counter() - start, 4)
     report["format"] = wanted[0]
-    return Outcome(files, report)
+    return Outcome(files, report, result.weights, available)
+
+
+def write_later(
+    mesh: tuple[str, bytes],
+    params: SkinParams,
+    weights: list[PartWeights],
+    fmt: str,
+    skeleton: tuple[str, bytes] | None = None,
+    resources: dict[str, bytes] | None = None,
+    limits: Limits | None = None,
+) -> bytes:
+    """The files `skin_files` skinned, written in `fmt` with the weights it returned: the same
+    bytes it would have written, without skinning again."""
+    return formats.write(_read(mesh, params, skeleton, resources, limits), weights, fmt)
+
+
+def pack_weights(weights: list[PartWeights]) -> bytes:
+    """Weights per mesh part as one .npz (no pickles): joints_i and weights_i for part i."""
+    arrays = {f"{name}_{i}": getattr(w, name) for i, w in enumerate(weights) for name in ("joints", "weights")}
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def unpack_weights(data: bytes) -> list[PartWeights]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as arrays:
+        return [PartWeights(arrays[f"joints_{i}"], arrays[f"weights_{i}"]) for i in range(len(arrays.files) // 2)]

@@ -2,7 +2,8 @@
 storage can also implement. The layout (shared with the worker):
 
     uploads/{job_id}/{input name}     the files as uploaded ("mesh", "skeleton")
-    results/{job_id}/result.{fmt}     the skinned asset in every format it can take
+    results/{job_id}/result.{fmt}     the skinned asset: its own format, then each other one once downloaded
+    results/{job_id}/weights.npz      the weights, from which the other formats are written
 """
 
 import shutil
@@ -26,6 +27,10 @@ def upload_key(job_id: str, role: str) -> str:
 
 def result_key(job_id: str, fmt: str) -> str:
     return f"results/{job_id}/result.{fmt}"
+
+
+def weights_key(job_id: str) -> str:
+    return f"results/{job_id}/weights.npz"
 
 
 class LocalStore:

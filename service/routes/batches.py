@@ -14,25 +14,26 @@ from fastapi.responses import JSONResponse, Response
 from redis import Redis
 from starlette.datastructures import UploadFile
 
-from service import archive, queue
+from service import archive, queue, records
 from service.deps import KeyedClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, NotFound
 from service.filenames import clean_upload_name, content_disposition, unique_names
 from service.limits import check_rate
+from service.records import BatchEntry, BatchRecord
 from service.settings import Settings
 from service.submit import create_job, parse_params
 from worker import formats, registry
 from worker.errors import HeatskinError
+from worker.jobs import JobError
 from worker.params import SkinParams
 from worker.storage import BlobStore, result_key
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
-BATCH_KEY = "heatskin:batch:{}"
 
 
 def _pair_inputs(
     files: list[tuple[str, bytes]],
-) -> tuple[list[tuple[tuple[str, bytes], tuple[str, bytes] | None]], list[dict]]:
+) -> tuple[list[tuple[tuple[str, bytes], tuple[str, bytes] | None]], list[BatchEntry]]:
     """Meshes, each with the skeleton file of the same stem if there is one, and an entry for each
     file that is no model Heatskin reads (a `notes.txt` beside the meshes), skipped with its reason."""
     kinds, skipped = {}, []
@@ -40,11 +41,11 @@ def _pair_inputs(
         try:
             kinds[name] = formats.detect(name, data)
         except HeatskinError as exc:
-            skipped.append({"input": name, "job_id": None, "status": "skipped", "error": exc.as_dict()})
+            skipped.append(BatchEntry(input=name, job_id=None, status="skipped", error=JobError(**exc.as_dict())))
     skeletons = {PurePath(n).stem: (n, d) for n, d in files if n in kinds and registry.is_skeleton_only(kinds[n])}
     meshes = [(n, d) for n, d in files if n in kinds and not registry.is_skeleton_only(kinds[n])]
     if not meshes:
-        reason = f" ({len(skipped)} files skipped: {skipped[0]['error']['message']})" if skipped else ""
+        reason = f" ({len(skipped)} files skipped: {skipped[0].error.message})" if skipped and skipped[0].error else ""
         raise BadRequest(f"the batch holds no mesh files{reason}")
     return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes], skipped
 
@@ -56,19 +57,19 @@ def _create_batch(
     files: list[tuple[str, bytes]],
     params: SkinParams,
     owner: str | None,
-) -> tuple[str, list[dict]]:
-    """Store and queue a job per mesh, and the batch that lists them; returns its id and entries."""
+) -> BatchRecord:
+    """Store and queue a job per mesh, and the batch that lists them."""
     batch_id = uuid.uuid4().hex
     pairs, entries = _pair_inputs(files)
     for mesh, skeleton in pairs:
         try:
             record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=owner)
-            entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
+            entries.append(BatchEntry(input=mesh[0], job_id=record.id))
         except HeatskinError as exc:
-            entries.append({"input": mesh[0], "job_id": None, "error": exc.as_dict()})
-    batch = {"id": batch_id, "created_at": time.time(), "owner": owner, "entries": entries}
-    redis.set(BATCH_KEY.format(batch_id), json.dumps(batch))
-    return batch_id, entries
+            entries.append(BatchEntry(input=mesh[0], job_id=None, status="failed", error=JobError(**exc.as_dict())))
+    batch = BatchRecord(id=batch_id, created_at=time.time(), owner=owner, entries=entries)
+    records.save_batch(redis, batch)
+    return batch
 
 
 BATCH_BODY = {
@@ -117,34 +118,37 @@ async def submit(
         raise BadRequest("send 'mesh' file parts, or one .zip of assets")
     params_field = form.get("params")
     params = parse_params(params_field if isinstance(params_field, str) else None)
-    batch_id, entries = await asyncio.to_thread(_create_batch, redis, store, settings, files, params, owner)
+    batch = await asyncio.to_thread(_create_batch, redis, store, settings, files, params, owner)
+    batch_id = batch.id
     body = {
         "id": batch_id,
-        "jobs": entries,
+        "jobs": [entry.model_dump(mode="json") for entry in batch.entries],
         "links": {"self": f"/v1/batches/{batch_id}", "result": f"/v1/batches/{batch_id}/result"},
     }
     return JSONResponse(body, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
 
 
-def _batch(redis: RedisDep, batch_id: str, owner: str | None) -> dict:
+def _batch(redis: RedisDep, batch_id: str, owner: str | None) -> BatchRecord:
     """The batch, if it was made with the caller's key (others get the answer for a missing one)."""
-    raw = redis.get(BATCH_KEY.format(batch_id))
-    batch = json.loads(raw) if raw is not None else None
-    if batch is None or batch.get("owner") not in (None, owner):
+    batch = records.load_batch(redis, batch_id)
+    if batch is None or batch.owner not in (None, owner):
         raise NotFound(f"no batch with id {batch_id!r}")
     return batch
 
 
-def _statuses(redis: RedisDep, batch: dict) -> list[dict]:
+def _statuses(redis: RedisDep, batch: BatchRecord) -> list[dict]:
+    """Each entry with its job's status, error and formats now."""
     out = []
-    for entry in batch["entries"]:
-        record = queue.load_record(redis, entry["job_id"]) if entry["job_id"] else None
+    for entry in batch.entries:
+        record = records.load_job(redis, entry.job_id) if entry.job_id else None
         view = queue.view(redis, record) if record else None
+        error = view.error if view and view.error else entry.error
         out.append(
-            entry
-            | {
-                "status": view.status if view else entry.get("status", "failed"),
-                "error": (view.error.model_dump() if view and view.error else entry["error"]),
+            {
+                "input": entry.input,
+                "job_id": entry.job_id,
+                "status": view.status if view else entry.status or "failed",
+                "error": error.model_dump() if error else None,
                 "formats": view.formats if view else [],
             }
         )

@@ -7,7 +7,7 @@ from rq.registry import CanceledJobRegistry, FailedJobRegistry, FinishedJobRegis
 
 from service import queue
 from service.deps import RedisDep, SettingsDep
-from worker.jobs import STAGE_COUNT_KEY, STAGE_SECONDS_KEY
+from worker import keyspace
 
 router = APIRouter(tags=["health"])
 
@@ -37,7 +37,7 @@ def metrics(redis: RedisDep, settings: SettingsDep) -> str:
     lines += ["# HELP heatskin_queue_depth Jobs waiting.", "# TYPE heatskin_queue_depth gauge"]
     lines += [f'heatskin_queue_depth{{queue="{q.name}"}} {q.count}' for q in queue.queues(redis)]
     lines += ["# HELP heatskin_stage_seconds Time spent per pipeline stage.", "# TYPE heatskin_stage_seconds summary"]
-    seconds, counts = redis.hgetall(STAGE_SECONDS_KEY), redis.hgetall(STAGE_COUNT_KEY)
+    seconds, counts = redis.hgetall(keyspace.STAGE_SECONDS), redis.hgetall(keyspace.STAGE_COUNT)
     for stage in sorted(seconds):
         name = stage.decode()
         lines.append(f'heatskin_stage_seconds_sum{{stage="{name}"}} {float(seconds[stage]):.4f}')

@@ -11,38 +11,40 @@ from redis import Redis
 from redis.exceptions import RedisError
 from starlette.datastructures import UploadFile
 
-from service import queue
+from service import queue, records
 from service.deps import AUTHENTICATED, ClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.filenames import clean_upload_name, content_disposition
 from service.limits import check_rate
+from service.records import TERMINAL, JobRecord
 from service.settings import Settings
 from service.submit import create_job, describe, idempotent, parse_params
 from worker import registry
+from worker.local import unpack_weights, write_later
 from worker.params import SkinParams
-from worker.storage import BlobStore, result_key
+from worker.storage import BlobStore, result_key, upload_key, weights_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
 
 
-def _record(redis: RedisDep, job_id: str, owner: str | None) -> dict:
+def _record(redis: RedisDep, job_id: str, owner: str | None) -> JobRecord:
     """The job's record, if the caller may see it: a job made with a key is only that key's."""
-    record = queue.load_record(redis, job_id)
-    if record is None or record.get("owner") not in (None, owner):
+    record = records.load_job(redis, job_id)
+    if record is None or record.owner not in (None, owner):
         raise NotFound(f"no job with id {job_id!r}")  # the same answer, so ids of others' jobs stay unknown
     return record
 
 
-def _accepted(record: dict) -> JSONResponse:
-    return JSONResponse(describe(record), status_code=202, headers={"Location": f"/v1/jobs/{record['id']}"})
+def _accepted(record: JobRecord) -> JSONResponse:
+    return JSONResponse(describe(record), status_code=202, headers={"Location": f"/v1/jobs/{record.id}"})
 
 
-def _admit(redis: Redis, settings: Settings, client: str, idempotency_key: str | None) -> dict | None:
+def _admit(redis: Redis, settings: Settings, client: str, idempotency_key: str | None) -> JobRecord | None:
     """Count the submission against the rate limit; the job already made under this key, if any."""
     check_rate(redis, client, settings.rate_limit_per_minute)
     existing = idempotent(redis, client, idempotency_key)
-    return queue.load_record(redis, existing) if existing else None
+    return records.load_job(redis, existing) if existing else None
 
 
 def _create(
@@ -55,10 +57,10 @@ def _create(
     owner: str | None,
     client: str,
     idempotency_key: str | None,
-) -> dict:
+) -> JobRecord:
     """Store and queue the job, and remember it under the idempotency key."""
     record = create_job(redis, store, settings, mesh_file, skeleton_file, params, owner=owner)
-    idempotent(redis, client, idempotency_key, record["id"])
+    idempotent(redis, client, idempotency_key, record.id)
     return record
 
 
@@ -148,7 +150,7 @@ async def events(job_id: str, redis: RedisDep, owner: OwnerDep) -> StreamingResp
     record = await asyncio.to_thread(_record, redis, job_id, owner)
 
     def current() -> queue.JobView:
-        return queue.view(redis, queue.load_record(redis, job_id) or record)
+        return queue.view(redis, records.load_job(redis, job_id) or record)
 
     async def stream():
         last = None
@@ -163,7 +165,7 @@ async def events(job_id: str, redis: RedisDep, owner: OwnerDep) -> StreamingResp
             if payload != last:
                 yield f"event: status\ndata: {payload}\n\n"
                 last = payload
-            if view.status in ("succeeded", "failed", "canceled"):
+            if view.status in TERMINAL:
                 return
             await asyncio.sleep(EVENT_POLL_S)
 
@@ -190,21 +192,38 @@ def result(
     fmt = format or (view.formats[0] if view.formats else "glb")
     if fmt not in view.formats:
         raise Unprocessable(f"this asset cannot be written as {fmt}; it can be: {', '.join(view.formats)}")
-    finished = view.finished_at or record["created_at"]
-    if time.time() > finished + settings.result_ttl_s or not store.exists(result_key(job_id, fmt)):
+    finished = view.finished_at or record.created_at
+    if time.time() > finished + settings.result_ttl_s or not store.exists(weights_key(job_id)):
         raise Gone("the result has expired and was removed; submit the file again")
-    stem = PurePath(record["inputs"]["mesh"]).stem
+    stem = PurePath(record.inputs["mesh"]).stem
     return Response(
-        store.get(result_key(job_id, fmt)),
+        _result_file(store, settings, record, fmt),
         media_type=registry.output_format(fmt).media_type,
         headers={"Content-Disposition": content_disposition(f"{stem}.skinned.{fmt}")},
     )
 
 
+def _result_file(store: BlobStore, settings: Settings, record: JobRecord, fmt: str) -> bytes:
+    """The result in `fmt`: the stored one, or written now from the uploads and the job's weights
+    (and stored, so the next download reads it)."""
+    key = result_key(record.id, fmt)
+    if store.exists(key):
+        return store.get(key)
+    if not all(store.exists(upload_key(record.id, role)) for role in record.inputs):
+        raise Gone("the result has expired and was removed; submit the file again")
+    uploads = {role: (name, store.get(upload_key(record.id, role))) for role, name in record.inputs.items()}
+    weights = unpack_weights(store.get(weights_key(record.id)))
+    data = write_later(
+        uploads["mesh"], record.params, weights, fmt, skeleton=uploads.get("skeleton"), limits=settings.limits
+    )
+    store.put(key, data)
+    return data
+
+
 @router.delete("/{job_id}", response_model=queue.JobView, summary="Cancel a queued or running job")
 def delete(job_id: str, redis: RedisDep, owner: OwnerDep) -> queue.JobView:
     record = _record(redis, job_id, owner)
-    if queue.view(redis, record).status in ("succeeded", "failed", "canceled"):
+    if queue.view(redis, record).status in TERMINAL:
         return queue.view(redis, record)
     queue.cancel(redis, record)
     return queue.view(redis, _record(redis, job_id, owner))
