@@ -16,6 +16,7 @@ import httpx
 
 from bench.models import model_paths
 from bench.serving import serving
+from service.records import TERMINAL
 from worker.local import skin_files
 from worker.params import SkinParams
 
@@ -27,7 +28,7 @@ WORKERS = 2
 def _wait(client: httpx.Client, job_id: str) -> dict:
     while True:
         body = client.get(f"/v1/jobs/{job_id}").json()
-        if body["status"] in ("succeeded", "failed", "canceled"):
+        if body["status"] in TERMINAL:
             return body
         time.sleep(0.05)
 

@@ -26,11 +26,12 @@ from rq import Worker
 from bench.models import MODELS_DIR
 from service import queue
 from service.app import create_app
+from service.records import TERMINAL
 from service.settings import Settings
 from tests.conftest import start_serving
 
 PORT = 18600
-TERMINAL = ("succeeded", "failed", "canceled")
+
 WORKERS = 2
 SERVE_ENV = {
     "HEATSKIN_REDIS_SOCKET_TIMEOUT_S": "2",

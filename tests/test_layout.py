@@ -26,3 +26,16 @@ def test_the_engine_imports_nothing_from_the_service_or_the_clients():
         for path in (ROOT / "worker").rglob("*.py")
     }
     assert not {path: modules for path, modules in backwards.items() if modules}
+
+
+def test_the_clients_speak_only_http():
+    """`heatskin.Client` and the Blender add-on run where the engine is not installed (a modding
+    tool, Blender's own Python): they know the server only through its API (/v1/formats, /v1/params)."""
+    reaching_in = {
+        str(path.relative_to(ROOT)): sorted(
+            m for m in imported_modules(path) if m.split(".")[0] in ("service", "worker")
+        )
+        for folder in ("heatskin", "blender")
+        for path in (ROOT / folder).rglob("*.py")
+    }
+    assert not {path: modules for path, modules in reaching_in.items() if modules}

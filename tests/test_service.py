@@ -19,12 +19,11 @@ from redis import Redis
 
 from service import embedded, keys
 from service.app import create_app
+from service.records import TERMINAL
 from service.settings import Settings
 from tests import synthetic
 from tests.conftest import serving, shared_model
 from worker import keyspace
-
-TERMINAL = ("succeeded", "failed", "canceled")
 
 
 @pytest.fixture
