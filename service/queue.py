@@ -33,6 +33,7 @@ from service.settings import Settings
 from worker import jobs, keyspace
 from worker.jobs import JobError, JobOutcome, JobPayload
 from worker.params import SkinParams
+from worker.report import Report
 
 RETRIES_AFTER_WORKER_DEATH = 1
 STATUS_GRACE_S = 7 * 24 * 3600
@@ -58,7 +59,7 @@ class JobView(BaseModel):
     finished_at: float | None
     params: SkinParams
     error: JobError | None
-    report: dict[str, Any] | None
+    report: Report | None
     formats: list[str]
     links: dict[str, str]
 

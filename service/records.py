@@ -2,7 +2,7 @@
 `worker.keyspace`. What a worker reports lives in the RQ job's meta (`worker.jobs.JobOutcome`);
 `service.queue.view` combines the two into what a client sees."""
 
-from typing import Any, Literal
+from typing import Literal
 
 from pydantic import BaseModel
 from redis import Redis
@@ -11,6 +11,7 @@ from redis.client import Pipeline
 from worker import keyspace
 from worker.jobs import JobError
 from worker.params import SkinParams
+from worker.report import Report
 
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
 TERMINAL: tuple[Status, ...] = ("succeeded", "failed", "canceled")
@@ -31,7 +32,7 @@ class JobRecord(BaseModel):
     """Set where the record itself decides the status (canceled, or answered from the cache);
     otherwise the RQ job says."""
     finished_at: float | None = None
-    report: dict[str, Any] | None = None
+    report: Report | None = None
     formats: list[str] = []
     cached_from: str | None = None
 

@@ -21,6 +21,7 @@ from worker.errors import HeatskinError, LimitExceeded
 from worker.limits import Limits
 from worker.local import pack_weights, skin_files
 from worker.params import SkinParams
+from worker.report import Report
 from worker.storage import LocalStore, result_key, upload_key, weights_key
 
 ADDRESS_SPACE_FACTOR = 1.5
@@ -57,7 +58,7 @@ class JobOutcome(BaseModel):
 
     stage: str | None = None
     progress: float = 0.0
-    report: dict[str, Any] | None = None
+    report: Report | None = None
     error: JobError | None = None
     formats: list[str] = []
     """Every format the result can be downloaded in; the first is stored, the others written on demand."""

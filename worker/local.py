@@ -6,7 +6,6 @@ import io
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -16,6 +15,7 @@ from worker.errors import UnsupportedFormat
 from worker.limits import Limits
 from worker.params import SkinParams
 from worker.pipeline import Progress
+from worker.report import Report
 
 SMD_CAP_WARNING = "influences capped at 3 in the SMD: studiomdl takes at most 3 links per vertex"
 
@@ -26,7 +26,7 @@ class Outcome:
     report, the weights (to write other formats from later) and every format the asset can take."""
 
     files: dict[str, bytes]
-    report: dict[str, Any]
+    report: Report
     weights: list[PartWeights]
     formats: tuple[str, ...]
 

@@ -9,9 +9,8 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -20,6 +19,7 @@ from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.limits import Limits
 from worker.params import MIN_RESOLUTION, SkinParams, joint_matches
+from worker.report import Report
 
 Progress = Callable[[str, float], None]
 """Called with (stage name, fraction of the whole job done in 0..1)."""
@@ -55,7 +55,7 @@ class SkinResult:
     """Weights per mesh part, in the asset's part order, plus the report (and the volume, when kept)."""
 
     weights: list[PartWeights]
-    report: dict[str, Any] = field(default_factory=dict)
+    report: Report
     volume: Volume | None = None
 
 
@@ -90,7 +90,7 @@ def _peak_memory_mib() -> float:
 @dataclass
 class _Stages:
     progress: Progress
-    report: dict[str, Any]
+    report: Report
     done: float = 0.0
 
     @contextmanager
@@ -164,7 +164,7 @@ def skin(
     unknown = sorted(
         p for p in {*params.exclude_bones, *params.bone_sharpness} if not any(joint_matches(p, n) for n in names)
     )
-    report: dict[str, Any] = {"resolution": params.resolution, "stages": {}, "warnings": list(asset.warnings)}
+    report: Report = {"resolution": params.resolution, "stages": {}, "warnings": list(asset.warnings)}
     if unknown:
         report["warnings"].append(f"unknown bone names ignored: {', '.join(unknown)}")
     excluded = np.array([any(joint_matches(p, n) for p in params.exclude_bones) for n in skeleton.names])
