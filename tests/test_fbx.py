@@ -149,9 +149,7 @@ def skinned(made) -> dict[str, dict]:
     results: dict[str, dict] = {}
     for case, wanted in CASES.items():
         skeleton = ("skeleton.json", (made / "skeleton.json").read_bytes()) if case == "mesh" else None
-        outcome = skin_files(
-            (f"{case}.fbx", (made / f"{case}.fbx").read_bytes()), PARAMS, lambda _a, w=wanted: w, skeleton
-        )
+        outcome = skin_files((f"{case}.fbx", (made / f"{case}.fbx").read_bytes()), PARAMS, wanted, skeleton)
         for fmt, data in outcome.files.items():
             (made / f"{case}.out.{fmt}").write_bytes(data)
         results[case] = {"files": outcome.files, "report": outcome.report}
@@ -264,11 +262,15 @@ def test_fbx_job_through_the_api(made, tmp_path):
 
 
 def test_a_folder_batch_sends_fbx_files(tmp_path):
+    """The suffixes `heatskin submit` asks the server for (GET /v1/formats) take .fbx as a mesh."""
     from heatskin.client import folder_inputs
+    from worker import registry
 
+    served = registry.describe()
+    assert ".fbx" in served["mesh_extensions"] and "fbx" in [o["name"] for o in served["outputs"]]
     (tmp_path / "box.FBX").write_text(BOX_74)
     (tmp_path / "notes.txt").write_text("not a model")
-    sent, skipped = folder_inputs(tmp_path)
+    sent, skipped = folder_inputs(tmp_path, {*served["mesh_extensions"], *served["skeleton_extensions"]})
     assert [p.name for p in sent] == ["box.FBX"] and [p.name for p in skipped] == ["notes.txt"]
 
 

@@ -19,11 +19,11 @@ from redis import Redis
 
 from service import embedded, keys
 from service.app import create_app
+from service.records import TERMINAL
 from service.settings import Settings
 from tests import synthetic
 from tests.conftest import serving, shared_model
-
-TERMINAL = ("succeeded", "failed", "canceled")
+from worker import keyspace
 
 
 @pytest.fixture
@@ -253,8 +253,8 @@ def test_api_keys_batches_and_rate_limits(redis_url, tmp_path, shared_models, va
     with service(redis_url, tmp_path, require_api_key=True, rate_limit_per_minute=3) as client:
         redis = client.app.state.redis
         key = keys.add(redis, "studio")
-        assert keys.digest(key).encode() in redis.hvals(keys.KEYS_HASH)
-        assert key.encode() not in redis.hvals(keys.KEYS_HASH)
+        assert keys.digest(key).encode() in redis.hvals(keyspace.API_KEYS)
+        assert key.encode() not in redis.hvals(keyspace.API_KEYS)
         mesh = {"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())}
         assert client.post("/v1/jobs", files=mesh).status_code == 401
         assert client.get("/v1/jobs/anything").status_code == 401
@@ -470,3 +470,32 @@ def test_result_in_a_format_the_asset_cannot_take_is_422(client, worker, shared_
     answer = client.get(f"/v1/jobs/{job['id']}/result?format=glb")
     assert answer.status_code == 422 and "smd, json" in answer.json()["error"]["message"]
     assert client.get(f"/v1/jobs/{job['id']}/result").headers["content-disposition"].endswith("''simple.skinned.smd")
+
+
+def test_formats_endpoint_is_the_registry_uploads_are_checked_against(client):
+    listed = client.get("/v1/formats").json()
+    assert {"glb", "json", "smd"} <= {f["name"] for f in listed["outputs"]}
+    assert all(f["media_type"] for f in listed["outputs"])
+    mesh_kinds = [f for f in listed["inputs"] if "mesh" in f["roles"]]
+    mesh_extensions = {e for f in mesh_kinds for e in f["extensions"]}
+    assert {".glb", ".obj", ".smd"} <= set(listed["mesh_extensions"]) == mesh_extensions
+    refused = client.post("/v1/jobs", files={"mesh": ("notes.txt", b"just some text")}).json()["error"]["message"]
+    assert all(ext in refused for ext in listed["mesh_extensions"] + listed["skeleton_extensions"])
+
+
+def test_other_formats_are_written_when_first_downloaded_even_for_a_cached_job(client, worker, settings, shared_models):
+    data = shared_model(shared_models, "CesiumMan").read_bytes()
+    params = {"params": json.dumps({"resolution": 48})}
+    first = client.post("/v1/jobs", files={"mesh": ("man.glb", data)}, data=params).json()
+    body = wait(client, first["id"])
+    assert body["formats"] == ["glb", "json", "smd"] and body["report"]["format"] == "glb"
+    results = settings.data_dir / "blobs" / "results" / first["id"]
+    assert sorted(p.name for p in results.iterdir()) == ["result.glb", "weights.npz"]
+    smd = client.get(f"/v1/jobs/{first['id']}/result?format=smd")
+    assert smd.status_code == 200 and smd.text.startswith("version 1")
+    assert (results / "result.smd").read_bytes() == smd.content  # kept for the next download
+    cached = client.post("/v1/jobs", files={"mesh": ("man.glb", data)}, data=params).json()
+    assert cached["status"] == "succeeded"
+    weights = client.get(f"/v1/jobs/{cached['id']}/result?format=json").json()
+    assert weights == client.get(f"/v1/jobs/{first['id']}/result?format=json").json()
+    assert all(abs(sum(row) - 1) < 1e-5 for part in weights["parts"] for row in part["weights"])

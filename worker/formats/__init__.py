@@ -8,14 +8,13 @@ import json
 from collections.abc import Mapping
 from pathlib import PurePath
 
+from worker import registry
 from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import bvh, fbx, gltf, mesh, skeleton_json, smd
 from worker.limits import Limits
 
-MESH_FORMATS = ("gltf", "fbx", "smd", *mesh.MESH_TYPES)
-SKELETON_FORMATS = ("bvh", "smd", "skeleton_json")
-OUTPUT_FORMATS = ("glb", "fbx", "smd", "json")
+OUTPUT_FORMATS = registry.OUTPUT_NAMES
 
 
 def detect(filename: str, data: bytes) -> str:
@@ -46,10 +45,7 @@ def detect(filename: str, data: bytes) -> str:
         return "stl"
     if suffix == "obj" or any(line.startswith(("v ", "f ")) for line in text.splitlines()[:200]):
         return "obj"
-    raise UnsupportedFormat(
-        f"{filename or 'the file'} is not a format Heatskin reads; meshes: .glb/.gltf, .fbx, .obj, .ply, .stl, .off, "
-        ".smd; skeletons: .bvh, .smd, .json"
-    )
+    raise UnsupportedFormat(f"{filename or 'the file'} is not a format Heatskin reads ({registry.summary()})")
 
 
 def check_upload(filename: str, data: bytes, role: str, limits: Limits | None = None) -> str:
@@ -58,8 +54,7 @@ def check_upload(filename: str, data: bytes, role: str, limits: Limits | None = 
     (nothing is decoded). Returns the kind.
     """
     kind = detect(filename, data)
-    allowed = MESH_FORMATS if role == "mesh" else SKELETON_FORMATS
-    if kind not in allowed:
+    if kind not in registry.kinds_for(role):
         raise UnsupportedFormat(f"{filename} looks like a {kind} file, which is not a {role} Heatskin reads")
     if kind == "gltf":
         gltf.check(data, limits=limits)
@@ -123,15 +118,17 @@ def check_asset(asset: Asset, limits: Limits) -> None:
 
 
 def output_formats(asset: Asset) -> tuple[str, ...]:
-    """Formats this asset can be written in, its own kind first (an FBX needs Blender to be written
-    as FBX)."""
-    smd_ok = len(asset.skeleton) <= smd.MAX_BONES
-    if asset.kind == "smd":
-        return ("smd", "json")
-    if asset.kind == "fbx":
-        blender = ("fbx",) if fbx.can_write() else ()
-        return (*blender, "glb", "json", "smd") if smd_ok else (*blender, "glb", "json")
-    return ("glb", "json", "smd") if smd_ok else ("glb", "json")
+    """Formats this asset can be written in, its own kind first; FBX only where Blender is here to
+    write it."""
+    own = registry.input_format(asset.kind).written_as or "glb"
+    dropped = set() if fbx.can_write() else {"fbx"}
+    if asset.kind == "smd":  # the glTF writer edits the document a glTF asset came in (and FBX is
+        # converted from that glb); an SMD has none
+        dropped |= {"glb", "fbx"}
+    if len(asset.skeleton) > smd.MAX_BONES:
+        dropped.add("smd")
+    ordered = (own, *(name for name in OUTPUT_FORMATS if name != own))
+    return tuple(name for name in ordered if name not in dropped)
 
 
 def to_json(asset: Asset, weights: list[PartWeights]) -> bytes:
@@ -159,10 +156,7 @@ def cap_influences(weights: PartWeights, most: int) -> PartWeights:
 
 
 def check_output(asset: Asset, fmt: str) -> None:
-    """Raise UnsupportedFormat unless `asset` can be written as `fmt`: one of its output formats, or
-    FBX on request for a glTF (Blender converts the skinned glb)."""
-    if fmt == "fbx" and asset.kind == "gltf" and fbx.can_write():
-        return
+    """Raise UnsupportedFormat unless `asset` can be written as `fmt`."""
     if fmt not in output_formats(asset):
         raise UnsupportedFormat(f"this asset cannot be written as {fmt}; it can be: {', '.join(output_formats(asset))}")
 

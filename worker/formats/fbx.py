@@ -15,7 +15,6 @@ import hashlib
 import io
 import json
 import os
-import resource
 import subprocess
 import sys
 import tempfile
@@ -72,13 +71,6 @@ def is_fbx(head: bytes) -> bool:
     return text.startswith(ASCII_MARKERS[1]) or (text.startswith(b";") and ASCII_MARKERS[0] in head)
 
 
-def _cap_child(memory_bytes: int) -> None:
-    """Cap the child's address space (never above a cap the worker itself runs under)."""
-    _, hard = resource.getrlimit(resource.RLIMIT_AS)
-    cap = memory_bytes if hard == resource.RLIM_INFINITY else min(memory_bytes, hard)
-    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
-
-
 def _scene(data: bytes, limits: Limits) -> dict[str, np.ndarray]:
     """Run ufbx on `data` in a capped child; its arrays, or the reason it refused."""
     caps = {
@@ -86,15 +78,15 @@ def _scene(data: bytes, limits: Limits) -> dict[str, np.ndarray]:
         "max_vertices": limits.max_vertices,
         "max_triangles": limits.max_triangles,
         "max_depth": MAX_DEPTH,
+        # the child caps itself: a preexec_fn is unsafe in the threads the API writes results in
+        "memory_bytes": READ_MEMORY_BASE_MB * 2**20 + READ_MEMORY_FACTOR * len(data),
     }
-    memory = READ_MEMORY_BASE_MB * 2**20 + READ_MEMORY_FACTOR * len(data)
     try:
         child = subprocess.run(
             [sys.executable, "-I", fbx_scene.__file__, json.dumps(caps)],
             input=data,
             capture_output=True,
             timeout=READ_TIMEOUT_S,
-            preexec_fn=lambda: _cap_child(memory),
             check=False,
         )
     except subprocess.TimeoutExpired as exc:

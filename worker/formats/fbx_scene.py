@@ -16,6 +16,7 @@ import gc
 import io
 import json
 import os
+import resource
 import sys
 from typing import Any
 
@@ -212,9 +213,18 @@ def read_scene(data: bytes, caps: dict[str, int]) -> bytes:
     return out.getvalue()
 
 
+def cap_memory(memory_bytes: int) -> None:
+    """Cap this process's address space (never above a cap it already runs under), so that a file
+    whose arrays would not fit fails here with a MemoryError."""
+    _, hard = resource.getrlimit(resource.RLIMIT_AS)
+    cap = memory_bytes if hard == resource.RLIM_INFINITY else min(memory_bytes, hard)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+
+
 def main() -> int:
     gc.disable()
     caps = json.loads(sys.argv[1])
+    cap_memory(caps["memory_bytes"])
     try:
         sys.stdout.buffer.write(read_scene(sys.stdin.buffer.read(), caps))
     except Refused as exc:
