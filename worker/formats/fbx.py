@@ -11,14 +11,13 @@ glTF writer, which Blender converts when FBX is asked for), without its material
 The Asset's model space is right-handed, Y up, in meters.
 """
 
-import hashlib
 import io
 import json
 import os
 import subprocess
 import sys
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
@@ -46,8 +45,6 @@ BLENDER_PYTHON_ENV = "HEATSKIN_BLENDER_PYTHON"
 """Environment variable naming the Python that has bpy (default: the checkout's .venv-blender)."""
 DEFAULT_BLENDER_PYTHON = Path(__file__).resolve().parents[2] / ".venv-blender" / "bin" / "python"
 WRITER_SCRIPT = Path(__file__).with_name("fbx_blender.py")
-BLENDER_FORMATS = ("fbx", "glb")
-"""What one Blender run writes for an FBX it imports."""
 BLENDER_MIN_VERSION = 7100
 """Oldest FBX version Blender's importer reads (and only binary files)."""
 
@@ -59,8 +56,6 @@ class Source:
     data: bytes
     parts: tuple[str, ...]
     blender_reads: bool
-    written: dict[str, dict[str, bytes]] = field(default_factory=dict, compare=False, repr=False)
-    """Blender's outputs for the last weights written, by weights digest, then by format."""
 
 
 def is_fbx(head: bytes) -> bool:
@@ -153,12 +148,12 @@ def can_write() -> bool:
     return probe.returncode == 0
 
 
-def _blender(source: bytes, suffix: str, weights: dict[str, np.ndarray] | None, wanted: tuple[str, ...]) -> dict:
+def _blender(source: bytes, suffix: str, weights: dict[str, np.ndarray] | None, fmt: str) -> bytes:
     """Run the Blender writer on `source` (an .fbx with the `weights` arrays to put on it, or a skinned
-    .glb to convert); the file it wrote in each format of `wanted`, by format."""
+    .glb to convert) and return the file it wrote as `fmt`."""
     if not can_write():
         raise UnsupportedFormat(
-            f"writing {wanted[0]} here needs Blender's bpy ({blender_python()} with bpy, or set {BLENDER_PYTHON_ENV})"
+            f"writing {fmt} here needs Blender's bpy ({blender_python()} with bpy, or set {BLENDER_PYTHON_ENV})"
         )
     with tempfile.TemporaryDirectory(prefix="heatskin-fbx-") as work:
         folder = Path(work)
@@ -170,28 +165,19 @@ def _blender(source: bytes, suffix: str, weights: dict[str, np.ndarray] | None, 
         command = [str(blender_python()), "-I", str(WRITER_SCRIPT), str(folder / f"in.{suffix}"), weights_arg]
         try:
             done = subprocess.run(
-                [*command, str(folder / "out"), ",".join(wanted)],
+                [*command, str(folder / "out"), fmt],
                 capture_output=True,
                 timeout=WRITE_TIMEOUT_S,
                 cwd=work,
                 check=False,
             )
         except subprocess.TimeoutExpired as exc:
-            raise LimitExceeded(f"Blender took longer than {WRITE_TIMEOUT_S} s to write the {wanted[0]}") from exc
-        outputs = {fmt: folder / f"out.{fmt}" for fmt in wanted}
-        if done.returncode != 0 or not all(path.exists() for path in outputs.values()):
+            raise LimitExceeded(f"Blender took longer than {WRITE_TIMEOUT_S} s to write the {fmt}") from exc
+        out = folder / f"out.{fmt}"
+        if done.returncode != 0 or not out.exists():
             lines = done.stderr.decode("utf-8", errors="replace").strip().splitlines() or ["no reason given"]
-            raise InvalidAsset(f"Blender could not write this asset as {', '.join(wanted)}: {lines[-1]}")
-        return {fmt: path.read_bytes() for fmt, path in outputs.items()}
-
-
-def _digest(weights: list[PartWeights]) -> str:
-    """A key for one set of weights (the writer's outputs are kept per set)."""
-    digest = hashlib.sha256()
-    for part in weights:
-        digest.update(np.ascontiguousarray(part.joints).tobytes())
-        digest.update(np.ascontiguousarray(part.weights).tobytes())
-    return digest.hexdigest()
+            raise InvalidAsset(f"Blender could not write this asset as {fmt}: {lines[-1]}")
+        return out.read_bytes()
 
 
 def plain_glb(asset: Asset, weights: list[PartWeights]) -> bytes:
@@ -218,14 +204,9 @@ def write(asset: Asset, weights: list[PartWeights], fmt: str = "fbx") -> bytes:
         arrays[f"part{part.source}_vertices"] = part.vertices
         arrays[f"part{part.source}_joints"] = part_weights.joints
         arrays[f"part{part.source}_weights"] = part_weights.weights
-    key = _digest(weights)
-    if key not in source.written:
-        # one Blender run writes both: a job asks for the FBX and then for the glb
-        source.written.clear()
-        source.written[key] = _blender(source.data, "fbx", arrays, BLENDER_FORMATS)
-    return source.written[key][fmt]
+    return _blender(source.data, "fbx", arrays, fmt)
 
 
 def from_glb(glb: bytes) -> bytes:
     """A skinned glb converted to FBX by Blender (output format "fbx" for a glTF input)."""
-    return _blender(glb, "glb", None, ("fbx",))["fbx"]
+    return _blender(glb, "glb", None, "fbx")

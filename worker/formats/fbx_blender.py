@@ -1,14 +1,14 @@
 """Put new skin weights into an FBX with Blender: run by bpy's Python, never imported by the worker.
 
-    python fbx_blender.py IN.fbx WEIGHTS.npz OUT FORMATS
+    python fbx_blender.py IN.fbx WEIGHTS.npz OUT FORMAT
     python fbx_blender.py IN.glb - OUT fbx
 
 Blender imports IN.fbx (its importer keeps each mesh's control points, in order, as the mesh's
 vertices), every skinned part's old vertex groups are replaced by the weights in WEIGHTS.npz,
-the part is bound to the armature, and Blender's own exporter writes OUT.fbx and/or OUT.glb
-(FORMATS: "fbx", "glb" or "fbx,glb": one import serves both). A file without bones gets an
-armature built from the skeleton in WEIGHTS.npz, placed by the similarity that carries
-Heatskin's model space onto where Blender put the mesh.
+the part is bound to the armature, and Blender's own exporter writes OUT.fbx or OUT.glb
+(FORMAT "fbx" or "glb"). A file without bones gets an armature built from the skeleton in
+WEIGHTS.npz, placed by the similarity that carries Heatskin's model space onto where Blender
+put the mesh.
 
 WEIGHTS.npz holds ``meta`` (JSON: joint_names, parts) and the arrays joint_parents, joint_heads,
 and per part ``part{i}_vertices``, ``part{i}_joints``, ``part{i}_weights``. On failure the script
@@ -108,21 +108,20 @@ def import_gltf(path: str) -> None:
         bpy.data.objects.remove(obj)
 
 
-def export(out: str, formats: str) -> None:
-    for fmt in formats.split(","):
-        if fmt == "fbx":
-            bpy.ops.export_scene.fbx(filepath=f"{out}.fbx", add_leaf_bones=False, use_armature_deform_only=False)
-        elif fmt == "glb":
-            bpy.ops.export_scene.gltf(filepath=f"{out}.glb", export_format="GLB")
-        else:
-            raise Failed(f"unknown output format {fmt!r}")
+def export(out: str, fmt: str) -> None:
+    if fmt == "fbx":
+        bpy.ops.export_scene.fbx(filepath=f"{out}.fbx", add_leaf_bones=False, use_armature_deform_only=False)
+    elif fmt == "glb":
+        bpy.ops.export_scene.gltf(filepath=f"{out}.glb", export_format="GLB")
+    else:
+        raise Failed(f"unknown output format {fmt!r}")
 
 
-def main(source: str, weights_path: str, out: str, formats: str) -> None:
+def main(source: str, weights_path: str, out: str, fmt: str) -> None:
     bpy.ops.wm.read_factory_settings(use_empty=True)
     if weights_path == "-":
         import_gltf(source)
-        export(out, formats)
+        export(out, fmt)
         return
     bpy.ops.import_scene.fbx(filepath=source)
     data = np.load(weights_path, allow_pickle=False)
@@ -152,7 +151,7 @@ def main(source: str, weights_path: str, out: str, formats: str) -> None:
         armature = build_armature(names, data["joint_parents"], data["joint_heads"], to_blender)
     for i, obj in enumerate(parts):
         bind(obj, armature, names, data[f"part{i}_joints"], data[f"part{i}_weights"])
-    export(out, formats)
+    export(out, fmt)
 
 
 if __name__ == "__main__":
