@@ -497,9 +497,11 @@ def read_batch(name: str, data: bytes) -> None:
 
 
 def skin_job(name: str, data: bytes) -> None:
-    """A whole job at resolution 32: read, check the caps, skin, write every format.
+    """A whole job at resolution 32: read, check the caps, skin, write every format but FBX.
 
-    A glTF is skinned on its own; a JSON skeleton with the synthetic figure's mesh as OBJ.
+    A glTF is skinned on its own; a JSON skeleton with the synthetic figure's mesh as OBJ. FBX is
+    written by Blender from a glb this target already writes: seconds a mutant, and nothing the
+    mutation reaches that the glb does not.
     """
     if name.endswith(".json"):
         asset = formats.read_asset("figure.obj", _figure_obj(), (name, data), limits=SKIN_LIMITS)
@@ -507,7 +509,8 @@ def skin_job(name: str, data: bytes) -> None:
         asset = formats.read_asset(name, data, limits=SKIN_LIMITS)
     result = pipeline.skin(asset, SKIN_PARAMS, limits=SKIN_LIMITS)
     for fmt in formats.output_formats(asset):
-        formats.write(asset, result.weights, fmt)
+        if fmt != "fbx":
+            formats.write(asset, result.weights, fmt)
 
 
 @dataclass(frozen=True)

@@ -286,3 +286,10 @@ def test_heatskin_skin_writes_fbx_for_an_fbx(made, tmp_path):
     )
     assert run.returncode == 0, run.stderr
     assert (tmp_path / "hero.skinned.fbx").read_bytes().startswith(fbx.BINARY_MAGIC)
+
+
+def test_the_reader_child_is_capped_in_memory(monkeypatch):
+    """With no room past the file's share, the ufbx child cannot load: a failed read, not a dead worker."""
+    monkeypatch.setattr(fbx, "READ_MEMORY_BASE_MB", 0)
+    with pytest.raises(InvalidAsset, match=r"(?i)out of memory|crashed"):
+        formats.read_asset("box.fbx", BOX_74.encode())
