@@ -140,12 +140,10 @@ def blender_python() -> Path:
 
 @cache
 def can_write() -> bool:
-    """Whether Blender's bpy can be run here to write FBX (checked once per process)."""
+    """Whether Blender's bpy is installed beside the Python that would run it (looked up once per
+    process, on disk: importing bpy to find out takes a second, and every job asks)."""
     python = blender_python()
-    if not python.exists():
-        return False
-    probe = subprocess.run([str(python), "-c", "import bpy"], capture_output=True, timeout=WRITE_TIMEOUT_S, check=False)
-    return probe.returncode == 0
+    return python.exists() and any(python.parent.parent.glob("lib/python3*/site-packages/bpy/__init__*"))
 
 
 def _blender(source: bytes, suffix: str, weights: dict[str, np.ndarray] | None, fmt: str) -> bytes:
