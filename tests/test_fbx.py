@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from tests.conftest import ROOT, serving, shared_model
 from tests.fbx_samples import BLENDER_PYTHON, BOX_61, BOX_74, BOX_VERTICES, blender_fbx, box_points
 from worker import formats
-from worker.errors import InvalidAsset, LimitExceeded
+from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
 from worker.formats import fbx
 from worker.limits import Limits
 from worker.local import skin_files
@@ -293,3 +293,19 @@ def test_the_reader_child_is_capped_in_memory(monkeypatch):
     monkeypatch.setattr(fbx, "READ_MEMORY_BASE_MB", 0)
     with pytest.raises(InvalidAsset, match=r"(?i)out of memory|crashed"):
         formats.read_asset("box.fbx", BOX_74.encode())
+
+
+@pytest.fixture
+def no_blender(monkeypatch):
+    """This process as on a machine without bpy."""
+    monkeypatch.setenv(fbx.BLENDER_PYTHON_ENV, "/nonexistent/bin/python")
+    fbx.can_write.cache_clear()
+    yield
+    fbx.can_write.cache_clear()
+
+
+def test_without_blender_an_fbx_is_offered_as_glb_json_and_smd(no_blender):
+    asset = formats.read_asset("box.fbx", BOX_74.encode())
+    assert formats.output_formats(asset) == ("glb", "json", "smd")
+    with pytest.raises(UnsupportedFormat, match="cannot be written as fbx"):
+        formats.check_output(asset, "fbx")
