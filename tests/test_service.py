@@ -24,6 +24,7 @@ from service.settings import Settings
 from tests import synthetic
 from tests.conftest import serving, shared_model
 from worker import keyspace
+from worker.formats import fbx
 
 
 @pytest.fixture
@@ -488,7 +489,8 @@ def test_other_formats_are_written_when_first_downloaded_even_for_a_cached_job(c
     params = {"params": json.dumps({"resolution": 48})}
     first = client.post("/v1/jobs", files={"mesh": ("man.glb", data)}, data=params).json()
     body = wait(client, first["id"])
-    assert body["formats"] == ["glb", "json", "smd"] and body["report"]["format"] == "glb"
+    fbx_too = ["fbx"] if fbx.can_write() else []  # written by Blender on demand
+    assert body["formats"] == ["glb", *fbx_too, "json", "smd"] and body["report"]["format"] == "glb"
     results = settings.data_dir / "blobs" / "results" / first["id"]
     assert sorted(p.name for p in results.iterdir()) == ["result.glb", "weights.npz"]
     smd = client.get(f"/v1/jobs/{first['id']}/result?format=smd")
