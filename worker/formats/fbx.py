@@ -86,7 +86,7 @@ def _scene(data: bytes, limits: Limits) -> dict[str, np.ndarray]:
         )
     except subprocess.TimeoutExpired as exc:
         raise LimitExceeded(f"the FBX took longer than {READ_TIMEOUT_S} s to read") from exc
-    reason = child.stderr.decode("utf-8", errors="replace").strip().splitlines()
+    reason = child.stderr.decode("utf-8", errors="replace").strip().splitlines() or ["no reason given"]
     if child.returncode == fbx_scene.EXIT_LIMIT:
         raise LimitExceeded(reason[-1])
     if child.returncode == fbx_scene.EXIT_INVALID:
@@ -117,12 +117,14 @@ def read(data: bytes, skeleton: Skeleton | None = None, limits: Limits | None = 
         skeleton = Skeleton(names, arrays["joint_parents"], arrays["joint_bind"], arrays["joint_deform"])
     parts = []
     for i, name in enumerate(meta["parts"]):
-        vertices, mask = arrays[f"part{i}_vertices"], arrays[f"part{i}_mask"]
+        vertices, faces, mask = arrays[f"part{i}_vertices"], arrays[f"part{i}_faces"], arrays[f"part{i}_mask"]
         check_coordinates(vertices, f"FBX mesh {name!r}")
+        if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
+            raise InvalidAsset(f"FBX mesh {name!r} has a polygon corner past its {len(vertices)} control points")
         parts.append(
             MeshPart(
                 vertices=vertices,
-                faces=arrays[f"part{i}_faces"],
+                faces=faces,
                 joint_mask=mask if mask.any() else None,
                 source=i,
                 name=name,
