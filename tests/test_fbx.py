@@ -309,3 +309,14 @@ def test_without_blender_an_fbx_is_offered_as_glb_json_and_smd(no_blender):
     assert formats.output_formats(asset) == ("glb", "json", "smd")
     with pytest.raises(UnsupportedFormat, match="cannot be written as fbx"):
         formats.check_output(asset, "fbx")
+
+
+@pytest.mark.blender
+def test_an_fbx_gets_the_same_weights_as_the_glb_it_was_made_from(shared_models, tmp_path):
+    """The Fox is Y up in meters like Heatskin's FBX model space, so the engine sees the same
+    body and bones either way: the weights match vertex for vertex (Blender keeps the order)."""
+    source = shared_model(shared_models, "Fox")
+    _blender("make", str(source), str(tmp_path))
+    from_glb = skin_files((source.name, source.read_bytes()), PARAMS, "json")
+    from_fbx = skin_files(("fox.fbx", (tmp_path / "skinned.fbx").read_bytes()), PARAMS, "json")
+    assert _largest_difference(_engine_weights(from_fbx.data), _engine_weights(from_glb.data)) < WEIGHT_TOLERANCE

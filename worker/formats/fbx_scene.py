@@ -137,16 +137,18 @@ def skeleton_arrays(scene: Any, nodes: list[Any], keep: list[Any]) -> dict[str, 
 
 
 def part_arrays(mesh: Any, node: Any, index: dict[int, int], keep: list[Any]) -> tuple[dict[str, np.ndarray], int]:
-    """One mesh instance at bind time: vertices, triangles and its skin's joints (the mask is
-    empty when unskinned). Returns the arrays and the number of skin deformers."""
+    """One mesh instance: vertices where its node places them, triangles and its skin's joints
+    (the mask is empty when unskinned). Returns the arrays and the number of skin deformers.
+
+    The node's placement, not the skin clusters' mesh bind matrix: Blender's importer (the writer)
+    places the mesh so. The two can differ: in CesiumMan made into FBX by Blender by 3.5 cm, and
+    the node's placement is the one that matches the glb's bind pose.
+    """
     deformers = items(mesh.skin_deformers, keep)
     to_world = matrix(node.geometry_to_world)
     mask = np.zeros(len(index), dtype=bool)
     if deformers:
-        clusters = items(deformers[0].clusters, keep)
-        if clusters:
-            to_world = matrix(clusters[0].geometry_to_world)
-        for cluster in clusters:
+        for cluster in items(deformers[0].clusters, keep):
             if cluster.bone_node is not None:
                 mask[index[cluster.bone_node.element_id]] = True
     points = np.asarray(mesh.vertices, dtype=np.float64).reshape(-1, 3)
