@@ -2,6 +2,8 @@
 
 import contextlib
 import json
+import os
+import re
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,8 +14,8 @@ from playwright.sync_api import Page, expect, sync_playwright
 from service import keys
 from tests.conftest import OUTPUT_DIR, serving, shared_model
 
-PORT = 18877
-KEYED_PORT = 18878
+PORT = int(os.environ.get("HEATSKIN_PAGE_TEST_PORT", "18877"))
+KEYED_PORT = PORT + 1
 API_KEY = "page-test-key"
 CHROMIUM_ARGS = [
     "--no-sandbox",
@@ -72,6 +74,27 @@ def pixels(page: Page) -> dict:
     return page.evaluate("window.heatskin.viewer.pixelStats()")
 
 
+def bone_name(page: Page, name: str):
+    """The bone tree's name label for exactly `name`."""
+    return page.locator("#bones .name").filter(has_text=re.compile(f"^{re.escape(name)}$"))
+
+
+def weightless(page: Page) -> list[str]:
+    return page.locator("#bones li.weightless > .row .name").all_inner_texts()
+
+
+def viewer_shot(page: Page, name: str) -> None:
+    OUTPUT_DIR.mkdir(exist_ok=True)
+    page.locator(".viewer-panel").screenshot(path=str(OUTPUT_DIR / f"page-{name}.png"))
+
+
+def skin_and_view(page: Page, model: Path) -> None:
+    page.set_input_files("#mesh-input", str(model))
+    page.click("#skin")
+    page.wait_for_function("document.body.dataset.state === 'viewing'", timeout=90_000)
+    page.locator("#viewer").scroll_into_view_if_needed()
+
+
 def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     shot(page, "empty")
     page.set_input_files("#mesh-input", str(shared_model(shared_models, "CesiumMan")))
@@ -88,11 +111,11 @@ def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     assert first["painted"] > 0.02 * first["total"], first
     shot(page, "viewer")
 
-    page.locator("#bones li", has_text="leg_joint_L_2").click()
+    bone_name(page, "leg_joint_L_2").click()
     page.wait_for_timeout(200)
     selected = pixels(page)
     assert selected["checksum"] != first["checksum"]
-    expect(page.locator("#bones li[aria-selected=true]")).to_have_text("leg_joint_L_2")
+    expect(page.locator("#bones [aria-selected=true] > .row .name")).to_have_text("leg_joint_L_2")
     shot(page, "bone-selected")
 
     page.fill("#bend", "70")
@@ -110,10 +133,12 @@ def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     page.locator("#viewer").scroll_into_view_if_needed()
     box = page.locator("#viewer").bounding_box()
     page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-    expect(page.locator("#bones li[aria-selected=true]")).not_to_have_text("leg_joint_L_2")
+    expect(page.locator("#bones [aria-selected=true] > .row .name")).not_to_have_text("leg_joint_L_2")
 
     page.fill("#bone-search", "arm")
-    assert all("arm" in t for t in page.locator("#bones li").all_inner_texts())
+    # a match shows with its ancestors, so every branch that is shown leads to one
+    names = page.locator("#bones [role=treeitem] > .row .name").all_inner_texts()
+    assert any("arm" in n for n in names) and len(names) < 19
     expect(page.locator("#stages")).to_contain_text("diffuse")
     expect(page.locator("#report-summary")).to_contain_text("3273 vertices")
     expect(page.locator("#downloads button")).to_have_count(3)
@@ -121,6 +146,117 @@ def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
         page.get_by_role("button", name="Download GLB").click()
     assert download.value.suggested_filename == "CesiumMan.skinned.glb"
     validator(Path(download.value.path()).read_bytes())
+
+
+def test_bone_tree_in_the_files_names_one_tab_stop_and_arrow_keys(page, shared_models):
+    skin_and_view(page, shared_model(shared_models, "KnightCharacter"))
+    # the file's own names (three.js would have made "UpperArm.L" into "UpperArmL")
+    expect(bone_name(page, "UpperArm.L")).to_have_count(1)
+    weights = page.evaluate("window.heatskin.viewer.bones.map(b => b.weight)")
+    selected = page.evaluate("window.heatskin.viewer.selected")
+    assert weights[selected] == max(weights)
+    heaviest = page.evaluate("window.heatskin.viewer.selectedName")
+    expect(page.locator("#bones [aria-selected=true] > .row .name")).to_have_text(heaviest)
+    expect(page.locator("#bone-label")).to_contain_text(heaviest)
+    assert "PoleTarget.L" in weightless(page)
+    expect(page.locator("#bones [tabindex='0']")).to_have_count(1)
+    viewer_shot(page, "bone-tree")
+
+    page.locator("#bones [tabindex='0']").focus()
+    page.keyboard.press("ArrowDown")
+    after = page.evaluate("window.heatskin.viewer.selectedName")
+    assert after != heaviest
+    assert page.evaluate("document.activeElement.dataset.bone") == str(page.evaluate("window.heatskin.viewer.selected"))
+    expect(page.locator("#bone-label")).to_contain_text(after)
+    page.keyboard.press("ArrowUp")
+    expect(page.locator("#bone-label")).to_contain_text(heaviest)
+    page.keyboard.press("Home")
+    expect(page.locator("#bones [aria-selected=true] > .row .name")).to_have_text("Bone")
+    page.keyboard.press("ArrowLeft")  # collapses the root: one item left to walk
+    expect(page.locator("#bones [role=treeitem]").first).to_have_attribute("aria-expanded", "false")
+    page.keyboard.press("End")
+    expect(page.locator("#bones [aria-selected=true] > .row .name")).to_have_text("Bone")
+    page.keyboard.press("ArrowRight")
+    page.keyboard.press("ArrowRight")
+    expect(page.locator("#bones [aria-selected=true] > .row .name")).not_to_have_text("Bone")
+    assert page.evaluate("document.activeElement.getAttribute('role')") == "treeitem"
+    page.keyboard.press("Tab")  # one tab stop: the next stop is past the tree
+    assert page.evaluate("document.activeElement.closest('#bones')") is None
+    expect(page.locator("#bones [tabindex='0']")).to_have_count(1)
+
+    page.fill("#bone-search", "upperleg")
+    names = page.locator("#bones [role=treeitem] > .row .name").all_inner_texts()
+    assert names == ["Bone", "Body", "UpperLeg.L", "UpperLeg.R"], names  # the matches under their ancestors
+    shot(page, "bone-search")
+
+    # a name copied from the tree takes effect in exclude_bones
+    page.fill("#bone-search", "")
+    page.fill("input[name=exclude_bones]", bone_name(page, "UpperArm.L").inner_text())
+    page.click("#skin")
+    page.wait_for_function("document.body.dataset.state === 'following'")
+    page.wait_for_function("document.body.dataset.state === 'viewing'", timeout=90_000)
+    expect(page.locator("#bones li.weightless > .row .name", has_text="UpperArm.L")).to_have_count(1)
+    expect(page.locator("#warnings")).not_to_contain_text("unknown bone")
+
+
+def test_judge_the_weights_legend_cursor_views_and_agreement(page, shared_models):
+    skin_and_view(page, shared_model(shared_models, "KnightCharacter"))
+    expect(page.locator("#legend")).to_contain_text("Weight of the selected bone")
+    expect(page.locator("#agreement")).to_contain_text("Agreement with the weights KnightCharacter.glb came with")
+    agreement = float(re.search(r"(\d+(?:\.\d+)?)%", page.locator("#agreement").inner_text()).group(1))
+    assert 30 < agreement < 100, agreement
+    box = page.locator("#viewer").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.move(box["x"] + box["width"] / 2 + 2, box["y"] + box["height"] / 2 + 2)
+    expect(page.locator("#under-cursor")).to_contain_text("vertex")
+    values = [float(row.split()[-1]) for row in page.locator("#under-cursor .weight-row").all_inner_texts()]
+    assert values and abs(sum(values) - 1) < 0.02, values
+    viewer_shot(page, "weights-under-cursor")
+    before = pixels(page)["checksum"]
+    page.select_option("#view-mode", "dominant")
+    expect(page.locator("#legend")).to_be_hidden()
+    dominant = pixels(page)["checksum"]
+    assert dominant != before
+    viewer_shot(page, "dominant-bone")
+    page.select_option("#view-mode", "diff")
+    expect(page.locator("#legend")).to_contain_text("Difference from the file's weights")
+    assert pixels(page)["checksum"] not in (before, dominant)
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    expect(page.locator("#under-cursor")).to_contain_text("differs from the file's by")
+    viewer_shot(page, "weights-differ")
+
+
+def test_camera_frames_and_orbits_pose_test_and_stock_poses(page, shared_models):
+    skin_and_view(page, shared_model(shared_models, "Fox"))
+    framed = pixels(page)
+    assert framed["painted"] > 0.08 * framed["total"], framed  # the Fox is no sliver
+    viewer_shot(page, "framed")
+    page.focus("#viewer")
+    page.keyboard.press("ArrowLeft")
+    page.keyboard.press("ArrowLeft")
+    turned = pixels(page)
+    assert turned["checksum"] != framed["checksum"]
+    page.click("#frame")
+    assert pixels(page)["checksum"] == framed["checksum"]
+
+    bone_name(page, "b_LeftLeg01_015").click()
+    rest = pixels(page)["checksum"]
+    page.fill("#bend", "60")
+    page.dispatch_event("#bend", "input")
+    across = pixels(page)["checksum"]
+    viewer_shot(page, "bend-across")
+    page.select_option("#bend-axis", "twist")
+    assert pixels(page)["checksum"] not in (across, rest)
+    for pose in ("arms-up", "squat", "twist"):
+        page.select_option("#pose", pose)
+        assert pixels(page)["checksum"] != rest, pose
+        viewer_shot(page, f"pose-{pose}")
+    page.select_option("#pose", "squat")
+    expect(page.locator("#pose-note")).to_have_text("")
+    page.select_option("#pose", "rest")
+    page.keyboard.press("ArrowUp")
+    page.click("#frame")
+    assert pixels(page)["checksum"] == rest
 
 
 def test_bad_files_show_the_reason(page, tmp_path):

@@ -1,5 +1,5 @@
 // The upload page: files, parameters, progress, preview, downloads. Uses only the public API.
-import { Viewer } from '/static/viewer.js';
+import { Viewer, heat } from '/static/viewer.js';
 
 const MESH_EXT = ['glb', 'gltf', 'obj', 'ply', 'stl', 'off', 'smd'];
 const SKELETON_EXT = ['bvh', 'smd', 'json'];
@@ -9,7 +9,8 @@ const API_KEY_KEY = 'heatskin.apiKey';
 const TERMINAL = ['succeeded', 'failed', 'canceled'];
 
 const $ = (id) => document.getElementById(id);
-const state = { mesh: null, skeleton: null, schema: null, job: null, source: null, poll: null };
+// uploads: job id -> the mesh file sent, kept for comparing against its own weights
+const state = { mesh: null, skeleton: null, schema: null, job: null, source: null, poll: null, uploads: {} };
 const viewer = new Viewer($('viewer'));
 window.heatskin = { viewer, state };
 
@@ -164,6 +165,7 @@ async function submit() {
   $('skin').disabled = false;
   if (!response.ok) { showError(await apiError(response)); return; }
   const job = await response.json();
+  state.uploads[job.id] = state.mesh;
   remember({ id: job.id, name: state.mesh.name, status: job.status });
   follow(job.id, state.mesh.name);
 }
@@ -202,11 +204,7 @@ async function finished(id, name) {
   }
   if (!job.formats.includes('glb')) { $('viewer-empty').textContent = 'This format has no 3D preview; download the result.'; return; }
   const result = await api(`/v1/jobs/${id}/result?format=glb`);
-  const loaded = await viewer.load(await result.arrayBuffer());
-  $('viewer-empty').hidden = true;
-  renderBones(loaded.bones);
-  const select = $('animation');
-  select.replaceChildren(new Option('None', ''), ...loaded.animations.map((a) => new Option(a, a)));
+  await showResult(await result.arrayBuffer(), state.uploads[id]);
   document.body.dataset.state = 'viewing';
 }
 
@@ -270,34 +268,248 @@ $('cancel').addEventListener('click', async () => {
 
 // --- viewer controls ----------------------------------------------------------------------
 
-function renderBones(names) {
-  const ul = $('bones');
-  ul.replaceChildren();
-  const filter = $('bone-search').value.toLowerCase();
-  for (const name of names.filter((n) => n.toLowerCase().includes(filter))) {
-    const li = document.createElement('li');
-    li.textContent = name;
-    li.setAttribute('role', 'option');
-    li.tabIndex = 0;
-    li.setAttribute('aria-selected', String(name === viewer.selected));
-    const choose = () => { viewer.select(name); $('bend').value = 0; renderBones(viewer.boneNames); };
-    li.addEventListener('click', choose);
-    li.addEventListener('keydown', (e) => { if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); choose(); } });
-    ul.append(li);
+const tree = { collapsed: new Set() };
+
+const share = (bone) => {
+  const total = viewer.bones.reduce((sum, b) => sum + b.weight, 0) || 1;
+  return bone.weight / total;
+};
+const percent = (x) => `${(100 * x).toFixed(x < 0.1 ? 1 : 0)}%`;
+
+function treeItem(i, level, filter) {
+  const bone = viewer.bones[i];
+  const kids = bone.children.map((c) => treeItem(c, level + 1, filter)).filter(Boolean);
+  const matches = !filter || bone.name.toLowerCase().includes(filter);
+  if (!matches && !kids.length) return null;
+  const li = document.createElement('li');
+  li.id = `bone-${i}`;
+  li.dataset.bone = i;
+  li.setAttribute('role', 'treeitem');
+  li.setAttribute('aria-level', level);
+  li.setAttribute('aria-selected', String(i === viewer.selected));
+  li.tabIndex = -1;
+  const row = document.createElement('span');
+  row.className = 'row';
+  const toggle = document.createElement('span');
+  toggle.className = 'toggle';
+  toggle.setAttribute('aria-hidden', 'true');
+  const name = document.createElement('span');
+  name.className = 'name';
+  name.textContent = bone.name;
+  const weight = document.createElement('span');
+  weight.className = 'share';
+  weight.textContent = bone.weight > 0 ? percent(share(bone)) : 'no weight';
+  if (!bone.weight) li.classList.add('weightless');
+  li.setAttribute('aria-label', `${bone.name}, ${bone.weight > 0 ? `${percent(share(bone))} of the weight` : 'no weight'}`);
+  row.append(toggle, name, weight);
+  li.append(row);
+  if (kids.length) {
+    const open = Boolean(filter) || !tree.collapsed.has(i);
+    li.setAttribute('aria-expanded', String(open));
+    toggle.textContent = open ? '▾' : '▸';
+    const group = document.createElement('ul');
+    group.setAttribute('role', 'group');
+    group.hidden = !open;
+    group.append(...kids);
+    li.append(group);
   }
+  return li;
 }
 
-$('bone-search').addEventListener('input', () => renderBones(viewer.boneNames));
-$('view-mode').addEventListener('change', (e) => viewer.setMode(e.target.value));
-$('bend').addEventListener('input', (e) => viewer.bend(Number(e.target.value)));
+function renderBones() {
+  const filter = $('bone-search').value.trim().toLowerCase();
+  const roots = viewer.bones.map((b, i) => i).filter((i) => viewer.bones[i].parent < 0);
+  $('bones').replaceChildren(...roots.map((i) => treeItem(i, 1, filter)).filter(Boolean));
+  markSelected(false);
+}
+
+const visibleItems = () => [...$('bones').querySelectorAll('[role=treeitem]')].filter((li) => li.offsetParent !== null);
+
+// One tab stop: the selected bone's item (or the first visible one) is the only focusable item.
+function markSelected(focus) {
+  const items = visibleItems();
+  let current = null;
+  for (const li of $('bones').querySelectorAll('[role=treeitem]')) {
+    const on = Number(li.dataset.bone) === viewer.selected;
+    li.setAttribute('aria-selected', String(on));
+    li.tabIndex = -1;
+    if (on) current = li;
+  }
+  const stop = current && current.offsetParent !== null ? current : items[0];
+  if (!stop) return;
+  stop.tabIndex = 0;
+  const list = $('bones');
+  const row = stop.querySelector('.row');
+  const top = row.offsetTop - list.offsetTop;
+  if (top < list.scrollTop || top + row.offsetHeight > list.scrollTop + list.clientHeight) list.scrollTop = top - list.clientHeight / 2;
+  if (focus) stop.focus({ preventScroll: true });
+}
+
+function chooseBone(index, focus = false) {
+  viewer.select(index);
+  $('bend').value = 0;
+  $('bend-value').textContent = '0°';
+  $('pose').value = 'rest';
+  markSelected(focus);
+}
+
+function setOpen(li, open) {
+  const i = Number(li.dataset.bone);
+  if (open) tree.collapsed.delete(i); else tree.collapsed.add(i);
+  renderBones();
+  $(`bone-${i}`).tabIndex = 0;
+  $(`bone-${i}`).focus({ preventScroll: true });
+}
+
+$('bones').addEventListener('click', (e) => {
+  const li = e.target.closest('[role=treeitem]');
+  if (!li) return;
+  if (e.target.classList.contains('toggle')) { setOpen(li, li.getAttribute('aria-expanded') !== 'true'); return; }
+  chooseBone(Number(li.dataset.bone), true);
+});
+
+$('bones').addEventListener('keydown', (e) => {
+  const li = e.target.closest('[role=treeitem]');
+  if (!li) return;
+  const items = visibleItems();
+  const at = items.indexOf(li);
+  const open = li.getAttribute('aria-expanded');
+  let to = null;
+  if (e.key === 'ArrowDown') to = items[at + 1];
+  else if (e.key === 'ArrowUp') to = items[at - 1];
+  else if (e.key === 'Home') to = items[0];
+  else if (e.key === 'End') to = items.at(-1);
+  else if (e.key === 'ArrowRight' && open === 'false') { setOpen(li, true); e.preventDefault(); return; }
+  else if (e.key === 'ArrowRight' && open === 'true') to = li.querySelector('[role=treeitem]');
+  else if (e.key === 'ArrowLeft' && open === 'true') { setOpen(li, false); e.preventDefault(); return; }
+  else if (e.key === 'ArrowLeft') to = li.parentElement.closest('[role=treeitem]');
+  else if (e.key === 'Enter' || e.key === ' ') to = li;
+  else return;
+  e.preventDefault();
+  if (to) chooseBone(Number(to.dataset.bone), true);
+});
+
+const LEGENDS = {
+  bone: ['Weight of the selected bone', '0', '1'],
+  diff: ["Difference from the file's weights", 'same', 'all different'],
+};
+
+function renderLegend() {
+  const mode = viewer.mode;
+  const legend = LEGENDS[mode];
+  $('legend').hidden = !legend || !viewer.bones.length;
+  if (!legend) return;
+  [$('legend-title').textContent, $('legend-low').textContent, $('legend-high').textContent] = legend;
+  const stops = Array.from({ length: 11 }, (_, k) => `#${heat(k / 10).getHexString()} ${k * 10}%`);
+  $('legend-ramp').style.background = `linear-gradient(to right, ${stops.join(', ')})`;
+}
+
+// The selected bone's name, drawn beside its joint on the canvas and kept inside it.
+function placeBoneLabel() {
+  const label = $('bone-label');
+  const name = viewer.selectedName;
+  label.hidden = !name;
+  if (name) {
+    const text = `${name} · ${viewer.bones[viewer.selected].weight > 0 ? `${percent(share(viewer.bones[viewer.selected]))} of the weight` : 'no weight'}`;
+    if (label.textContent !== text) label.textContent = text;
+    const at = viewer.selectedOnScreen() || { x: 8, y: 8 };
+    const canvas = $('viewer');
+    const x = Math.min(Math.max(at.x + 12, 4), canvas.clientWidth - label.offsetWidth - 4);
+    const y = Math.min(Math.max(at.y - label.offsetHeight / 2, 4), canvas.clientHeight - label.offsetHeight - 4);
+    label.style.transform = `translate(${x}px, ${y}px)`;
+  }
+  requestAnimationFrame(placeBoneLabel);
+}
+requestAnimationFrame(placeBoneLabel);
+
+viewer.onchange = () => renderLegend();
+
+function showUnderCursor(at) {
+  const box = $('under-cursor');
+  box.hidden = !at;
+  if (!at) return;
+  const rows = at.bones.map((b) => {
+    const row = document.createElement('div');
+    row.className = 'weight-row';
+    const name = document.createElement('span');
+    name.textContent = b.name;
+    const value = document.createElement('span');
+    value.textContent = b.weight.toFixed(2);
+    row.append(name, value);
+    return row;
+  });
+  const head = document.createElement('div');
+  head.className = 'weight-head';
+  head.textContent = `vertex ${at.vertex}` + (at.difference != null ? ` · differs from the file's by ${at.difference.toFixed(2)}` : '');
+  box.replaceChildren(head, ...rows);
+}
+
+async function compare(file) {
+  $('agreement').hidden = true;
+  const option = $('view-mode').querySelector('option[value=diff]');
+  option.disabled = true;
+  if (!file || ext(file.name) !== 'glb') return;
+  let result = null;
+  try { result = await viewer.compareWith(await file.arrayBuffer()); } catch { result = null; }
+  if (!result) return;
+  option.disabled = false;
+  $('agreement').hidden = false;
+  $('agreement').textContent = `Agreement with the weights ${file.name} came with: ${percent(result.agreement)} `
+    + `(1 − half the weight moved, mean over ${result.vertices.toLocaleString()} vertices); `
+    + `${percent(result.close)} of vertices within 0.2.`;
+}
+
+async function showResult(buffer, upload) {
+  const loaded = await viewer.load(buffer);
+  $('viewer-empty').hidden = true;
+  $('frame').disabled = false;
+  tree.collapsed.clear();
+  $('view-mode').value = 'bone';
+  viewer.setMode('bone');
+  renderBones();
+  renderLegend();
+  $('pose').value = 'rest';
+  $('pose-note').textContent = '';
+  const select = $('animation');
+  select.replaceChildren(new Option('None', ''), ...loaded.animations.map((a) => new Option(a, a)));
+  await compare(upload);
+}
+
+$('bone-search').addEventListener('input', renderBones);
+$('view-mode').addEventListener('change', (e) => { viewer.setMode(e.target.value); renderLegend(); });
+$('bend').addEventListener('input', (e) => {
+  $('bend-value').textContent = `${e.target.value}°`;
+  $('pose').value = 'rest';
+  viewer.bend(Number(e.target.value), $('bend-axis').value);
+});
+$('bend-axis').addEventListener('change', () => viewer.bend(Number($('bend').value), $('bend-axis').value));
+$('pose').addEventListener('change', (e) => {
+  $('bend').value = 0;
+  $('bend-value').textContent = '0°';
+  const moved = viewer.pose(e.target.value);
+  const what = { 'arms-up': 'arms', squat: 'legs', twist: 'limbs and spine' }[e.target.value];
+  $('pose-note').textContent = what && !moved ? `This rig has no ${what} this pose could find.` : '';
+});
 $('animation').addEventListener('change', (e) => viewer.play(e.target.value));
+$('frame').addEventListener('click', () => viewer.frameCamera());
+$('viewer').addEventListener('keydown', (e) => {
+  if (e.key === 'f' || e.key === 'F') { viewer.frameCamera(); e.preventDefault(); } else if (viewer.orbitKey(e.key)) e.preventDefault();
+});
 let pressed = null;
+let hovering = false;
 $('viewer').addEventListener('pointerdown', (e) => { pressed = [e.clientX, e.clientY]; });
 $('viewer').addEventListener('pointerup', (e) => {
   if (!pressed || Math.hypot(e.clientX - pressed[0], e.clientY - pressed[1]) > 4) return;
-  const name = viewer.pick(e.clientX, e.clientY);
-  if (name) { viewer.select(name); renderBones(viewer.boneNames); }
+  const index = viewer.pick(e.clientX, e.clientY);
+  if (index >= 0) chooseBone(index);
 });
+// One raycast per frame at most, however fast the pointer moves.
+$('viewer').addEventListener('pointermove', (e) => {
+  if (hovering || !viewer.bones.length) return;
+  hovering = true;
+  requestAnimationFrame(() => { hovering = false; showUnderCursor(viewer.weightsAt(e.clientX, e.clientY)); });
+});
+$('viewer').addEventListener('pointerleave', () => showUnderCursor(null));
 
 await buildParams();
 understood();

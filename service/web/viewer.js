@@ -1,18 +1,70 @@
-// The 3D preview: the skinned result, its skeleton, weight heat maps and a pose test.
+// The 3D preview: the skinned result, its skeleton with the selected bone highlighted, weight views
+// (selected bone, dominant bone, difference from the file's own weights), weights under the cursor,
+// a pose test about a chosen axis and stock poses found from the rig's shape.
 import * as THREE from 'three';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 
 const BACKGROUND = 0x0b0e11;
+const HIGHLIGHT = 0xff7a3d;
+const INFLUENCES = 4;  // three.js reads the first skinIndex/skinWeight set: four bones per vertex
+const HEAT_HUE_SPAN = 0.66;  // hue turns from blue (0.66) at weight 0 to red (0) at weight 1
+const THREE_QUARTER = new THREE.Vector3(0.75, 0.35, 1).normalize();  // from the model's front-right, a little above
+const FRAME_MARGIN = 1.05;  // the model's box plus 5% fills the view
+const ORBIT_STEP_RAD = THREE.MathUtils.degToRad(10);
+const ZOOM_STEP = 1.15;
+const LIMB_SEGMENT_SHARE = 0.2;  // a limb's upper bone (upper arm, thigh) carries at least this share of its length
+const LEG_ZONE = 0.6;  // limbs that branch off below 60% of the rig's height and point down are legs
+const STEEP_LEG = 0.85;  // a limb this close to straight down is a leg wherever it branches (a quadruped's)
+const ARM_RAISE_SHARE = 0.9;  // arms up lifts the upper arm 90% of the way to vertical
+const SQUAT_THIGH_RAD = THREE.MathUtils.degToRad(80);
+const SQUAT_KNEE_RAD = THREE.MathUtils.degToRad(100);
+const TWIST_FOREARM_RAD = THREE.MathUtils.degToRad(90);
+const TWIST_SPINE_RAD = THREE.MathUtils.degToRad(45);
 
-function heat(w, color) {
-  // blue (0) -> green -> yellow -> red (1)
-  color.setHSL((1 - w) * 0.66, 0.9, 0.35 + 0.2 * w);
-  return color;
+/** The heat colour of a weight in 0..1: blue, green, yellow, red. The legend is drawn with it too. */
+export function heat(w, color = new THREE.Color()) {
+  return color.setHSL((1 - w) * HEAT_HUE_SPAN, 0.9, 0.35 + 0.2 * w);
 }
 
-function boneColor(index, color) {
+export function boneColor(index, color = new THREE.Color()) {
   return color.setHSL((index * 0.618034) % 1, 0.65, 0.55);
+}
+
+/** Per vertex bone indices (into `bones`) and weights of every skinned mesh in a loaded glTF, keyed by
+ * glTF mesh/primitive, with the bones in the file's own names (three.js sanitizes object names). */
+function readSkins(gltf) {
+  const json = gltf.parser.json;
+  const assoc = gltf.parser.associations;
+  const bones = [];
+  const index = new Map();
+  const meshes = [];
+  gltf.scene.traverse((o) => { if (o.isSkinnedMesh) meshes.push(o); });
+  for (const mesh of meshes) {
+    for (const bone of mesh.skeleton.bones) {
+      if (!bone || index.has(bone)) continue;
+      const node = assoc.get(bone)?.nodes;
+      index.set(bone, bones.length);
+      bones.push({ name: node !== undefined ? (json.nodes[node].name ?? `node ${node}`) : bone.name, object: bone });
+    }
+  }
+  const skins = new Map();
+  for (const mesh of meshes) {
+    const { skinIndex, skinWeight } = mesh.geometry.attributes;
+    const count = skinIndex.count;
+    const joint = new Int32Array(count * INFLUENCES).fill(-1);
+    const weight = new Float32Array(count * INFLUENCES);
+    for (let v = 0; v < count; v++) {
+      for (let k = 0; k < INFLUENCES; k++) {
+        const w = skinWeight.getComponent(v, k);
+        const bone = mesh.skeleton.bones[skinIndex.getComponent(v, k)];
+        if (w > 0 && bone) { joint[v * INFLUENCES + k] = index.get(bone); weight[v * INFLUENCES + k] = w; }
+      }
+    }
+    const a = assoc.get(mesh) || {};
+    skins.set(`${a.meshes}/${a.primitives}`, { mesh, joint, weight, count });
+  }
+  return { bones, skins, meshes };
 }
 
 export class Viewer {
@@ -30,13 +82,32 @@ export class Viewer {
     this.scene.add(sun);
     this.timer = new THREE.Timer();
     this.meshes = [];
-    this.boneNames = [];
+    this.bones = [];
     this.mode = 'bone';
-    this.selected = null;
-    this.bent = null;
+    this.selected = -1;
+    this.comparison = null;
+    this.onchange = () => {};
+    this.highlight = this.makeHighlight();
+    this.scene.add(this.highlight);
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
     this.renderer.setAnimationLoop(() => this.frame());
+  }
+
+  get boneNames() { return this.bones.map((b) => b.name); }
+
+  get selectedName() { return this.bones[this.selected]?.name ?? null; }
+
+  makeHighlight() {
+    const material = { color: HIGHLIGHT, depthTest: false, transparent: true };
+    const group = new THREE.Group();
+    group.renderOrder = 10;
+    this.joint = new THREE.Mesh(new THREE.OctahedronGeometry(1), new THREE.MeshBasicMaterial(material));
+    this.segments = new THREE.LineSegments(new THREE.BufferGeometry(), new THREE.LineBasicMaterial(material));
+    this.joint.renderOrder = this.segments.renderOrder = 10;
+    group.add(this.joint, this.segments);
+    group.visible = false;
+    return group;
   }
 
   resize() {
@@ -49,118 +120,369 @@ export class Viewer {
 
   frame() {
     this.timer.update();
-    const dt = this.timer.getDelta();
-    if (this.mixer) this.mixer.update(dt);
+    if (this.mixer) this.mixer.update(this.timer.getDelta());
     this.controls.update();
+    this.updateHighlight();
     this.renderer.render(this.scene, this.camera);
   }
 
   async load(buffer) {
-    if (this.root) this.scene.remove(this.root);
-    if (this.helper) this.scene.remove(this.helper);
+    if (this.root) this.scene.remove(this.root, this.helper);
     const gltf = await new GLTFLoader().parseAsync(buffer, '');
     this.root = gltf.scene;
     this.scene.add(this.root);
-    this.meshes = [];
-    this.root.traverse((o) => { if (o.isSkinnedMesh) this.meshes.push(o); });
-    const names = new Set();
-    for (const mesh of this.meshes) {
+    const { bones, skins, meshes } = readSkins(gltf);
+    this.bones = bones;
+    this.skins = skins;
+    this.meshes = meshes;
+    this.comparison = null;
+    const index = new Map(bones.map((b, i) => [b.object, i]));
+    for (const bone of bones) {
+      let up = bone.object.parent;
+      while (up && !index.has(up)) up = up.parent;
+      bone.parent = up ? index.get(up) : -1;
+      bone.children = [];
+      bone.weight = 0;
+      bone.rest = bone.object.quaternion.clone();
+    }
+    bones.forEach((b, i) => { if (b.parent >= 0) bones[b.parent].children.push(i); });
+    for (const { joint, weight } of skins.values()) {
+      for (let i = 0; i < joint.length; i++) if (joint[i] >= 0) bones[joint[i]].weight += weight[i];
+    }
+    for (const mesh of meshes) {
       mesh.userData.original = mesh.material;
-      mesh.material = new THREE.MeshStandardMaterial({ vertexColors: true, roughness: 0.85, side: THREE.DoubleSide });
+      mesh.userData.painted = new THREE.MeshStandardMaterial({ vertexColors: true, roughness: 0.85, side: THREE.DoubleSide });
       const count = mesh.geometry.attributes.position.count;
       mesh.geometry.setAttribute('color', new THREE.BufferAttribute(new Float32Array(count * 3), 3));
-      mesh.skeleton.bones.forEach((b) => names.add(b.name));
-      for (const bone of mesh.skeleton.bones) bone.userData.rest = bone.rotation.clone();
     }
-    this.boneNames = [...names];
     this.helper = new THREE.SkeletonHelper(this.root);
-    this.helper.material.depthTest = false;
-    this.helper.material.transparent = true;
+    Object.assign(this.helper.material, { depthTest: false, transparent: true, opacity: 0.45 });
     this.scene.add(this.helper);
     this.animations = gltf.animations;
     this.mixer = new THREE.AnimationMixer(this.root);
-    this.selected = this.boneNames[0] ?? null;
+    this.root.updateMatrixWorld(true);
+    this.rig = this.findLimbs();
+    const heaviest = bones.reduce((best, b, i) => (b.weight > (bones[best]?.weight ?? -1) ? i : best), -1);
+    this.selected = heaviest;
     this.frameCamera();
     this.recolor();
-    return { bones: this.boneNames, animations: this.animations.map((a) => a.name || 'animation') };
+    return { bones, animations: this.animations.map((a) => a.name || 'animation') };
+  }
+
+  /** The weights the uploaded file came with, read by the same loader; returns the agreement figures
+   * (1 - half the L1 distance between the two weight rows, averaged over vertices) or null when the file
+   * has no skin or its meshes do not line up with the result's. */
+  async compareWith(buffer) {
+    const original = readSkins(await new GLTFLoader().parseAsync(buffer, ''));
+    if (!original.skins.size) return null;
+    const byName = new Map(this.bones.map((b, i) => [b.name, i]));
+    const toOurs = original.bones.map((b) => byName.get(b.name) ?? -1);
+    const row = new Float32Array(this.bones.length);
+    let total = 0, vertices = 0, close = 0;
+    const diffs = new Map();
+    for (const [key, ours] of this.skins) {
+      const theirs = original.skins.get(key);
+      if (!theirs || theirs.count !== ours.count) return null;
+      const diff = new Float32Array(ours.count);
+      for (let v = 0; v < ours.count; v++) {
+        let unmatched = 0;
+        for (let k = 0; k < INFLUENCES; k++) {
+          const i = v * INFLUENCES + k;
+          if (ours.joint[i] >= 0) row[ours.joint[i]] += ours.weight[i];
+          if (theirs.joint[i] < 0) continue;
+          if (toOurs[theirs.joint[i]] >= 0) row[toOurs[theirs.joint[i]]] -= theirs.weight[i];
+          else unmatched += theirs.weight[i];
+        }
+        let l1 = unmatched;
+        for (let k = 0; k < INFLUENCES; k++) {
+          for (const j of [ours.joint[v * INFLUENCES + k], toOurs[theirs.joint[v * INFLUENCES + k]] ?? -1]) {
+            if (j >= 0) { l1 += Math.abs(row[j]); row[j] = 0; }
+          }
+        }
+        diff[v] = Math.min(1, l1 / 2);
+        total += diff[v];
+        if (diff[v] <= 0.2) close++;
+        vertices++;
+      }
+      diffs.set(ours.mesh, diff);
+    }
+    this.comparison = { diffs, agreement: 1 - total / vertices, close: close / vertices, vertices };
+    if (this.mode === 'diff') this.recolor();
+    return this.comparison;
   }
 
   frameCamera() {
+    if (!this.root) return;
+    this.stopPose();
+    // The nearest camera on the three-quarter line that sees all eight corners of the model's box:
+    // each corner, at (x right, y up, z toward the camera) from the centre, needs d >= z + |x| / tan(half fov).
     const box = new THREE.Box3().setFromObject(this.root);
-    const size = box.getSize(new THREE.Vector3()).length() || 1;
     const center = box.getCenter(new THREE.Vector3());
-    this.camera.near = size / 1000;
-    this.camera.far = size * 100;
-    this.camera.position.copy(center).add(new THREE.Vector3(0, size * 0.15, size * 1.3));
+    const radius = box.getSize(new THREE.Vector3()).length() / 2 || 1;
+    const vfov = THREE.MathUtils.degToRad(this.camera.fov);
+    const hfov = 2 * Math.atan(Math.tan(vfov / 2) * this.camera.aspect);
+    const right = new THREE.Vector3(0, 1, 0).cross(THREE_QUARTER).normalize();
+    const up = THREE_QUARTER.clone().cross(right);
+    let distance = 0;
+    for (let corner = 0; corner < 8; corner++) {
+      const p = new THREE.Vector3(corner & 1 ? box.max.x : box.min.x, corner & 2 ? box.max.y : box.min.y, corner & 4 ? box.max.z : box.min.z).sub(center);
+      const z = p.dot(THREE_QUARTER);
+      distance = Math.max(distance, z + (FRAME_MARGIN * Math.abs(p.dot(right))) / Math.tan(hfov / 2), z + (FRAME_MARGIN * Math.abs(p.dot(up))) / Math.tan(vfov / 2));
+    }
+    distance = distance || 1;
+    this.camera.near = distance / 100;
+    this.camera.far = distance * 100;
+    this.camera.position.copy(center).addScaledVector(THREE_QUARTER, distance);
     this.camera.updateProjectionMatrix();
     this.controls.target.copy(center);
+    this.controls.update();
+    this.highlightSize = radius * 0.02;
+  }
+
+  /** Keyboard orbit: arrows turn about the target, +/- move in and out. Returns whether it used the key. */
+  orbitKey(key) {
+    const offset = this.camera.position.clone().sub(this.controls.target);
+    const spherical = new THREE.Spherical().setFromVector3(offset);
+    if (key === 'ArrowLeft') spherical.theta -= ORBIT_STEP_RAD;
+    else if (key === 'ArrowRight') spherical.theta += ORBIT_STEP_RAD;
+    else if (key === 'ArrowUp') spherical.phi = Math.max(0.05, spherical.phi - ORBIT_STEP_RAD);
+    else if (key === 'ArrowDown') spherical.phi = Math.min(Math.PI - 0.05, spherical.phi + ORBIT_STEP_RAD);
+    else if (key === '+' || key === '=') spherical.radius /= ZOOM_STEP;
+    else if (key === '-') spherical.radius *= ZOOM_STEP;
+    else return false;
+    this.camera.position.copy(this.controls.target).add(offset.setFromSpherical(spherical));
+    this.camera.lookAt(this.controls.target);
+    return true;
+  }
+
+  weightsOf(mesh) {
+    for (const skin of this.skins.values()) if (skin.mesh === mesh) return skin;
+    return null;
   }
 
   recolor() {
     const color = new THREE.Color();
-    const index = new Map(this.boneNames.map((n, i) => [n, i]));
     for (const mesh of this.meshes) {
-      if (this.mode === 'plain') { mesh.material = mesh.userData.original; continue; }
-      if (mesh.material === mesh.userData.original) {
-        mesh.material = new THREE.MeshStandardMaterial({ vertexColors: true, roughness: 0.85, side: THREE.DoubleSide });
-      }
-      const { skinIndex, skinWeight, color: colors } = mesh.geometry.attributes;
-      const bones = mesh.skeleton.bones;
-      for (let v = 0; v < skinIndex.count; v++) {
-        let selectedWeight = 0, best = -1, bestWeight = -1;
-        for (let k = 0; k < 4; k++) {
-          const w = skinWeight.getComponent(v, k);
-          const bone = bones[skinIndex.getComponent(v, k)];
-          if (w <= 0 || !bone) continue;
-          if (bone.name === this.selected) selectedWeight += w;
-          if (w > bestWeight) { bestWeight = w; best = index.get(bone.name); }
+      mesh.material = this.mode === 'plain' ? mesh.userData.original : mesh.userData.painted;
+      if (this.mode === 'plain') continue;
+      const { joint, weight, count } = this.weightsOf(mesh);
+      const diff = this.comparison?.diffs.get(mesh);
+      const colors = mesh.geometry.attributes.color;
+      for (let v = 0; v < count; v++) {
+        let selectedWeight = 0, best = -1, bestWeight = 0;
+        for (let k = v * INFLUENCES; k < (v + 1) * INFLUENCES; k++) {
+          if (joint[k] === this.selected) selectedWeight += weight[k];
+          if (weight[k] > bestWeight) { bestWeight = weight[k]; best = joint[k]; }
         }
-        if (this.mode === 'dominant') boneColor(best, color); else heat(selectedWeight, color);
+        if (this.mode === 'dominant') boneColor(best, color);
+        else if (this.mode === 'diff') heat(diff ? diff[v] : 0, color);
+        else heat(selectedWeight, color);
         colors.setXYZ(v, color.r, color.g, color.b);
       }
       colors.needsUpdate = true;
     }
   }
 
-  select(name) { this.selected = name; this.bend(0); this.recolor(); }
+  select(index) {
+    this.selected = index;
+    this.recolor();
+    this.onchange();
+  }
 
   setMode(mode) { this.mode = mode; this.recolor(); }
 
-  bone(name) {
-    for (const mesh of this.meshes) for (const b of mesh.skeleton.bones) if (b.name === name) return b;
-    return null;
+  updateHighlight() {
+    const bone = this.bones[this.selected];
+    this.highlight.visible = Boolean(bone);
+    if (!bone) return;
+    const at = bone.object.getWorldPosition(new THREE.Vector3());
+    this.joint.position.copy(at);
+    this.joint.scale.setScalar(this.highlightSize || 0.02);
+    const points = bone.children.flatMap((c) => [at, this.bones[c].object.getWorldPosition(new THREE.Vector3())]);
+    this.segments.geometry.setFromPoints(points);
   }
 
-  bend(degrees) {
-    if (this.bent) this.bent.rotation.copy(this.bent.userData.rest);
-    this.bent = this.bone(this.selected);
-    if (!this.bent) return;
-    this.bent.rotation.copy(this.bent.userData.rest);
-    this.bent.rotateZ(THREE.MathUtils.degToRad(degrees));
+  /** Where the selected joint is drawn, in CSS pixels of the canvas, or null when behind the camera. */
+  selectedOnScreen() {
+    const bone = this.bones[this.selected];
+    if (!bone) return null;
+    const p = bone.object.getWorldPosition(new THREE.Vector3()).project(this.camera);
+    if (p.z > 1) return null;
+    return { x: ((p.x + 1) / 2) * this.canvas.clientWidth, y: ((1 - p.y) / 2) * this.canvas.clientHeight };
+  }
+
+  // --- posing -------------------------------------------------------------------------------
+
+  stopPose() {
+    if (this.mixer) this.mixer.stopAllAction();
+    for (const b of this.bones) b.object.quaternion.copy(b.rest);
+    this.root?.updateMatrixWorld(true);
+  }
+
+  position(i) { return this.bones[i].object.getWorldPosition(new THREE.Vector3()); }
+
+  /** Where a bone points, in world space: to its children's mean, or (a leaf) along its own +Y as glTF rigs do. */
+  direction(i) {
+    const bone = this.bones[i];
+    if (!bone.children.length) return new THREE.Vector3(0, 1, 0).transformDirection(bone.object.matrixWorld);
+    const mean = new THREE.Vector3();
+    for (const c of bone.children) mean.add(this.position(c));
+    return mean.divideScalar(bone.children.length).sub(this.position(i)).normalize();
+  }
+
+  /** Turns bone `i` by `radians` about a world-space `axis` through its joint, on top of its current pose. */
+  rotateWorld(i, axis, radians) {
+    const object = this.bones[i].object;
+    object.updateWorldMatrix(true, false);
+    const parent = object.parent.getWorldQuaternion(new THREE.Quaternion());
+    const turn = new THREE.Quaternion().setFromAxisAngle(axis, radians);
+    const world = parent.clone().multiply(object.quaternion);
+    object.quaternion.copy(parent.invert().multiply(turn.multiply(world)));
+    object.updateMatrixWorld(true);
+  }
+
+  /** The pose test: the selected bone bent about its joint. `axis`: 'across' turns it within the screen
+   * plane (the bend a viewer sees), 'toward' toward the camera, 'twist' about the bone itself. */
+  bend(degrees, axis = 'across') {
+    this.stopPose();
+    if (this.selected < 0) return;
+    const along = this.direction(this.selected);
+    const view = this.camera.getWorldDirection(new THREE.Vector3());
+    const across = new THREE.Vector3().crossVectors(along, view);
+    if (across.lengthSq() < 1e-8) across.set(1, 0, 0);  // a bone pointing at the camera: any bend is sideways
+    across.normalize();
+    const turn = { across, toward: new THREE.Vector3().crossVectors(along, across).normalize(), twist: along }[axis];
+    this.rotateWorld(this.selected, turn, THREE.MathUtils.degToRad(degrees));
+    this.refreshBounds();
+  }
+
+  refreshBounds() { for (const mesh of this.meshes) mesh.computeBoundingSphere(); }
+
+  /** Limbs found from the hierarchy and the rest directions, not names: the spine climbs from the root
+   * bone with the most descendants toward the highest branch; limbs hanging off it below LEG_ZONE of the
+   * height and pointing down are legs, the others that are not pointing up are arms. Each limb keeps its
+   * long bones (upper and lower). */
+  findLimbs() {
+    const up = new THREE.Vector3(0, 1, 0);  // glTF is +Y up, +Z forward
+    const n = this.bones.length;
+    const pos = this.bones.map((_, i) => this.position(i));
+    const below = (i) => [i, ...this.bones[i].children.flatMap(below)];
+    const roots = this.bones.map((b, i) => i).filter((i) => this.bones[i].parent < 0);
+    if (!n || !roots.length) return { arms: [], legs: [], spine: [], up, forward: new THREE.Vector3(0, 0, 1) };
+    const root = roots.reduce((a, b) => (below(b).length > below(a).length ? b : a));
+    const highest = (i) => Math.max(...below(i).map((j) => pos[j].y));
+    const spine = [root];
+    for (;;) {
+      const kids = this.bones[spine.at(-1)].children;
+      if (!kids.length) break;
+      const next = kids.reduce((a, b) => (highest(b) > highest(a) ? b : a));
+      if (highest(next) <= pos[spine.at(-1)].y) break;
+      spine.push(next);
+    }
+    const low = Math.min(...pos.map((p) => p.y)), high = Math.max(...pos.map((p) => p.y));
+    const chain = (i) => {
+      const out = [i];
+      while (this.bones[out.at(-1)].children.length) {
+        const kids = this.bones[out.at(-1)].children;
+        out.push(kids.reduce((a, b) => (below(b).length > below(a).length ? b : a)));
+      }
+      return out;
+    };
+    const arms = [], legs = [];
+    for (const s of spine) {
+      for (const c of this.bones[s].children) {
+        if (spine.includes(c)) continue;
+        const bones = chain(c);
+        const reach = pos[bones.at(-1)].clone().sub(pos[s]);
+        const length = bones.slice(1).reduce((sum, b, k) => sum + pos[b].distanceTo(pos[bones[k]]), 0);
+        if (reach.lengthSq() === 0 || length === 0) continue;
+        // The upper bone is the first long one; the lower the one after it, which may be a leaf at the
+        // knee (IK rigs put the foot elsewhere), so its own length is not asked for.
+        const upper = bones.findIndex((b, k) => k + 1 < bones.length && pos[b].distanceTo(pos[bones[k + 1]]) >= LIMB_SEGMENT_SHARE * length);
+        if (upper < 0 || upper + 1 >= bones.length) continue;
+        const limb = { upper: bones[upper], lower: bones[upper + 1] };
+        const lowSide = pos[s].y < low + LEG_ZONE * (high - low);
+        const down = -reach.y / reach.length();
+        if (down > STEEP_LEG || (lowSide && down > 0.5)) legs.push(limb);
+        else if (reach.y < 0.7 * reach.length()) arms.push(limb);
+      }
+    }
+    // Forward: a quadruped's head lies ahead of its root; a biped's above it, and glTF faces +Z.
+    const ahead = pos[spine.at(-1)].clone().sub(pos[root]).setY(0);
+    const forward = ahead.length() > 0.25 * (high - low) ? ahead.normalize() : new THREE.Vector3(0, 0, 1);
+    return { arms, legs, spine, up, forward };
+  }
+
+  /** A stock test pose: 'arms-up', 'squat' or 'twist' (forearms turned about themselves, the spine
+   * turned about the vertical), or 'rest'. Returns how many limbs it moved. */
+  pose(name) {
+    this.stopPose();
+    const { arms, legs, spine, up, forward } = this.rig;
+    let moved = 0;
+    if (name === 'arms-up') {
+      for (const arm of arms) {
+        const d = this.direction(arm.upper);
+        const axis = new THREE.Vector3().crossVectors(d, up);
+        if (axis.lengthSq() < 1e-8) continue;
+        this.rotateWorld(arm.upper, axis.normalize(), ARM_RAISE_SHARE * d.angleTo(up));
+        moved++;
+      }
+    } else if (name === 'squat') {
+      for (const leg of legs) {
+        const axis = new THREE.Vector3().crossVectors(this.direction(leg.upper), forward);
+        if (axis.lengthSq() < 1e-8) continue;
+        axis.normalize();
+        this.rotateWorld(leg.upper, axis, SQUAT_THIGH_RAD);
+        this.rotateWorld(leg.lower, axis, -SQUAT_KNEE_RAD);
+        moved++;
+      }
+    } else if (name === 'twist') {
+      for (const arm of arms) { this.rotateWorld(arm.lower, this.direction(arm.lower), TWIST_FOREARM_RAD); moved++; }
+      const turning = spine.slice(1);
+      for (const s of turning) this.rotateWorld(s, up, TWIST_SPINE_RAD / turning.length);
+      moved += turning.length ? 1 : 0;
+    }
+    this.refreshBounds();
+    return moved;
   }
 
   play(name) {
-    this.mixer.stopAllAction();
+    this.stopPose();
     const clip = this.animations.find((a) => (a.name || 'animation') === name);
     if (clip) this.mixer.clipAction(clip).play();
   }
 
-  pick(clientX, clientY) {
+  // --- picking ------------------------------------------------------------------------------
+
+  hit(clientX, clientY) {
     const rect = this.canvas.getBoundingClientRect();
     const pointer = new THREE.Vector2(((clientX - rect.left) / rect.width) * 2 - 1, -((clientY - rect.top) / rect.height) * 2 + 1);
     const ray = new THREE.Raycaster();
     ray.setFromCamera(pointer, this.camera);
-    const hit = ray.intersectObjects(this.meshes, false)[0];
+    return ray.intersectObjects(this.meshes, false)[0] || null;
+  }
+
+  /** The vertex under the cursor (the hit triangle's corner nearest the hit) and its bones, heaviest
+   * first: [{bone, name, weight}], or null off the model. */
+  weightsAt(clientX, clientY) {
+    const hit = this.hit(clientX, clientY);
     if (!hit) return null;
-    const { skinIndex, skinWeight } = hit.object.geometry.attributes;
-    let best = null, bestWeight = -1;
-    for (const v of [hit.face.a, hit.face.b, hit.face.c]) {
-      for (let k = 0; k < 4; k++) {
-        const w = skinWeight.getComponent(v, k);
-        if (w > bestWeight) { bestWeight = w; best = hit.object.skeleton.bones[skinIndex.getComponent(v, k)]; }
-      }
+    const corners = [hit.face.a, hit.face.b, hit.face.c];
+    const b = hit.barycoord;
+    const vertex = b ? corners[[b.x, b.y, b.z].indexOf(Math.max(b.x, b.y, b.z))] : corners[0];
+    const { joint, weight } = this.weightsOf(hit.object);
+    const bones = [];
+    for (let k = vertex * INFLUENCES; k < (vertex + 1) * INFLUENCES; k++) {
+      if (joint[k] >= 0) bones.push({ bone: joint[k], name: this.bones[joint[k]].name, weight: weight[k] });
     }
-    return best ? best.name : null;
+    bones.sort((x, y) => y.weight - x.weight);
+    const diff = this.comparison?.diffs.get(hit.object);
+    return { vertex, bones, difference: diff ? diff[vertex] : null };
+  }
+
+  pick(clientX, clientY) {
+    const at = this.weightsAt(clientX, clientY);
+    return at && at.bones.length ? at.bones[0].bone : -1;
   }
 
   // For tests and screenshots: how many pixels differ from the background, and a checksum.
