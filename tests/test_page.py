@@ -5,6 +5,7 @@ import json
 import os
 import re
 import shutil
+import struct
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -95,17 +96,33 @@ def skin_and_view(page: Page, model: Path) -> None:
     page.locator("#viewer").scroll_into_view_if_needed()
 
 
+RECORD_PROGRESS = """() => {
+    window.progressSeen = [];
+    const text = document.getElementById('progress-text');
+    new MutationObserver(() => window.progressSeen.push(text.textContent)).observe(text, {childList: true});
+}"""
+
+
 def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     shot(page, "empty")
+    skin_it = page.locator("#skin").bounding_box()
+    assert skin_it["y"] + skin_it["height"] <= 800  # above the fold at 1280x800
     page.set_input_files("#mesh-input", str(shared_model(shared_models, "CesiumMan")))
     expect(page.locator("#understood")).to_contain_text("CesiumMan.glb")
     expect(page.locator("#understood")).to_contain_text("Ready")
     expect(page.locator("input[name=resolution]")).to_have_value("128")
+    page.evaluate(RECORD_PROGRESS)
     page.click("#skin")
     expect(page.locator("#progress-box")).to_be_visible()
+    expect(page.locator("#skin")).to_be_disabled()
     shot(page, "progress")
     page.wait_for_function("document.body.dataset.state === 'viewing'", timeout=90_000)
     expect(page.locator("#progress-text")).to_contain_text("succeeded")
+    expect(page.locator("#skin")).to_be_enabled()
+    seen = page.evaluate("window.progressSeen")
+    assert any(re.fullmatch(r"uploading CesiumMan\.glb · \d+%", t) for t in seen), seen
+    assert any(t.startswith("running: ") for t in seen), seen
+    assert not any("failed" in t for t in seen), seen
     page.wait_for_timeout(300)
     first = pixels(page)
     assert first["painted"] > 0.02 * first["total"], first
@@ -259,17 +276,52 @@ def test_camera_frames_and_orbits_pose_test_and_stock_poses(page, shared_models)
     assert pixels(page)["checksum"] == rest
 
 
+def one_triangle_glb() -> bytes:
+    """A GLB holding one triangle and nothing else: no skin, no skeleton."""
+    positions = struct.pack("<9f", 0, 0, 0, 1, 0, 0, 0, 1, 0)
+    gltf = {
+        "asset": {"version": "2.0"},
+        "buffers": [{"byteLength": len(positions)}],
+        "bufferViews": [{"buffer": 0, "byteLength": len(positions)}],
+        "accessors": [
+            {"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 0]}
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}}]}],
+        "nodes": [{"mesh": 0}],
+        "scenes": [{"nodes": [0]}],
+    }
+    text = json.dumps(gltf).encode()
+    text += b" " * (-len(text) % 4)
+    json_chunk = struct.pack("<II", len(text), 0x4E4F534A) + text
+    chunks = json_chunk + struct.pack("<II", len(positions), 0x004E4942) + positions
+    return struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks
+
+
 def test_bad_files_show_the_reason(page, tmp_path):
     notes = tmp_path / "notes.txt"
     notes.write_text("hello")
     page.set_input_files("#mesh-input", str(notes))
-    expect(page.locator("#error")).to_contain_text(".txt files are not supported")
+    expect(page.locator("#error")).to_contain_text("notes.txt is not a file Heatskin reads. Send a mesh (.glb")
     corrupt = tmp_path / "broken.glb"
     corrupt.write_bytes(b"glTF\x02\x00\x00\x00\xff\x00\x00\x00garbage")
     page.set_input_files("#mesh-input", str(corrupt))
     page.click("#skin")
     expect(page.locator("#error")).to_contain_text("truncated")
+    expect(page.locator("#error")).to_contain_text("Export the file again")
+    expect(page.locator("#progress-box")).to_have_class("failed")
+    expect(page.locator("#progress-text")).to_have_text(re.compile("^failed"))
+    expect(page.locator("#progress-text")).not_to_contain_text("%")
+    red = page.evaluate("getComputedStyle(document.querySelector('#progress')).accentColor")
+    assert red == "rgb(255, 92, 108)", red
+    expect(page.locator("#skin")).to_be_enabled()
     shot(page, "error")
+    unskinned = tmp_path / "unskinned.glb"
+    unskinned.write_bytes(one_triangle_glb())
+    page.set_input_files("#mesh-input", str(unskinned))
+    page.click("#skin")
+    expect(page.locator("#error")).to_contain_text("no skeleton")
+    expect(page.locator("#error")).to_contain_text("Drop a skeleton file (.smd .bvh .json) together with the mesh")
+    shot(page, "error-unskinned")
     mesh = tmp_path / "lonely.obj"
     mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     page.set_input_files("#mesh-input", str(mesh))
@@ -282,6 +334,7 @@ def test_a_reload_finds_the_running_job_again(page, shared_models):
     page.fill("input[name=resolution]", "200")
     page.click("#skin")
     expect(page.locator("#progress-text")).to_contain_text("%")
+    expect(page.locator("#recent li").first).to_contain_text("Soldier.glb · running", timeout=60_000)
     page.reload()
     expect(page.locator("#recent li").first).to_contain_text("Soldier.glb")
     expect(page.locator("#progress-box")).to_be_visible()
@@ -300,7 +353,7 @@ def test_cancel_a_running_job(page, shared_models):
     expect(page.locator("#cancel")).to_be_hidden()
 
 
-def test_phone_width_and_labelled_controls(browser, server):
+def test_phone_width_and_labelled_controls(browser, server, shared_models):
     context = browser.new_context(viewport={"width": 390, "height": 844})
     page = context.new_page()
     page.goto(server)
@@ -316,6 +369,12 @@ def test_phone_width_and_labelled_controls(browser, server):
     page.keyboard.press("Tab")
     assert page.evaluate("document.activeElement.id") == "drop"
     page.screenshot(path=str(OUTPUT_DIR / "page-phone.png"), full_page=True)
+    page.set_input_files("#mesh-input", str(shared_model(shared_models, "SimpleSkin")))
+    page.click("#skin")
+    page.wait_for_function("document.body.dataset.state === 'viewing'", timeout=60_000)
+    top = page.evaluate("document.getElementById('viewer-title').getBoundingClientRect().top")
+    assert -2 <= top < 844 / 2, top  # the result scrolled into view
+    page.screenshot(path=str(OUTPUT_DIR / "page-phone-result.png"))
     context.close()
 
 

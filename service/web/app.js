@@ -1,8 +1,6 @@
 // The upload page: files, parameters, progress, preview, downloads. Uses only the public API.
 import { Viewer, heat } from '/static/viewer.js';
 
-const MESH_EXT = ['glb', 'gltf', 'obj', 'ply', 'stl', 'off', 'smd'];
-const SKELETON_EXT = ['bvh', 'smd', 'json'];
 const MAIN_PARAMS = ['resolution', 'sharpness', 'max_influences', 'min_weight', 'exclude_bones'];
 const RECENT_KEY = 'heatskin.recent';
 const API_KEY_KEY = 'heatskin.apiKey';
@@ -37,27 +35,43 @@ $('api-key').addEventListener('change', () => localStorage.setItem(API_KEY_KEY, 
 
 // --- files --------------------------------------------------------------------------------
 
+// What the service reads, from GET /v1/formats: extensions by role, and the mesh kinds with no skeleton.
+async function loadFormats() {
+  const formats = await (await api('/v1/formats')).json();
+  const kindOf = new Map(formats.inputs.flatMap((f) => f.extensions.map((e) => [e.slice(1), f])));
+  state.formats = {
+    ...formats,
+    mesh: (e) => Boolean(kindOf.get(e)?.roles.includes('mesh')),
+    skeleton: (e) => Boolean(kindOf.get(e)?.roles.includes('skeleton')),
+    needsSkeleton: (e) => kindOf.get(e)?.has_skeleton === false,
+  };
+  $('mesh-input').accept = formats.mesh_extensions.join(',');
+  $('skeleton-input').accept = formats.skeleton_extensions.join(',');
+  $('drop-help').textContent = `Meshes: ${formats.mesh_extensions.join(' ')}. Skeletons: ${formats.skeleton_extensions.join(' ')}`;
+}
+
 function understood() {
   const parts = [];
   if (state.mesh) parts.push(`Mesh: ${state.mesh.name} (${size(state.mesh.size)})`);
   if (state.skeleton) parts.push(`Skeleton: ${state.skeleton.name} (${size(state.skeleton.size)})`);
-  const needsSkeleton = state.mesh && ['obj', 'ply', 'stl', 'off'].includes(ext(state.mesh.name)) && !state.skeleton;
+  const needsSkeleton = state.mesh && state.formats.needsSkeleton(ext(state.mesh.name)) && !state.skeleton;
   if (!state.mesh) parts.push('Still needed: a mesh.');
-  else if (needsSkeleton) parts.push(`Still needed: a skeleton (.bvh, .smd or .json) for this .${ext(state.mesh.name)} mesh.`);
+  else if (needsSkeleton) parts.push(`Still needed: a skeleton (${state.formats.skeleton_extensions.join(' ')}) for this .${ext(state.mesh.name)} mesh.`);
   else parts.push('Ready.');
   $('understood').textContent = parts.join(' · ');
-  $('skin').disabled = !state.mesh || needsSkeleton;
+  $('skin').disabled = !state.mesh || needsSkeleton || Boolean(state.running);
 }
 
 function take(files) {
   showError('');
+  const { mesh, skeleton, mesh_extensions: meshes, skeleton_extensions: skeletons } = state.formats;
   for (const file of files) {
     const e = ext(file.name);
-    // An .smd is a mesh unless a non-SMD mesh is already chosen, then it is that mesh's skeleton.
-    const smdSkeleton = e === 'smd' && state.mesh && ext(state.mesh.name) !== 'smd';
-    if (e === 'json' || e === 'bvh' || smdSkeleton) state.skeleton = file;
-    else if (MESH_EXT.includes(e)) state.mesh = file;
-    else showError(`${file.name}: .${e} files are not supported. Meshes: ${MESH_EXT.join(', ')}; skeletons: ${SKELETON_EXT.join(', ')}.`);
+    // A file that is both (.smd) is a mesh unless another kind of mesh is already chosen, then its skeleton.
+    const asSkeleton = skeleton(e) && (!mesh(e) || (state.mesh && ext(state.mesh.name) !== e));
+    if (asSkeleton) state.skeleton = file;
+    else if (mesh(e)) state.mesh = file;
+    else showError(`${file.name} is not a file Heatskin reads. Send a mesh (${meshes.join(' ')}), and for a mesh without bones a skeleton (${skeletons.join(' ')}).`);
   }
   understood();
 }
@@ -152,6 +166,26 @@ function renderRecent() {
   }
 }
 
+// A POST through XMLHttpRequest, the one browser API that reports upload progress.
+function send(path, body, onUpload) {
+  return new Promise((resolve) => {
+    const xhr = new XMLHttpRequest();
+    xhr.open('POST', path);
+    if (apiKey()) xhr.setRequestHeader('X-API-Key', apiKey());
+    xhr.upload.addEventListener('progress', (e) => { if (e.lengthComputable) onUpload(e.loaded / e.total); });
+    xhr.addEventListener('load', () => {
+      let json = null;
+      try { json = JSON.parse(xhr.responseText); } catch { json = null; }
+      resolve({ ok: xhr.status >= 200 && xhr.status < 300, status: xhr.status, json });
+    });
+    xhr.addEventListener('error', () => resolve({ ok: false, status: 0, json: null }));
+    xhr.send(body);
+  });
+}
+
+const sentError = (res) => res.json?.error?.message
+  ?? (res.status ? `the server answered ${res.status}` : 'the upload did not reach the server: check the connection');
+
 async function submit() {
   showError('');
   let params;
@@ -160,14 +194,14 @@ async function submit() {
   body.append('mesh', state.mesh, state.mesh.name);
   if (state.skeleton) body.append('skeleton', state.skeleton, state.skeleton.name);
   body.append('params', JSON.stringify(params));
-  $('skin').disabled = true;
-  const response = await api('/v1/jobs', { method: 'POST', body });
-  $('skin').disabled = false;
-  if (!response.ok) { showError(await apiError(response)); return; }
-  const job = await response.json();
-  state.uploads[job.id] = state.mesh;
-  remember({ id: job.id, name: state.mesh.name, status: job.status });
-  follow(job.id, state.mesh.name);
+  const mesh = state.mesh;
+  setRunning(true);
+  const response = await send('/v1/jobs', body, (fraction) => showUpload(mesh.name, fraction));
+  if (!response.ok) { setRunning(false); showFailure(sentError(response), response.json?.error?.code); return; }
+  const job = response.json;
+  state.uploads[job.id] = mesh;
+  remember({ id: job.id, name: mesh.name, status: job.status });
+  follow(job.id, mesh.name);
 }
 
 function stopFollowing() {
@@ -176,12 +210,58 @@ function stopFollowing() {
   state.source = state.poll = null;
 }
 
+// "Skin it" stays off while a job of this page runs, so a second click cannot send it twice.
+function setRunning(running) {
+  state.running = running;
+  understood();
+}
+
+const STAGES = {
+  load: 'reading the file',
+  voxelize: 'voxelizing the body',
+  filaments: 'placing the bones in the volume',
+  diffuse: 'diffusing heat',
+  weights: 'turning heat into weights',
+  write: 'writing the skinned files',
+};
+
+function showUpload(name, fraction) {
+  $('progress-box').hidden = false;
+  $('progress-box').classList.remove('failed');
+  $('progress').value = fraction;
+  $('progress-text').textContent = `uploading ${name} · ${Math.round(100 * fraction)}%`;
+}
+
+/** What to do about a failure, from its code and message. */
+function hint(code, message) {
+  if (/skeleton|no skin/i.test(message)) {
+    return `Drop a skeleton file (${state.formats.skeleton_extensions.join(' ')}) together with the mesh, or name the skeleton's root node in skeleton root (Advanced).`;
+  }
+  if (code === 'limit_exceeded' || code === 'too_large') return 'Lower the resolution, or split the model, and try again.';
+  if (code === 'unsupported_format') return `Heatskin reads meshes ${state.formats.mesh_extensions.join(' ')} and skeletons ${state.formats.skeleton_extensions.join(' ')}.`;
+  if (code === 'invalid_asset') return 'Export the file again (for glTF: binary .glb from Blender with "Apply modifiers"), then retry.';
+  if (code === 'unauthorized') return 'Enter the API key this service gave you, then Skin it again.';
+  if (code === 'invalid_params') return 'Correct the parameter named in the message.';
+  return 'Try again; if it fails the same way, the message above says what the service found.';
+}
+
+function showFailure(message, code, stage) {
+  $('progress-box').hidden = false;
+  $('progress-box').classList.add('failed');
+  $('progress-text').textContent = STAGES[stage] ? `failed while ${STAGES[stage]}` : 'failed';
+  showError(`${message}. ${hint(code, message)}`.replace('.. ', '. '));
+}
+
 function showProgress(update) {
   $('progress-box').hidden = false;
-  $('progress').value = update.progress || 0;
+  $('progress-box').classList.toggle('failed', update.status === 'failed');
+  const writing = update.status === 'running' && update.stage === 'write';
+  // Writing has no fraction to report: the bar says "busy" rather than sit at 100%.
+  if (writing) $('progress').removeAttribute('value'); else $('progress').value = update.progress || 0;
   const where = update.status === 'queued' && update.queue_position != null ? ` (position ${update.queue_position + 1} in queue)` : '';
-  const stage = update.stage && update.status === 'running' ? `: ${update.stage}` : '';
-  $('progress-text').textContent = `${update.status}${stage}${where} · ${Math.round(100 * (update.progress || 0))}%`;
+  const stage = update.stage && update.status === 'running' ? `: ${STAGES[update.stage] || update.stage}` : '';
+  const amount = writing || update.status === 'failed' || update.status === 'canceled' ? '' : ` · ${Math.round(100 * (update.progress || 0))}%`;
+  $('progress-text').textContent = `${update.status}${stage}${where}${amount}`;
   $('cancel').hidden = TERMINAL.includes(update.status);
 }
 
@@ -189,8 +269,12 @@ async function finished(id, name) {
   stopFollowing();
   const job = await (await api(`/v1/jobs/${id}`)).json();
   showProgress(job);
+  setRunning(false);
   remember({ id, name, status: job.status });
-  if (job.status === 'failed') { showError(job.error ? job.error.message : 'The job failed.'); return; }
+  if (job.status === 'failed') {
+    showFailure(job.error ? job.error.message : 'The job failed', job.error?.code, job.stage);
+    return;
+  }
   if (job.status !== 'succeeded') return;
   showReport(job.report);
   const downloads = $('downloads');
@@ -206,6 +290,9 @@ async function finished(id, name) {
   const result = await api(`/v1/jobs/${id}/result?format=glb`);
   await showResult(await result.arrayBuffer(), state.uploads[id]);
   document.body.dataset.state = 'viewing';
+  // On a narrow screen the preview sits far below the form: bring it up once it is ready.
+  const top = $('viewer-title').getBoundingClientRect().top;
+  if (top < 0 || top > window.innerHeight * 0.5) $('viewer-title').scrollIntoView({ block: 'start' });
 }
 
 // Fetched, not linked: a link could not carry the API key.
@@ -242,9 +329,12 @@ function follow(id, name) {
   state.job = id;
   document.body.dataset.state = 'following';
   $('viewer-empty').hidden = false;
+  setRunning(true);
+  let seen = null;
   const update = (data) => {
     if (state.job !== id) return;
     showProgress(data);
+    if (data.status !== seen) { seen = data.status; remember({ id, name, status: data.status }); }
     if (TERMINAL.includes(data.status)) finished(id, name);
   };
   const poll = () => api(`/v1/jobs/${id}`).then((r) => (r.ok ? r.json() : Promise.reject(r))).then(update)
@@ -511,7 +601,7 @@ $('viewer').addEventListener('pointermove', (e) => {
 });
 $('viewer').addEventListener('pointerleave', () => showUnderCursor(null));
 
-await buildParams();
+await Promise.all([buildParams(), loadFormats()]);
 understood();
 renderRecent();
 const unfinished = recent().find((j) => !TERMINAL.includes(j.status));
