@@ -7,13 +7,15 @@ RUN npm ci --no-audit --no-fund --ignore-scripts
 FROM python:3.11-slim
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
     HEATSKIN_DATA_DIR=/data \
-    HEATSKIN_WEB_VENDOR_DIR=/app/node_modules/three
+    HEATSKIN_WEB_VENDOR_DIR=/app/node_modules/three \
+    HEATSKIN_DOCS_VENDOR_DIR=/app/node_modules/swagger-ui-dist
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY worker ./worker
 COPY service ./service
 COPY heatskin ./heatskin
 COPY --from=web /web/node_modules/three ./node_modules/three
+COPY --from=web /web/node_modules/swagger-ui-dist ./node_modules/swagger-ui-dist
 RUN pip install --no-cache-dir . \
     && useradd --create-home --uid 10001 heatskin \
     && mkdir -p /data && chown heatskin /data

@@ -65,6 +65,8 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
         version="0.1.0",
         lifespan=lifespan,
         description="Automatic skin weights by volumetric heat diffusion.",
+        docs_url=None,  # served by routes/page.py from local Swagger UI files; ReDoc would need a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.redis = redis or queue.connect(settings)
@@ -78,6 +80,10 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
         log.warning(
             "three.js not found at %s: the page's 3D preview will not load (run npm install)", settings.web_vendor_dir
         )
+    if settings.docs_vendor_dir.is_dir():
+        app.mount("/vendor/swagger-ui", StaticFiles(directory=settings.docs_vendor_dir), name="swagger-ui")
+    else:
+        log.warning("Swagger UI not found at %s: /docs will not render (run npm install)", settings.docs_vendor_dir)
 
     @app.exception_handler(HeatskinError)
     async def heatskin_error(request: Request, exc: HeatskinError) -> JSONResponse:

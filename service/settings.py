@@ -30,6 +30,10 @@ class Settings(BaseSettings, Limits):
     web_vendor_dir: Path = Field(
         PROJECT_ROOT / "node_modules" / "three", description="three.js from npm, served to the page (no CDN)."
     )
+    docs_vendor_dir: Path = Field(
+        PROJECT_ROOT / "node_modules" / "swagger-ui-dist",
+        description="Swagger UI from npm, served to /docs (no CDN).",
+    )
     cleanup_interval_s: float = Field(10, gt=0, description="How often expired results and dead jobs are swept.")
     redis_socket_timeout_s: float = Field(
         2.0, gt=0, le=60, description="The API's longest wait for one Redis reply; then it answers 503."

@@ -394,3 +394,24 @@ def test_a_service_that_requires_a_key_works_once_the_key_is_given(browser, shar
         validator(Path(download.value.path()).read_bytes())
         page.reload()
         expect(page.locator("#api-key")).to_have_value(API_KEY)
+
+
+def test_docs_render_with_no_network(browser, server):
+    context = browser.new_context(viewport={"width": 1280, "height": 800})
+    page = context.new_page()
+    outside = []
+
+    def local_only(route):
+        if route.request.url.startswith(server):
+            route.continue_()
+        else:
+            outside.append(route.request.url)
+            route.abort()
+
+    page.route("**/*", local_only)
+    page.goto(f"{server}/docs")
+    expect(page.locator(".swagger-ui .opblock-summary-path", has_text="/v1/jobs").first).to_be_visible()
+    expect(page.locator(".swagger-ui .title")).to_contain_text("Heatskin")
+    page.screenshot(path=str(OUTPUT_DIR / "page-docs.png"))
+    context.close()
+    assert outside == []
