@@ -103,6 +103,15 @@ RECORD_PROGRESS = """() => {
 }"""
 
 
+RECORD_FORM_PARTS = """() => {
+    const send = XMLHttpRequest.prototype.send;
+    XMLHttpRequest.prototype.send = function (body) {
+        window.sentParts = [...body.entries()].map(([k, v]) => [k, v instanceof File ? v.name : String(v)]);
+        return send.call(this, body);
+    };
+}"""
+
+
 def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     shot(page, "empty")
     skin_it = page.locator("#skin").bounding_box()
@@ -329,6 +338,55 @@ def test_bad_files_show_the_reason(page, tmp_path):
     expect(page.locator("#skin")).to_be_disabled()
 
 
+def split_glb(glb: Path, folder: Path, bin_uri: str) -> Path:
+    """The GLB as a .gltf in `folder` whose buffer is the file `bin_uri` beside it; returns the .gltf."""
+    data = glb.read_bytes()
+    json_length = struct.unpack_from("<I", data, 12)[0]
+    document = json.loads(data[20 : 20 + json_length])
+    binary = data[20 + json_length + 8 :]
+    document["buffers"][0]["uri"] = bin_uri
+    (folder / bin_uri).parent.mkdir(parents=True, exist_ok=True)
+    (folder / bin_uri).write_bytes(binary)
+    gltf = folder / f"{glb.stem}.gltf"
+    gltf.write_text(json.dumps(document))
+    return gltf
+
+
+def test_several_files_one_row_each_and_a_gltf_with_its_files_is_one_model(page, shared_models, tmp_path):
+    meshes = [shared_model(shared_models, name) for name in ("SimpleSkin", "RiggedSimple")]
+    page.set_input_files("#mesh-input", [str(m) for m in meshes])
+    expect(page.locator("#understood")).to_contain_text("Ready: 2 models, one job each.")
+    page.click("#skin")
+    expect(page.locator("#runs li")).to_have_count(2)
+    # this service takes batches only with a key, so the page sends a job per model
+    expect(page.locator("#runs-note")).to_contain_text("one job per model")
+    page.wait_for_function(
+        "[...document.querySelectorAll('#runs li')].every(li => li.dataset.status === 'succeeded')", timeout=60_000
+    )
+    page.wait_for_function("document.body.dataset.state === 'viewing'", timeout=60_000)
+    page.get_by_role("button", name="Open RiggedSimple.glb").click()
+    expect(bone_name(page, "Bone.001")).to_have_count(1, timeout=30_000)
+    shot(page, "several-files")
+
+    folder = tmp_path / "cesium"
+    gltf = split_glb(shared_model(shared_models, "CesiumMan"), folder, "buffers/CesiumMan data.bin")
+    page.set_input_files("#mesh-input", str(gltf))
+    expect(page.locator("#understood")).to_contain_text("Still needed: buffers/CesiumMan data.bin")
+    expect(page.locator("#skin")).to_be_disabled()
+    page.set_input_files("#folder-input", str(folder))
+    expect(page.locator("#understood")).to_contain_text("Mesh: CesiumMan.gltf with buffers/CesiumMan data.bin")
+    expect(page.locator("#understood")).to_contain_text("Ready.")
+    page.evaluate(RECORD_FORM_PARTS)
+    page.click("#skin")
+    expect(page.locator("#progress-box")).to_be_visible()
+    parts = page.evaluate("window.sentParts")
+    assert [p for p in parts if p[0] != "params"] == [
+        ["mesh", "CesiumMan.gltf"],
+        ["resources", "buffers/CesiumMan data.bin"],
+    ], parts
+    shot(page, "gltf-with-files")
+
+
 def test_a_reload_finds_the_running_job_again(page, shared_models):
     page.set_input_files("#mesh-input", str(shared_model(shared_models, "Soldier")))
     page.fill("input[name=resolution]", "200")
@@ -394,6 +452,17 @@ def test_a_service_that_requires_a_key_works_once_the_key_is_given(browser, shar
         validator(Path(download.value.path()).read_bytes())
         page.reload()
         expect(page.locator("#api-key")).to_have_value(API_KEY)
+        models = [shared_model(shared_models, name) for name in ("SimpleSkin", "RiggedSimple", "CesiumMan")]
+        page.set_input_files("#mesh-input", [str(m) for m in models])
+        page.fill("input[name=resolution]", "64")
+        page.click("#skin")
+        expect(page.locator("#runs-note")).to_contain_text("Sent as batch")
+        expect(page.locator("#runs li")).to_have_count(3)
+        page.wait_for_function(
+            "[...document.querySelectorAll('#runs li')].every(li => li.dataset.status === 'succeeded')",
+            timeout=90_000,
+        )
+        shot(page, "batch")
 
 
 def test_docs_render_with_no_network(browser, server):

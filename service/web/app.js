@@ -8,7 +8,8 @@ const TERMINAL = ['succeeded', 'failed', 'canceled'];
 
 const $ = (id) => document.getElementById(id);
 // uploads: job id -> the mesh file sent, kept for comparing against its own weights
-const state = { mesh: null, skeleton: null, schema: null, job: null, source: null, poll: null, uploads: {} };
+// paths: a dropped folder's files -> their path in it
+const state = { models: [], skeletons: [], unknown: [], paths: new WeakMap(), schema: null, job: null, source: null, poll: null, uploads: {} };
 const viewer = new Viewer($('viewer'));
 window.heatskin = { viewer, state };
 
@@ -50,40 +51,113 @@ async function loadFormats() {
   $('drop-help').textContent = `Meshes: ${formats.mesh_extensions.join(' ')}. Skeletons: ${formats.skeleton_extensions.join(' ')}`;
 }
 
-function understood() {
-  const parts = [];
-  if (state.mesh) parts.push(`Mesh: ${state.mesh.name} (${size(state.mesh.size)})`);
-  if (state.skeleton) parts.push(`Skeleton: ${state.skeleton.name} (${size(state.skeleton.size)})`);
-  const needsSkeleton = state.mesh && state.formats.needsSkeleton(ext(state.mesh.name)) && !state.skeleton;
-  if (!state.mesh) parts.push('Still needed: a mesh.');
-  else if (needsSkeleton) parts.push(`Still needed: a skeleton (${state.formats.skeleton_extensions.join(' ')}) for this .${ext(state.mesh.name)} mesh.`);
-  else parts.push('Ready.');
-  $('understood').textContent = parts.join(' · ');
-  $('skin').disabled = !state.mesh || needsSkeleton || Boolean(state.running);
+// The chosen files as models: each mesh with the files its .gltf references (sent as `resources`
+// parts named by the URI), the skeletons (paired with a mesh by file stem, or the only one with
+// every mesh), and what could not be placed.
+const stem = (name) => name.replace(/^.*\//, '').replace(/\.[^.]+$/, '');
+const pathOf = (file) => state.paths.get(file) || file.webkitRelativePath || file.name;
+
+function skeletonFor(mesh) {
+  const { skeletons } = state;
+  return skeletons.find((s) => stem(s.name) === stem(mesh.name)) || (skeletons.length === 1 ? skeletons[0] : null);
 }
 
-function take(files) {
-  showError('');
-  const { mesh, skeleton, mesh_extensions: meshes, skeleton_extensions: skeletons } = state.formats;
-  for (const file of files) {
-    const e = ext(file.name);
-    // A file that is both (.smd) is a mesh unless another kind of mesh is already chosen, then its skeleton.
-    const asSkeleton = skeleton(e) && (!mesh(e) || (state.mesh && ext(state.mesh.name) !== e));
-    if (asSkeleton) state.skeleton = file;
-    else if (mesh(e)) state.mesh = file;
-    else showError(`${file.name} is not a file Heatskin reads. Send a mesh (${meshes.join(' ')}), and for a mesh without bones a skeleton (${skeletons.join(' ')}).`);
+function understood() {
+  const parts = [];
+  const { models, skeletons, unknown } = state;
+  for (const model of models) {
+    const extra = model.resources.length ? ` with ${model.resources.map((r) => r.uri).join(', ')}` : '';
+    const skeleton = skeletonFor(model.mesh);
+    parts.push(`Mesh: ${model.mesh.name}${extra} (${size(model.size)})${skeleton && models.length > 1 ? ` + ${skeleton.name}` : ''}`);
   }
+  if (models.length <= 1) for (const skeleton of skeletons) parts.push(`Skeleton: ${skeleton.name} (${size(skeleton.size)})`);
+  const needs = [];
+  for (const model of models) {
+    if (state.formats.needsSkeleton(ext(model.mesh.name)) && !skeletonFor(model.mesh)) {
+      needs.push(`a skeleton (${state.formats.skeleton_extensions.join(' ')}) for ${models.length > 1 ? model.mesh.name : `this .${ext(model.mesh.name)} mesh`}`);
+    }
+    for (const uri of model.missing) needs.push(`${uri}, which ${model.mesh.name} refers to (drop them together, or their folder)`);
+  }
+  if (!models.length) parts.push('Still needed: a mesh.');
+  else if (needs.length) parts.push(`Still needed: ${needs.join('; ')}.`);
+  else parts.push(models.length > 1 ? `Ready: ${models.length} models, one job each.` : 'Ready.');
+  $('understood').textContent = parts.join(' · ');
+  $('skin').disabled = !models.length || needs.length > 0 || Boolean(state.running);
+  showError(unknown.length ? `${unknown.join(', ')} ${unknown.length > 1 ? 'are not files' : 'is not a file'} Heatskin reads. `
+    + `Send a mesh (${state.formats.mesh_extensions.join(' ')}), and for a mesh without bones a skeleton (${state.formats.skeleton_extensions.join(' ')}).` : '');
+}
+
+/** The URIs a .gltf refers to outside itself (buffers and images, not data: URIs). */
+async function referencedUris(file) {
+  try {
+    const json = JSON.parse(await file.text());
+    return [...(json.buffers || []), ...(json.images || [])].map((x) => x.uri).filter((u) => typeof u === 'string' && !u.startsWith('data:'));
+  } catch {
+    return [];  // not JSON: the service says what is wrong with it
+  }
+}
+
+async function take(files, replace = true) {
+  const { mesh, skeleton } = state.formats;
+  const list = [...files];
+  if (replace) Object.assign(state, { models: [], skeletons: [], unknown: [] });
+  const meshesInDrop = list.filter((f) => mesh(ext(f.name)) && !skeleton(ext(f.name)));
+  const loose = [];
+  for (const file of list) {
+    const e = ext(file.name);
+    // A file that is both (.smd) is a mesh unless another kind of mesh comes with it, then its skeleton.
+    const asSkeleton = skeleton(e) && (!mesh(e) || meshesInDrop.length > 0 || state.models.length > 0);
+    if (asSkeleton) state.skeletons.push(file);
+    else if (mesh(e)) state.models.push({ mesh: file, resources: [], missing: [], size: file.size });
+    else loose.push(file);
+  }
+  for (const model of state.models.filter((m) => ext(m.mesh.name) === 'gltf')) {
+    const folder = pathOf(model.mesh).replace(/[^/]*$/, '');
+    for (const uri of await referencedUris(model.mesh)) {
+      const wanted = decodeURIComponent(uri);
+      const file = loose.find((f) => pathOf(f) === folder + wanted) || loose.find((f) => f.name === wanted.replace(/^.*\//, ''));
+      if (file) { model.resources.push({ uri, file }); model.size += file.size; loose.splice(loose.indexOf(file), 1); } else model.missing.push(uri);
+    }
+  }
+  state.unknown.push(...loose.map((f) => f.name));
   understood();
+}
+
+// A dropped folder arrives as entries: walk them, keeping each file's path for the .gltf's relative URIs.
+async function dropped(items) {
+  const files = [];
+  const walk = async (entry) => {
+    if (entry.isFile) {
+      const file = await new Promise((resolve, reject) => entry.file(resolve, reject));
+      state.paths.set(file, entry.fullPath.replace(/^\//, ''));
+      files.push(file);
+    } else if (entry.isDirectory) {
+      const reader = entry.createReader();
+      for (;;) {
+        const batch = await new Promise((resolve, reject) => reader.readEntries(resolve, reject));
+        if (!batch.length) break;
+        for (const child of batch) await walk(child);
+      }
+    }
+  };
+  for (const entry of [...items].map((i) => i.webkitGetAsEntry?.()).filter(Boolean)) await walk(entry);
+  return files;
 }
 
 const drop = $('drop');
 drop.addEventListener('dragover', (e) => { e.preventDefault(); drop.classList.add('over'); });
 drop.addEventListener('dragleave', () => drop.classList.remove('over'));
-drop.addEventListener('drop', (e) => { e.preventDefault(); drop.classList.remove('over'); take(e.dataTransfer.files); });
+drop.addEventListener('drop', async (e) => {
+  e.preventDefault();
+  drop.classList.remove('over');
+  const walked = e.dataTransfer.items ? await dropped(e.dataTransfer.items) : [];
+  take(walked.length ? walked : e.dataTransfer.files);
+});
 drop.addEventListener('click', () => $('mesh-input').click());
 drop.addEventListener('keydown', (e) => { if (e.key === 'Enter' || e.key === ' ') { e.preventDefault(); $('mesh-input').click(); } });
 $('mesh-input').addEventListener('change', (e) => take(e.target.files));
-$('skeleton-input').addEventListener('change', (e) => { if (e.target.files[0]) { state.skeleton = e.target.files[0]; understood(); } });
+$('folder-input').addEventListener('change', (e) => take(e.target.files));
+$('skeleton-input').addEventListener('change', (e) => { state.skeletons = [...e.target.files]; understood(); });
 
 // --- parameters, from the service's own schema --------------------------------------------
 
@@ -186,22 +260,118 @@ function send(path, body, onUpload) {
 const sentError = (res) => res.json?.error?.message
   ?? (res.status ? `the server answered ${res.status}` : 'the upload did not reach the server: check the connection');
 
+function jobForm(model, params) {
+  const body = new FormData();
+  body.append('mesh', model.mesh, model.mesh.name);
+  const skeleton = skeletonFor(model.mesh);
+  if (skeleton) body.append('skeleton', skeleton, skeleton.name);
+  for (const { uri, file } of model.resources) body.append('resources', file, uri);
+  body.append('params', JSON.stringify(params));
+  return body;
+}
+
+// One row per model of a several-file run: its upload, then its job's own progress.
+function addRow(name) {
+  const li = document.createElement('li');
+  const label = document.createElement('span');
+  label.className = 'run-name';
+  label.textContent = name;
+  const bar = document.createElement('progress');
+  bar.max = 1;
+  bar.value = 0;
+  bar.setAttribute('aria-label', `Progress of ${name}`);
+  const text = document.createElement('span');
+  text.className = 'status';
+  li.append(label, bar, text);
+  $('runs').append(li);
+  return { li, bar, text, name };
+}
+
+function rowUpdate(row, job) {
+  row.li.dataset.status = job.status;
+  row.bar.value = job.status === 'succeeded' ? 1 : job.progress || 0;
+  row.li.classList.toggle('failed', job.status === 'failed');
+  const stage = job.status === 'running' && job.stage ? `: ${STAGES[job.stage] || job.stage}` : '';
+  const failure = job.error?.message ?? 'the job failed';
+  row.text.textContent = job.status === 'failed' ? `failed: ${failure}. ${hint(job.error?.code, failure)}` : `${job.status}${stage}`;
+  if (job.status === 'succeeded' && !row.li.querySelector('button')) {
+    const open = document.createElement('button');
+    open.className = 'secondary';
+    open.textContent = 'Open';
+    open.setAttribute('aria-label', `Open ${row.name}`);
+    open.addEventListener('click', () => follow(job.id, row.name));
+    row.li.append(open);
+  }
+}
+
+function watchRow(row, id) {
+  const timer = setInterval(async () => {
+    const response = await api(`/v1/jobs/${id}`);
+    if (!response.ok) { clearInterval(timer); return; }
+    const job = await response.json();
+    rowUpdate(row, job);
+    if (TERMINAL.includes(job.status)) { clearInterval(timer); remember({ id, name: row.name, status: job.status }); }
+  }, 1000);
+}
+
+/** Several models: one batch when the service takes it (batches need an API key), else a job each.
+ * Returns [{model, job id or null, error}] in the models' order. */
+async function submitMany(models, params, rows) {
+  const uploading = (fraction) => rows.forEach((r) => { r.bar.value = fraction; r.text.textContent = `uploading · ${Math.round(100 * fraction)}%`; });
+  if (!models.some((m) => m.resources.length)) {
+    const body = new FormData();
+    for (const model of models) body.append('mesh', model.mesh, model.mesh.name);
+    for (const skeleton of state.skeletons) body.append('skeleton', skeleton, skeleton.name);
+    body.append('params', JSON.stringify(params));
+    const response = await send('/v1/batches', body, uploading);
+    if (response.ok) {
+      $('runs-note').textContent = `Sent as batch ${response.json.id}.`;
+      return models.map((m) => {
+        const entry = response.json.jobs.find((j) => j.input === m.mesh.name);
+        return { model: m, id: entry?.job_id ?? null, error: entry ? entry.error?.message : 'the batch skipped this file' };
+      });
+    }
+    if (response.status !== 401) return models.map((m) => ({ model: m, id: null, error: sentError(response) }));
+    $('runs-note').textContent = 'Batches need an API key on this service: sent as one job per model.';
+  } else {
+    $('runs-note').textContent = 'A .gltf with its files goes as its own job: sent as one job per model.';
+  }
+  const out = [];
+  for (const [k, model] of models.entries()) {
+    const response = await send('/v1/jobs', jobForm(model, params), (f) => { rows[k].bar.value = f; rows[k].text.textContent = `uploading · ${Math.round(100 * f)}%`; });
+    out.push({ model, id: response.ok ? response.json.id : null, error: response.ok ? null : sentError(response) });
+  }
+  return out;
+}
+
 async function submit() {
   showError('');
   let params;
   try { params = readParams(); } catch (e) { showError(`Advanced parameters: ${e.message}`); return; }
-  const body = new FormData();
-  body.append('mesh', state.mesh, state.mesh.name);
-  if (state.skeleton) body.append('skeleton', state.skeleton, state.skeleton.name);
-  body.append('params', JSON.stringify(params));
-  const mesh = state.mesh;
+  const models = [...state.models];
   setRunning(true);
-  const response = await send('/v1/jobs', body, (fraction) => showUpload(mesh.name, fraction));
+  $('runs').replaceChildren();
+  $('runs-box').hidden = models.length < 2;
+  if (models.length > 1) {
+    const rows = models.map((m) => addRow(m.mesh.name));
+    const sent = await submitMany(models, params, rows);
+    sent.forEach(({ model, id, error }, k) => {
+      if (!id) { rowUpdate(rows[k], { status: 'failed', error: { message: error } }); return; }
+      state.uploads[id] = model.mesh;
+      remember({ id, name: model.mesh.name, status: 'queued' });
+      watchRow(rows[k], id);
+    });
+    const first = sent.find((x) => x.id);
+    if (first) follow(first.id, first.model.mesh.name); else setRunning(false);
+    return;
+  }
+  const [model] = models;
+  const response = await send('/v1/jobs', jobForm(model, params), (fraction) => showUpload(model.mesh.name, fraction));
   if (!response.ok) { setRunning(false); showFailure(sentError(response), response.json?.error?.code); return; }
   const job = response.json;
-  state.uploads[job.id] = mesh;
-  remember({ id: job.id, name: mesh.name, status: job.status });
-  follow(job.id, mesh.name);
+  state.uploads[job.id] = model.mesh;
+  remember({ id: job.id, name: model.mesh.name, status: job.status });
+  follow(job.id, model.mesh.name);
 }
 
 function stopFollowing() {
@@ -234,7 +404,7 @@ function showUpload(name, fraction) {
 
 /** What to do about a failure, from its code and message. */
 function hint(code, message) {
-  if (/skeleton|no skin/i.test(message)) {
+  if (/\bno skeleton\b|\bno skin\b/i.test(message)) {
     return `Drop a skeleton file (${state.formats.skeleton_extensions.join(' ')}) together with the mesh, or name the skeleton's root node in skeleton root (Advanced).`;
   }
   if (code === 'limit_exceeded' || code === 'too_large') return 'Lower the resolution, or split the model, and try again.';
