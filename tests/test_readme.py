@@ -15,7 +15,9 @@ def test_parameter_table_matches_skinparams():
         value = getattr(defaults, name)
         if value in (None, [], {}):
             continue
-        if isinstance(value, str):
+        if isinstance(value, bool):
+            assert shown == f"`{str(value).lower()}`", name
+        elif isinstance(value, str):
             assert shown == f"`{value}`", name
         else:
             assert float(shown) == float(value), name

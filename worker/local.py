@@ -9,9 +9,11 @@ from typing import Any
 from worker import formats, pipeline
 from worker.asset import Asset
 from worker.errors import UnsupportedFormat
+from worker.formats import volume
 from worker.limits import Limits
 from worker.params import SkinParams
 from worker.pipeline import Progress
+from worker.registry import VOLUME
 
 SMD_CAP_WARNING = "influences capped at 3 in the SMD: studiomdl takes at most 3 links per vertex"
 
@@ -64,11 +66,16 @@ def skin_files(
         if name not in formats.OUTPUT_FORMATS:
             raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {name!r}")
         formats.check_output(asset, name)
-    result = pipeline.skin(asset, params, progress, limits)
+    result = pipeline.skin(asset, params, progress, limits, keep_volume=params.debug_volume)
     if progress is not None:
         progress("write", 1.0)  # the stage a client sees while large outputs are written
     written = time.perf_counter()
     files = {name: formats.write(asset, result.weights, name) for name in wanted}
+    if result.volume is not None:
+        v = result.volume
+        files[VOLUME.name] = volume.encode(
+            v.solid, v.seeds, v.index, v.fields, v.grid.origin, v.grid.voxel_size, list(asset.skeleton.names)
+        )
     report = result.report
     if "smd" in files and params.max_influences > formats.smd.MAX_LINKS:
         # A note on that format, and a warning only when it is the one asked for: a job writes an

@@ -68,6 +68,11 @@ class SkinParams(BaseModel):
         le=1e-1,
         description="Relative residual at which the heat solve stops.",
     )
+    debug_volume: bool = Field(
+        False,
+        description="Also keep the voxel body, the bone filaments and every bone's heat as the job's 'volume' "
+        "output (a compact binary the page draws), to see why a vertex got its weight.",
+    )
 
 
 def joint_matches(pattern: str, name: str) -> bool:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from worker import diffuse, filaments, voxelize, weights
 from worker.asset import Asset, PartWeights, Skeleton
@@ -43,11 +44,15 @@ class Volume:
     grid : voxelize.Grid
     solid : (X, Y, Z) bool
     seeds : (X, Y, Z) int32, the bone of each filament voxel, -1 elsewhere
+    index : (X, Y, Z) int32, the row of each solid voxel in `fields`, -1 outside
+    fields : (N, J) csr float64, every bone's heat at every solid voxel
     """
 
     grid: voxelize.Grid
     solid: np.ndarray
     seeds: np.ndarray
+    index: np.ndarray
+    fields: sp.csr_matrix
 
 
 @dataclass
@@ -267,4 +272,4 @@ def skin(
     report["vertices"] = len(vertices)
     report["triangles"] = len(faces)
     report["joints"] = len(skeleton)
-    return SkinResult(results, report, Volume(grid, solid, seeds) if keep_volume else None)
+    return SkinResult(results, report, Volume(grid, solid, seeds, index, fields) if keep_volume else None)

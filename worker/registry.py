@@ -50,6 +50,11 @@ OUTPUTS = (
     OutputFormat("smd", "Valve SMD reference, skinned", ".smd", "text/plain"),
 )
 OUTPUT_NAMES = tuple(f.name for f in OUTPUTS)
+VOLUME = OutputFormat(
+    "volume", "the voxel body, filaments and heat (with debug_volume)", ".volume", "application/octet-stream"
+)
+"""Not a skinned file: written beside them only when a job asks for debug_volume."""
+DOWNLOAD_NAMES = (*OUTPUT_NAMES, VOLUME.name)
 
 
 def kinds_for(role: Role) -> tuple[str, ...]:
@@ -71,7 +76,7 @@ def input_format(kind: str) -> InputFormat:
 
 
 def output_format(name: str) -> OutputFormat:
-    return next(f for f in OUTPUTS if f.name == name)
+    return next(f for f in (*OUTPUTS, VOLUME) if f.name == name)
 
 
 def output_named_by(suffix: str) -> str | None:

@@ -177,7 +177,7 @@ def result(
     store: StoreDep,
     settings: SettingsDep,
     owner: OwnerDep,
-    format: Annotated[str | None, Query(pattern=f"^({'|'.join(registry.OUTPUT_NAMES)})$")] = None,
+    format: Annotated[str | None, Query(pattern=f"^({'|'.join(registry.DOWNLOAD_NAMES)})$")] = None,
 ) -> Response:
     record = _record(redis, job_id, owner)
     view = queue.view(redis, record)
