@@ -306,6 +306,30 @@ def one_triangle_glb() -> bytes:
     return struct.pack("<III", 0x46546C67, 2, 12 + len(chunks)) + chunks
 
 
+def test_the_methods_picture_from_the_debug_volume(page, shared_models):
+    page.set_input_files("#mesh-input", str(shared_model(shared_models, "KnightCharacter")))
+    page.click("#advanced summary")
+    page.check("input[name=debug_volume]")
+    page.click("#skin")
+    page.wait_for_function("document.body.dataset.state === 'viewing'", timeout=90_000)
+    page.locator("#viewer").scroll_into_view_if_needed()
+    expect(page.locator("#view-mode option[value=method]")).to_be_enabled()
+    expect(page.locator("#view-mode option[value=method]")).to_contain_text("36,846 voxels")
+    expect(page.get_by_role("button", name="Download the debug volume")).to_be_visible()
+    bone_name(page, "LowerArm.L").click()
+    weights = pixels(page)["checksum"]
+    page.select_option("#view-mode", "method")
+    expect(page.locator("#legend")).to_contain_text("heat, in a slice through its joint")
+    arm = pixels(page)
+    assert arm["checksum"] != weights and arm["painted"] > 0.05 * arm["total"], arm
+    viewer_shot(page, "method-lower-arm")
+    bone_name(page, "Torso").click()
+    assert pixels(page)["checksum"] != arm["checksum"]
+    viewer_shot(page, "method-torso")
+    page.select_option("#view-mode", "bone")
+    assert page.evaluate("window.heatskin.viewer.meshes.every(m => m.visible)")
+
+
 def test_bad_files_show_the_reason(page, tmp_path):
     notes = tmp_path / "notes.txt"
     notes.write_text("hello")

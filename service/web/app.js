@@ -166,7 +166,11 @@ function field(name, spec) {
   label.textContent = name.replaceAll('_', ' ');
   let input;
   const type = spec.type || (spec.anyOf || []).map((t) => t.type).find((t) => t !== 'null');
-  if (type === 'integer' || type === 'number') {
+  if (type === 'boolean') {
+    input = document.createElement('input');
+    input.type = 'checkbox';
+    input.checked = Boolean(spec.default);
+  } else if (type === 'integer' || type === 'number') {
     input = document.createElement('input');
     input.type = 'number';
     input.step = type === 'integer' ? '1' : 'any';
@@ -178,7 +182,7 @@ function field(name, spec) {
   input.name = name;
   input.dataset.kind = type;
   const value = spec.default;
-  input.value = Array.isArray(value) ? value.join(', ') : value && typeof value === 'object' ? JSON.stringify(value) : value ?? '';
+  if (type !== 'boolean') input.value = Array.isArray(value) ? value.join(', ') : value && typeof value === 'object' ? JSON.stringify(value) : value ?? '';
   if (type === 'object') input.placeholder = '{"Head": 4}';
   if (type === 'array') input.placeholder = 'bone names, comma separated';
   label.append(input);
@@ -203,9 +207,10 @@ function readParams() {
     const raw = input.value.trim();
     const spec = state.schema.properties[input.name];
     const kind = input.dataset.kind;
-    if (raw === '') continue;
+    if (raw === '' && kind !== 'boolean') continue;
     let value = raw;
-    if (kind === 'integer' || kind === 'number') value = Number(raw);
+    if (kind === 'boolean') value = input.checked;
+    else if (kind === 'integer' || kind === 'number') value = Number(raw);
     else if (kind === 'array') value = raw.split(',').map((s) => s.trim()).filter(Boolean);
     else if (kind === 'object') value = JSON.parse(raw);
     if (JSON.stringify(value) !== JSON.stringify(spec.default)) params[input.name] = value;
@@ -452,13 +457,15 @@ async function finished(id, name) {
   for (const fmt of job.formats) {
     const button = document.createElement('button');
     button.type = 'button';
-    button.append(`Download ${fmt.toUpperCase()}`);
+    button.append(fmt === 'volume' ? 'Download the debug volume' : `Download ${fmt.toUpperCase()}`);
+    if (fmt === 'volume') button.className = 'secondary';
     button.addEventListener('click', () => download(id, name, fmt));
     downloads.append(button);
   }
   if (!job.formats.includes('glb')) { $('viewer-empty').textContent = 'This format has no 3D preview; download the result.'; return; }
   const result = await api(`/v1/jobs/${id}/result?format=glb`);
   await showResult(await result.arrayBuffer(), state.uploads[id]);
+  await showVolume(job.formats.includes('volume') ? id : null);
   document.body.dataset.state = 'viewing';
   // On a narrow screen the preview sits far below the form: bring it up once it is ready.
   const top = $('viewer-title').getBoundingClientRect().top;
@@ -651,6 +658,7 @@ $('bones').addEventListener('keydown', (e) => {
 
 const LEGENDS = {
   bone: ['Weight of the selected bone', '0', '1'],
+  method: ["Selected bone's heat, in a slice through its joint; its filament in orange", 'cold', 'hot'],
   diff: ["Difference from the file's weights", 'same', 'all different'],
 };
 
@@ -717,6 +725,19 @@ async function compare(file) {
   $('agreement').textContent = `Agreement with the weights ${file.name} came with: ${percent(result.agreement)} `
     + `(1 − half the weight moved, mean over ${result.vertices.toLocaleString()} vertices); `
     + `${percent(result.close)} of vertices within 0.2.`;
+}
+
+// The method's picture needs the job's debug volume, written only when debug_volume was asked for.
+async function showVolume(id) {
+  const option = $('view-mode').querySelector('option[value=method]');
+  option.disabled = true;
+  option.textContent = 'The method: voxels, filament, heat (tick debug volume, Advanced)';
+  if (!id) return;
+  const response = await api(`/v1/jobs/${id}/result?format=volume`);
+  if (!response.ok) return;
+  const loaded = viewer.loadVolume(await response.arrayBuffer());
+  option.disabled = false;
+  option.textContent = `The method: voxels, filament, heat (${loaded.solid.toLocaleString()} voxels)`;
 }
 
 async function showResult(buffer, upload) {

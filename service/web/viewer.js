@@ -21,6 +21,10 @@ const SQUAT_THIGH_RAD = THREE.MathUtils.degToRad(80);
 const SQUAT_KNEE_RAD = THREE.MathUtils.degToRad(100);
 const TWIST_FOREARM_RAD = THREE.MathUtils.degToRad(90);
 const TWIST_SPINE_RAD = THREE.MathUtils.degToRad(45);
+const VOLUME_MAGIC = 'HSVOL\u0000\u0001\u0000';  // worker/formats/volume.py
+const HEAT_LEVELS = 255;  // a stored heat byte is heat * 255
+const SLICE_HALF_VOXELS = 1;  // the heat slice is 3 voxels thick, centred on the selected joint
+const BODY_POINT_SHARE = 0.35;  // the body's points are this fraction of a voxel, the slice's a whole one
 
 /** The heat colour of a weight in 0..1: blue, green, yellow, red. The legend is drawn with it too. */
 export function heat(w, color = new THREE.Color()) {
@@ -136,6 +140,7 @@ export class Viewer {
     this.skins = skins;
     this.meshes = meshes;
     this.comparison = null;
+    this.dropVolume();
     const index = new Map(bones.map((b, i) => [b.object, i]));
     for (const bone of bones) {
       let up = bone.object.parent;
@@ -144,6 +149,8 @@ export class Viewer {
       bone.children = [];
       bone.weight = 0;
       bone.rest = bone.object.quaternion.clone();
+      bone.restPosition = bone.object.position.clone();
+      bone.restScale = bone.object.scale.clone();
     }
     bones.forEach((b, i) => { if (b.parent >= 0) bones[b.parent].children.push(i); });
     for (const { joint, weight } of skins.values()) {
@@ -262,6 +269,19 @@ export class Viewer {
 
   recolor() {
     const color = new THREE.Color();
+    const method = this.mode === 'method' && this.volume;
+    for (const mesh of this.meshes) mesh.visible = !method;
+    if (this.volume) this.volume.group.visible = Boolean(method);
+    if (method) {
+      // The engine voxelized the mesh as bound (its bind pose), which a file's rest pose may not be.
+      this.stopPose();
+      for (const mesh of this.meshes) mesh.skeleton.pose();
+      this.root.updateMatrixWorld(true);
+      this.bindPosed = true;
+      this.drawVolume();
+      return;
+    }
+    if (this.bindPosed) this.stopPose();
     for (const mesh of this.meshes) {
       mesh.material = this.mode === 'plain' ? mesh.userData.original : mesh.userData.painted;
       if (this.mode === 'plain') continue;
@@ -311,11 +331,121 @@ export class Viewer {
     return { x: ((p.x + 1) / 2) * this.canvas.clientWidth, y: ((1 - p.y) / 2) * this.canvas.clientHeight };
   }
 
+  // --- the method's picture: the debug volume -------------------------------------------
+
+  /** Reads a job's debug volume (layout in worker/formats/volume.py), checking every count against the
+   * bytes it has before making a view of them. Returns {solid}. */
+  loadVolume(buffer) {
+    this.dropVolume();
+    const bytes = new Uint8Array(buffer);
+    if (bytes.length < 12 || new TextDecoder().decode(bytes.subarray(0, 8)) !== VOLUME_MAGIC) throw new Error('not a Heatskin volume');
+    const length = new DataView(buffer).getUint32(8, true);
+    const header = JSON.parse(new TextDecoder().decode(bytes.subarray(12, 12 + length)));
+    const [X, Y, Z] = header.shape;
+    let at = 12 + length;
+    const take = (Type, count) => {
+      const size = count * Type.BYTES_PER_ELEMENT;
+      if (at % 4 || at + size > buffer.byteLength) throw new Error('the volume is truncated');
+      const view = new Type(buffer, at, count);
+      at += size + (-size % 4 + 4) % 4;
+      return view;
+    };
+    const mask = take(Uint8Array, Math.ceil((X * Y * Z) / 8));
+    const seeds = take(Int16Array, header.solid);
+    const indptr = take(Uint32Array, header.solid + 1);
+    const bone = take(Uint16Array, header.entries);
+    const levels = take(Uint8Array, header.entries);
+    // Voxel coordinates of the solid cells, in the C order the file lists them.
+    const cells = new Int32Array(header.solid * 3);
+    let n = 0;
+    for (let c = 0; c < X * Y * Z && n < header.solid; c++) {
+      if (!(mask[c >> 3] & (0x80 >> (c & 7)))) continue;
+      cells[3 * n] = Math.floor(c / (Y * Z));
+      cells[3 * n + 1] = Math.floor(c / Z) % Y;
+      cells[3 * n + 2] = c % Z;
+      n++;
+    }
+    if (n !== header.solid) throw new Error('the volume\'s mask and counts disagree');
+    const byName = new Map(this.bones.map((b, i) => [b.name, i]));
+    // The volume is in the engine's model space, the skinned meshes' own: at rest it sits where
+    // their geometry does, under the first mesh's world matrix.
+    const group = new THREE.Group();
+    group.visible = false;
+    group.matrixAutoUpdate = false;
+    if (this.meshes[0]) group.matrix.copy(this.meshes[0].matrixWorld);
+    this.scene.add(group);
+    this.volume = { header, seeds, indptr, bone, levels, cells, group, ours: header.bones.map((name) => byName.get(name) ?? -1) };
+    if (this.mode === 'method') this.recolor();
+    return { solid: header.solid };
+  }
+
+  dropVolume() {
+    if (!this.volume) return;
+    this.scene.remove(this.volume.group);
+    this.volume.group.traverse((o) => { if (o.geometry) o.geometry.dispose(); });
+    this.volume = null;
+  }
+
+  /** The body as faint points, the selected bone's heat in a slice through its joint, its filament. */
+  drawVolume() {
+    const { header, seeds, indptr, bone, levels, cells, group, ours } = this.volume;
+    group.traverse((o) => { if (o.geometry) o.geometry.dispose(); });
+    group.clear();
+    const fileBone = ours.indexOf(this.selected);
+    const size = header.voxel_size;
+    const at = (i, target) => target.set(
+      header.origin[0] + (cells[3 * i] + 0.5) * size,
+      header.origin[1] + (cells[3 * i + 1] + 0.5) * size,
+      header.origin[2] + (cells[3 * i + 2] + 0.5) * size,
+    );
+    // The slice faces the camera: across the model axis nearest the view direction, through the joint.
+    const toModel = group.matrix.clone().invert();
+    const joint = this.bones[this.selected]?.object.getWorldPosition(new THREE.Vector3()).applyMatrix4(toModel);
+    const view = this.camera.getWorldDirection(new THREE.Vector3()).transformDirection(toModel).toArray().map(Math.abs);
+    const axis = view.indexOf(Math.max(...view));
+    const sliceAt = joint ? Math.floor((joint.getComponent(axis) - header.origin[axis]) / size) : -1;
+    const body = [], slice = [], sliceColors = [], filament = [];
+    const p = new THREE.Vector3();
+    const color = new THREE.Color();
+    for (let i = 0; i < header.solid; i++) {
+      at(i, p);
+      if (fileBone >= 0 && seeds[i] === fileBone) filament.push(p.x, p.y, p.z);
+      let h = 0;
+      if (Math.abs(cells[3 * i + axis] - sliceAt) <= SLICE_HALF_VOXELS) {
+        for (let e = indptr[i]; e < indptr[i + 1]; e++) if (bone[e] === fileBone) h = levels[e] / HEAT_LEVELS;
+      }
+      if (h > 0) {  // a voxel this bone's heat never reached stays with the grey body
+        heat(h, color);
+        slice.push(p.x, p.y, p.z);
+        sliceColors.push(color.r, color.g, color.b);
+      } else {
+        body.push(p.x, p.y, p.z);
+      }
+    }
+    const points = (positions, material, colors) => {
+      const geometry = new THREE.BufferGeometry();
+      geometry.setAttribute('position', new THREE.Float32BufferAttribute(positions, 3));
+      if (colors) geometry.setAttribute('color', new THREE.Float32BufferAttribute(colors, 3));
+      group.add(new THREE.Points(geometry, material));
+    };
+    points(body, new THREE.PointsMaterial({ color: 0x56606c, size: size * BODY_POINT_SHARE, transparent: true, opacity: 0.5 }));
+    points(slice, new THREE.PointsMaterial({ size: size * 1.2, vertexColors: true }), sliceColors);
+    const glow = new THREE.PointsMaterial({ color: HIGHLIGHT, size: size * 2, depthTest: false, transparent: true });
+    points(filament, glow);
+    group.children.at(-1).renderOrder = 11;
+    return { body: body.length / 3, slice: slice.length / 3, filament: filament.length / 3 };
+  }
+
   // --- posing -------------------------------------------------------------------------------
 
   stopPose() {
     if (this.mixer) this.mixer.stopAllAction();
-    for (const b of this.bones) b.object.quaternion.copy(b.rest);
+    for (const b of this.bones) {
+      b.object.quaternion.copy(b.rest);
+      b.object.position.copy(b.restPosition);
+      b.object.scale.copy(b.restScale);
+    }
+    this.bindPosed = false;
     this.root?.updateMatrixWorld(true);
   }
 
