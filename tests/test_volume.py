@@ -64,5 +64,6 @@ def test_a_job_writes_the_volume_only_when_asked(shared_models):
     plain = skin_files((path.name, path.read_bytes()), PARAMS, "glb")
     asked = skin_files((path.name, path.read_bytes()), PARAMS.model_copy(update={"debug_volume": True}), "glb")
     assert list(plain.files) == ["glb"] and list(asked.files) == ["glb", "volume"]
+    assert "volume" not in plain.formats and asked.formats == (*plain.formats, "volume")
     assert asked.fmt == "glb" and asked.files["glb"] == plain.files["glb"]
     assert decode(asked.files["volume"])["header"]["solid"] == asked.report["solid_voxels"]
