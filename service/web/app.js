@@ -735,7 +735,8 @@ async function showVolume(id) {
   if (!id) return;
   const response = await api(`/v1/jobs/${id}/result?format=volume`);
   if (!response.ok) return;
-  const loaded = viewer.loadVolume(await response.arrayBuffer());
+  let loaded;
+  try { loaded = viewer.loadVolume(await response.arrayBuffer()); } catch (e) { option.textContent = `The method: the volume could not be read (${e.message})`; return; }
   option.disabled = false;
   option.textContent = `The method: voxels, filament, heat (${loaded.solid.toLocaleString()} voxels)`;
 }

@@ -543,8 +543,8 @@ export class Viewer {
     return { arms, legs, spine, up, forward };
   }
 
-  /** A stock test pose: 'arms-up', 'squat' or 'twist' (forearms turned about themselves, the spine
-   * turned about the vertical), or 'rest'. Returns how many limbs it moved. */
+  /** A stock test pose: 'arms-up', 'squat' or 'twist' (forearms and spine turned about themselves),
+   * or 'rest'. Returns how many limbs it moved. */
   pose(name) {
     this.stopPose();
     const { arms, legs, spine, up, forward } = this.rig;
@@ -569,7 +569,8 @@ export class Viewer {
     } else if (name === 'twist') {
       for (const arm of arms) { this.rotateWorld(arm.lower, this.direction(arm.lower), TWIST_FOREARM_RAD); moved++; }
       const turning = spine.slice(1);
-      for (const s of turning) this.rotateWorld(s, up, TWIST_SPINE_RAD / turning.length);
+      // About each spine bone's own direction: the vertical for a biped, along the body for a quadruped.
+      for (const s of turning) this.rotateWorld(s, this.direction(s), TWIST_SPINE_RAD / turning.length);
       moved += turning.length ? 1 : 0;
     }
     this.refreshBounds();
