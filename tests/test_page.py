@@ -240,7 +240,9 @@ def test_judge_the_weights_legend_cursor_views_and_agreement(page, shared_models
     viewer_shot(page, "weights-under-cursor")
     before = pixels(page)["checksum"]
     page.select_option("#view-mode", "dominant")
-    expect(page.locator("#legend")).to_be_hidden()
+    expect(page.locator("#legend")).to_contain_text("Dominant bone, one colour each")
+    heaviest = page.evaluate("window.heatskin.viewer.selectedName")
+    expect(page.locator("#legend .chip").first).to_have_text(heaviest)
     dominant = pixels(page)["checksum"]
     assert dominant != before
     viewer_shot(page, "dominant-bone")

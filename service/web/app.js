@@ -1,5 +1,5 @@
 // The upload page: files, parameters, progress, preview, downloads. Uses only the public API.
-import { Viewer, heat } from '/static/viewer.js';
+import { Viewer, boneColor, heat } from '/static/viewer.js';
 
 const MAIN_PARAMS = ['resolution', 'sharpness', 'max_influences', 'min_weight', 'exclude_bones'];
 const RECENT_KEY = 'heatskin.recent';
@@ -662,12 +662,25 @@ const LEGENDS = {
   diff: ["Difference from the file's weights", 'same', 'all different'],
 };
 
+const LEGEND_BONES = 6;  // the dominant view's legend names the heaviest bones and the selected one
+
 function renderLegend() {
   const mode = viewer.mode;
-  const legend = LEGENDS[mode];
+  const dominant = mode === 'dominant';
+  const legend = dominant ? ['Dominant bone, one colour each', '', ''] : LEGENDS[mode];
   $('legend').hidden = !legend || !viewer.bones.length;
   if (!legend) return;
   [$('legend-title').textContent, $('legend-low').textContent, $('legend-high').textContent] = legend;
+  $('legend-ramp').hidden = dominant;
+  const shown = viewer.bones.map((b, i) => i).sort((a, b) => viewer.bones[b].weight - viewer.bones[a].weight).slice(0, LEGEND_BONES);
+  if (viewer.selected >= 0 && !shown.includes(viewer.selected)) shown.push(viewer.selected);
+  $('legend-bones').replaceChildren(...(dominant ? shown : []).map((i) => {
+    const chip = document.createElement('span');
+    chip.className = 'chip';
+    chip.style.setProperty('--swatch', `#${boneColor(i).getHexString()}`);
+    chip.textContent = viewer.bones[i].name;
+    return chip;
+  }));
   const stops = Array.from({ length: 11 }, (_, k) => `#${heat(k / 10).getHexString()} ${k * 10}%`);
   $('legend-ramp').style.background = `linear-gradient(to right, ${stops.join(', ')})`;
 }
