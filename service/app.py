@@ -20,7 +20,7 @@ from service.limits import BodySizeLimit
 from service.routes import batches, health, jobs, page
 from service.settings import Settings
 from worker.errors import HeatskinError, first_error
-from worker.storage import LocalStore
+from worker.storage import StoreUnavailable, open_store
 
 log = logging.getLogger("heatskin")
 
@@ -68,7 +68,7 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.redis = redis or queue.connect(settings)
-    app.state.store = LocalStore(settings.data_dir / "blobs")
+    app.state.store = open_store(settings.store_url)
     for router in (jobs.router, batches.router, health.router, page.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=page.WEB_DIR), name="static")
@@ -82,6 +82,16 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
     @app.exception_handler(HeatskinError)
     async def heatskin_error(request: Request, exc: HeatskinError) -> JSONResponse:
         return heatskin_error_response(exc)
+
+    @app.exception_handler(StoreUnavailable)
+    async def store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
+        log.warning("blob store unavailable: %s", exc.message)
+        return error_response(
+            http_status(exc),
+            exc.code,
+            "the file store is unavailable for a moment; retry shortly",
+            {"Retry-After": str(settings.redis_retry_after_s)},
+        )
 
     @app.exception_handler(RedisError)
     async def redis_unavailable(request: Request, exc: RedisError) -> JSONResponse:

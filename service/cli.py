@@ -137,8 +137,8 @@ def cmd_worker(args: argparse.Namespace) -> int:
     from service.settings import Settings
     from worker import jobs
 
-    jobs.preload()
     settings = Settings()
+    jobs.preload(settings.store_url)
     redis = queue.connect(settings, retries=queue.WORKER_REDIS_RETRIES)
     worker = SupervisedWorker(
         queue.queues(redis),

@@ -2,6 +2,7 @@
 the engine's HeatskinError they map to JSON in one handler (`service.app`)."""
 
 from worker.errors import HeatskinError, InvalidAsset, LimitExceeded, UnsupportedFormat
+from worker.storage import StoreUnavailable
 
 
 class NotFound(HeatskinError):
@@ -57,6 +58,7 @@ HTTP_STATUS = {
     BadRequest.code: 400,
     Unprocessable.code: 422,
     RateLimited.code: 429,
+    StoreUnavailable.code: 503,
 }
 """Each error code's HTTP status; a code not listed is a 400."""
 

@@ -6,6 +6,7 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from worker.limits import Limits
+from worker.storage import S3_SCHEME, parse_s3_url
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,6 +22,9 @@ class Settings(BaseSettings, Limits):
 
     redis_url: str | None = Field(None, description="Redis to use; none starts a private one (embedded mode).")
     data_dir: Path = Field(Path("heatskin-data"), description="Uploads, results and the embedded Redis live here.")
+    storage_url: str | None = Field(
+        None, description="Where uploads and results live: s3://bucket/prefix or a folder; none: DATA_DIR/blobs."
+    )
     max_upload_mb: int = Field(64, ge=1, le=2048, description="Largest request body accepted, in MiB.")
     result_ttl_hours: float = Field(24, gt=0, le=24 * 90, description="How long results are kept.")
     require_api_key: bool = Field(False, description="Single jobs need an X-API-Key too (batches always do).")
@@ -56,6 +60,13 @@ class Settings(BaseSettings, Limits):
             raise ValueError("HEATSKIN_DATA_DIR is empty: name a folder, or unset it for ./heatskin-data")
         return value
 
+    @field_validator("storage_url")
+    @classmethod
+    def _storage_url(cls, value: str | None) -> str | None:
+        if value is not None and value.startswith(S3_SCHEME):
+            parse_s3_url(value)
+        return value or None
+
     @field_validator("api_key_hashes")
     @classmethod
     def _hex_digests(cls, value: list[str]) -> list[str]:
@@ -68,6 +79,11 @@ class Settings(BaseSettings, Limits):
     def limits(self) -> Limits:
         """The caps one job may reach, as the engine checks them."""
         return Limits(**self.model_dump(include=set(Limits.model_fields)))
+
+    @property
+    def store_url(self) -> str:
+        """The blob store's URL or folder, as open_store takes it (and each job receives it)."""
+        return self.storage_url or str(self.data_dir / "blobs")
 
     @property
     def max_upload_bytes(self) -> int:

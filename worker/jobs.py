@@ -10,7 +10,6 @@ exception, so RQ does not retry what cannot succeed.
 import contextlib
 import logging
 import resource
-from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict
@@ -22,7 +21,7 @@ from worker.limits import Limits
 from worker.local import pack_weights, skin_files
 from worker.params import SkinParams
 from worker.report import Report
-from worker.storage import LocalStore, result_key, upload_key, weights_key
+from worker.storage import open_store, result_key, upload_key, weights_key
 
 ADDRESS_SPACE_FACTOR = 1.5
 """Address space a job may reserve per MiB of its memory limit: the estimate is no exact science."""
@@ -64,12 +63,15 @@ class JobOutcome(BaseModel):
     """Every format the result can be downloaded in; the first is stored, the others written on demand."""
 
 
-def preload() -> None:
+def preload(store_url: str) -> None:
     """Import everything a job uses, in the worker before RQ forks a work horse for each job: the
     horse inherits the modules and pays no imports (numpy, scipy, pyamg and trimesh take about
     0.5 s to import, more than the solve of a small character). The engine itself is imported
-    with this module; trimesh only when a plain mesh arrives."""
+    with this module; trimesh only when a plain mesh arrives. Opening the store once does the
+    same for an S3 store's boto3 (1.2 s before the first request)."""
     import trimesh  # noqa: F401
+
+    open_store(store_url)
 
 
 def _cap_address_space(limits: Limits) -> None:
@@ -87,7 +89,7 @@ def _cap_address_space(limits: Limits) -> None:
 
 def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
     """Skin the job's uploads and store the result; a bad asset is an outcome with its error."""
-    store = LocalStore(Path(payload.store))
+    store = open_store(payload.store)
     try:
         _cap_address_space(payload.limits)
         progress("load", 0.0)

@@ -1,21 +1,51 @@
-"""Blob store for uploads and results: a local directory, behind an interface that object
-storage can also implement. The layout (shared with the worker):
+"""Blob store for uploads and results: a local directory or an S3 bucket, behind one interface.
+The layout (shared by the API and the workers):
 
     uploads/{job_id}/{input name}     the files as uploaded ("mesh", "skeleton")
     results/{job_id}/result.{fmt}     the skinned asset: its own format, then each other one once downloaded
     results/{job_id}/weights.npz      the weights, from which the other formats are written
+
+`open_store(url)` builds the store a URL names: ``s3://bucket/prefix`` (worker/s3store.py), or a
+directory. The API and each job call it with the same URL, so nothing else has to agree.
 """
 
+import os
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import BinaryIO, Protocol
+
+from worker.errors import HeatskinError
+
+CHUNK_BYTES = 1 << 20
+"""Bytes read per chunk of a streamed blob: big enough to keep a socket busy, small enough to not matter."""
+S3_SCHEME = "s3://"
+
+
+class BlobMissing(LookupError):
+    """No blob under this key (never written, or removed by the cleanup)."""
+
+
+class StoreUnavailable(HeatskinError):
+    """The object store did not answer, or refused the request (credentials, bucket, network)."""
+
+    code = "storage_unavailable"
+
+
+@dataclass(frozen=True)
+class Blob:
+    """An open blob: its length in bytes and its content, read as it is iterated."""
+
+    size: int
+    chunks: Iterator[bytes]
 
 
 class BlobStore(Protocol):
     def put(self, key: str, data: bytes) -> None: ...
     def get(self, key: str) -> bytes: ...
+    def open_read(self, key: str) -> Blob: ...
     def exists(self, key: str) -> bool: ...
     def copy_prefix(self, source: str, target: str) -> None: ...
     def remove_older_than(self, prefix: str, age_s: float, keep: Callable[[str], bool] | None = None) -> list[str]: ...
@@ -31,6 +61,32 @@ def result_key(job_id: str, fmt: str) -> str:
 
 def weights_key(job_id: str) -> str:
     return f"results/{job_id}/weights.npz"
+
+
+def read_chunks(stream: BinaryIO) -> Iterator[bytes]:
+    """The content of `stream` in CHUNK_BYTES pieces; the stream is closed when they end or are abandoned."""
+    with stream:
+        while chunk := stream.read(CHUNK_BYTES):
+            yield chunk
+
+
+def parse_s3_url(url: str) -> tuple[str, str]:
+    """(bucket, key prefix without slashes at either end) of ``s3://bucket/prefix``."""
+    bucket, _, prefix = url.removeprefix(S3_SCHEME).partition("/")
+    if not bucket:
+        raise ValueError(f"an S3 storage URL names a bucket: s3://bucket/prefix, got {url!r}")
+    return bucket, prefix.strip("/")
+
+
+def open_store(url_or_dir: str | Path) -> BlobStore:
+    """The store `url_or_dir` names: ``s3://bucket/prefix`` (endpoint and credentials from the
+    usual AWS variables: AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, ...), else a local directory."""
+    if isinstance(url_or_dir, str) and url_or_dir.startswith(S3_SCHEME):
+        # imported here: boto3 takes 0.3 s to import, which a service on a local disk need not pay
+        from worker.s3store import S3Store
+
+        return S3Store(*parse_s3_url(url_or_dir))
+    return LocalStore(Path(url_or_dir))
 
 
 class LocalStore:
@@ -53,7 +109,17 @@ class LocalStore:
         partial.replace(path)
 
     def get(self, key: str) -> bytes:
-        return self._path(key).read_bytes()
+        try:
+            return self._path(key).read_bytes()
+        except FileNotFoundError as exc:
+            raise BlobMissing(key) from exc
+
+    def open_read(self, key: str) -> Blob:
+        try:
+            stream = self._path(key).open("rb")
+        except FileNotFoundError as exc:
+            raise BlobMissing(key) from exc
+        return Blob(os.fstat(stream.fileno()).st_size, read_chunks(stream))
 
     def exists(self, key: str) -> bool:
         return self._path(key).is_file()

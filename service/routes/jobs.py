@@ -1,6 +1,7 @@
 """/v1/jobs: submit, look up, follow, download, cancel."""
 
 import asyncio
+import contextlib
 import time
 from pathlib import PurePath
 from typing import Annotated
@@ -22,7 +23,7 @@ from service.submit import create_job, describe, idempotent, parse_params
 from worker import registry
 from worker.local import unpack_weights, write_later
 from worker.params import SkinParams
-from worker.storage import BlobStore, result_key, upload_key, weights_key
+from worker.storage import Blob, BlobMissing, BlobStore, result_key, upload_key, weights_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
@@ -196,19 +197,23 @@ def result(
     if time.time() > finished + settings.result_ttl_s or not store.exists(weights_key(job_id)):
         raise Gone("the result has expired and was removed; submit the file again")
     stem = PurePath(record.inputs["mesh"]).stem
-    return Response(
-        _result_file(store, settings, record, fmt),
+    blob = _result_file(store, settings, record, fmt)
+    return StreamingResponse(
+        blob.chunks,
         media_type=registry.output_format(fmt).media_type,
-        headers={"Content-Disposition": content_disposition(f"{stem}.skinned.{fmt}")},
+        headers={
+            "Content-Disposition": content_disposition(f"{stem}.skinned.{fmt}"),
+            "Content-Length": str(blob.size),
+        },
     )
 
 
-def _result_file(store: BlobStore, settings: Settings, record: JobRecord, fmt: str) -> bytes:
-    """The result in `fmt`: the stored one, or written now from the uploads and the job's weights
-    (and stored, so the next download reads it)."""
+def _result_file(store: BlobStore, settings: Settings, record: JobRecord, fmt: str) -> Blob:
+    """The result in `fmt`: the stored one, streamed, or written now from the uploads and the job's
+    weights (and stored, so the next download reads it)."""
     key = result_key(record.id, fmt)
-    if store.exists(key):
-        return store.get(key)
+    with contextlib.suppress(BlobMissing):
+        return store.open_read(key)
     if not all(store.exists(upload_key(record.id, role)) for role in record.inputs):
         raise Gone("the result has expired and was removed; submit the file again")
     uploads = {role: (name, store.get(upload_key(record.id, role))) for role, name in record.inputs.items()}
@@ -217,7 +222,7 @@ def _result_file(store: BlobStore, settings: Settings, record: JobRecord, fmt: s
         uploads["mesh"], record.params, weights, fmt, skeleton=uploads.get("skeleton"), limits=settings.limits
     )
     store.put(key, data)
-    return data
+    return Blob(len(data), iter((data,)))
 
 
 @router.delete("/{job_id}", response_model=queue.JobView, summary="Cancel a queued or running job")
