@@ -214,10 +214,11 @@ def stop(processes: list[subprocess.Popen]) -> None:
 
 
 def worker_env(settings: "Settings") -> dict[str, str]:
-    """The environment of worker processes: this service's Redis and data dir."""
+    """The environment of worker processes: this service's Redis, data dir and blob store."""
     return dict(os.environ) | {
         "HEATSKIN_REDIS_URL": settings.redis_url or "",
         "HEATSKIN_DATA_DIR": str(settings.data_dir),
+        "HEATSKIN_STORAGE_URL": settings.store_url,
     }
 
 
