@@ -10,6 +10,7 @@ import yaml
 
 from service.cli import build_parser
 from service.settings import Settings
+from worker.storage import parse_s3_url
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,6 +31,24 @@ def test_compose_services_use_real_commands_and_settings():
         assert services[name]["environment"]["HEATSKIN_REDIS_URL"].startswith("redis://redis:")
         assert "heatskin-data:/data" in services[name]["volumes"]
     assert services["worker"]["deploy"]["replicas"] >= 2
+
+
+def test_compose_s3_profile_shares_only_redis_and_a_bucket():
+    services = yaml.safe_load((ROOT / "docker-compose.yml").read_text())["services"]
+    profiled = {name for name, service in services.items() if "s3" in service.get("profiles", [])}
+    assert profiled == {"minio", "bucket", "api-s3", "worker-s3"}
+    known = {f"HEATSKIN_{name.upper()}" for name in Settings.model_fields}
+    aws = {"AWS_ENDPOINT_URL", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY", "AWS_DEFAULT_REGION"}
+    for name in ("api-s3", "worker-s3"):
+        service = services[name]
+        _command_parses(service["command"])
+        environment = service["environment"]
+        assert set(environment) <= known | aws and aws <= set(environment)
+        bucket, _ = parse_s3_url(Settings(storage_url=environment["HEATSKIN_STORAGE_URL"]).store_url)
+        assert environment["AWS_ENDPOINT_URL"].startswith("http://minio:") and "volumes" not in service
+        assert f"store/{bucket}" in services["bucket"]["command"][0]
+        assert {"redis", "bucket"} <= set(service["depends_on"])
+    assert services["worker-s3"]["deploy"]["replicas"] >= 2
 
 
 def test_dockerfile_runs_as_non_root_with_a_healthcheck():

@@ -68,7 +68,7 @@ def preload(store_url: str) -> None:
     horse inherits the modules and pays no imports (numpy, scipy, pyamg and trimesh take about
     0.5 s to import, more than the solve of a small character). The engine itself is imported
     with this module; trimesh only when a plain mesh arrives. Opening the store once does the
-    same for an S3 store's boto3 (1.2 s before the first request)."""
+    same for an S3 store's boto3 (about 1 s to import and load the S3 model)."""
     import trimesh  # noqa: F401
 
     open_store(store_url)
