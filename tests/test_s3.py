@@ -2,6 +2,8 @@
 service scaled out on it: an API and two workers in separate processes that share nothing but
 Redis and the bucket."""
 
+import io
+import json
 import os
 import signal
 import socket
@@ -9,6 +11,7 @@ import subprocess
 import sys
 import time
 import uuid
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -25,6 +28,7 @@ from service import embedded
 from service.app import create_app
 from service.cleanup import sweep_expired
 from service.queue import JSONSerializer
+from service.routes.batches import _zip_chunks
 from service.settings import Settings
 from tests.conftest import shared_model
 from worker.storage import CHUNK_BYTES, BlobMissing, BlobStore, LocalStore, StoreUnavailable, open_store
@@ -258,3 +262,18 @@ def test_an_api_and_two_workers_share_only_redis_and_the_bucket(tmp_path, bucket
         for process in processes:
             process.wait(timeout=30)
         embedded.stop([redis_process])
+
+
+def test_a_batch_zip_streams_each_result_and_lists_one_swept_meanwhile(store):
+    data = os.urandom(3 * CHUNK_BYTES)
+    store.put("results/kept/result.glb", data)
+    jobs = [
+        {"input": name, "job_id": name, "status": "succeeded", "error": None, "formats": ["glb"]}
+        for name in ("kept", "swept")
+    ]
+    pieces = list(_zip_chunks(jobs, ["kept.skinned.glb", "swept.skinned.glb"], store))
+    assert max(map(len, pieces)) < len(data) / 2, "the zip goes out in pieces, not whole"
+    with zipfile.ZipFile(io.BytesIO(b"".join(pieces))) as bundle:
+        assert bundle.read("kept.skinned.glb") == data and "swept.skinned.glb" not in bundle.namelist()
+        manifest = json.loads(bundle.read("manifest.json"))
+    assert [entry["output"] for entry in manifest] == ["kept.skinned.glb", None]

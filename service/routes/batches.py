@@ -1,16 +1,17 @@
 """/v1/batches: many assets with shared parameters, for studios (an API key is required)."""
 
 import asyncio
-import io
+import contextlib
 import json
 import time
 import uuid
 import zipfile
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import PurePath
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, StreamingResponse
 from redis import Redis
 from starlette.datastructures import UploadFile
 
@@ -26,7 +27,7 @@ from worker import formats, registry
 from worker.errors import HeatskinError
 from worker.jobs import JobError
 from worker.params import SkinParams
-from worker.storage import BlobStore, result_key
+from worker.storage import BlobMissing, BlobStore, result_key
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 
@@ -175,27 +176,61 @@ def _output_names(jobs: list[dict], store: BlobStore) -> list[str | None]:
     return [next(distinct) if has_result else None for has_result in present]
 
 
-@router.get("/{batch_id}/result", summary="A zip of every succeeded result plus manifest.json")
-def batch_result(batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep, owner: OwnerDep) -> Response:
-    jobs = _statuses(redis, _batch(redis, batch_id, owner))
-    buffer = io.BytesIO()
-    manifest = []
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as bundle:
-        for job, output in zip(jobs, _output_names(jobs, store), strict=True):
+class _ZipSink:
+    """Collects what zipfile writes, to hand it on in pieces. A zip written to a stream that
+    cannot seek carries each entry's sizes after its data, so it goes out as it is made."""
+
+    def __init__(self) -> None:
+        self._parts: list[bytes] = []
+
+    def write(self, data: bytes) -> int:
+        self._parts.append(bytes(data))
+        return len(data)
+
+    def flush(self) -> None:
+        """Nothing to flush: the parts wait for take()."""
+
+    def take(self) -> bytes:
+        data = b"".join(self._parts)
+        self._parts.clear()
+        return data
+
+
+def _zip_chunks(jobs: list[dict], outputs: list[str | None], store: BlobStore) -> Iterator[bytes]:
+    """The result zip, made as it is sent: each result copied chunk by chunk, then manifest.json.
+    A result removed since it was listed (the TTL sweep) becomes a manifest entry without output."""
+    sink, manifest = _ZipSink(), []
+    with zipfile.ZipFile(sink, "w", zipfile.ZIP_DEFLATED) as bundle:
+        for job, output in zip(jobs, outputs, strict=True):
+            blob = None
             if output is not None:
-                bundle.writestr(output, store.get(result_key(job["job_id"], job["formats"][0])))
+                with contextlib.suppress(BlobMissing):
+                    blob = store.open_read(result_key(job["job_id"], job["formats"][0]))
+            if blob is not None and output is not None:
+                with bundle.open(output, "w", force_zip64=blob.size > zipfile.ZIP64_LIMIT) as entry:
+                    for chunk in blob.chunks:
+                        entry.write(chunk)
+                        yield sink.take()
             manifest.append(
                 {
                     "input": job["input"],
                     "job_id": job["job_id"],
                     "status": job["status"],
                     "error": job["error"],
-                    "output": output,
+                    "output": output if blob is not None else None,
                 }
             )
         bundle.writestr("manifest.json", json.dumps(manifest, indent=2))
-    return Response(
-        buffer.getvalue(),
+    yield sink.take()
+
+
+@router.get("/{batch_id}/result", summary="A zip of every succeeded result plus manifest.json")
+def batch_result(
+    batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep, owner: OwnerDep
+) -> StreamingResponse:
+    jobs = _statuses(redis, _batch(redis, batch_id, owner))
+    return StreamingResponse(
+        _zip_chunks(jobs, _output_names(jobs, store), store),
         media_type="application/zip",
         headers={"Content-Disposition": content_disposition(f"batch-{batch_id}.zip")},
     )
