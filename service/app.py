@@ -46,13 +46,15 @@ async def _janitor(app: FastAPI) -> None:
         except RedisError as exc:  # the sweep must outlive Redis going away and coming back
             log.warning("cleanup sweep skipped: Redis unavailable (%s)", exc)
             interrupted = True
+        except StoreUnavailable as exc:  # and the object store doing the same
+            log.warning("cleanup sweep skipped: %s", exc.message)
         except Exception:  # and a passing disk error
             log.exception("cleanup sweep failed")
         await asyncio.sleep(settings.cleanup_interval_s)
 
 
 def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
-    """The HTTP API over `redis` (default: settings.redis_url) and the blob store in the data dir."""
+    """The HTTP API over `redis` (default: settings.redis_url) and the blob store settings.store_url names."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -6,6 +6,7 @@ AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_DEFAULT_REGION, a profile, or an i
 
 import contextlib
 import functools
+import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -26,6 +27,8 @@ CONNECTIONS = 40
 DELETE_BATCH = 1000
 """Keys per DeleteObjects request: the most S3 accepts."""
 MISSING_CODES = {"404", "NoSuchKey", "NotFound"}
+_CLIENT_LOCK = threading.Lock()
+"""A boto3 session is not thread-safe: clients are made from it one at a time."""
 
 
 @functools.cache
@@ -64,7 +67,10 @@ class S3Store:
             retries={"mode": "standard", "max_attempts": ATTEMPTS},
             max_pool_connections=CONNECTIONS,
         )
-        self.client = client or _session().client("s3", config=config)
+        if client is None:
+            with _CLIENT_LOCK:
+                client = _session().client("s3", config=config)
+        self.client = client
 
     def _key(self, key: str) -> str:
         parts = key.split("/")
