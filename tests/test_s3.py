@@ -197,12 +197,14 @@ def test_an_api_and_two_workers_share_only_redis_and_the_bucket(tmp_path, bucket
     redis_process, redis_url = embedded.start_redis(tmp_path / "redis")
     storage_url = f"s3://{bucket}/heatskin"
     env = {k: v for k, v in os.environ.items() if not k.startswith("HEATSKIN_")} | aws_env
-    env |= {"HEATSKIN_REDIS_URL": redis_url, "HEATSKIN_STORAGE_URL": storage_url, "HEATSKIN_CLEANUP_INTERVAL_S": "60"}
+    env |= {"HEATSKIN_REDIS_URL": redis_url, "HEATSKIN_STORAGE_URL": storage_url}
     (port,) = free_ports(1)
     base = f"http://127.0.0.1:{port}"
     data_dirs = [tmp_path / name for name in ("api", "worker-1", "worker-2")]
     processes = [_start(["serve", "--port", str(port), "--workers", "0"], env, data_dirs[0])]
-    processes += [_start(["worker"], env, data_dir) for data_dir in data_dirs[1:]]
+    # the second worker is not told the store: each job carries its URL
+    unconfigured = {name: value for name, value in env.items() if name != "HEATSKIN_STORAGE_URL"}
+    processes += [_start(["worker"], env, data_dirs[1]), _start(["worker"], unconfigured, data_dirs[2])]
     try:
         wait_until(lambda: _workers_up(base, 2), "the API and two workers up")
         meshes = {name: shared_model(shared_models, name).read_bytes() for name in ("SimpleSkin", "RiggedSimple")}
