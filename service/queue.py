@@ -97,7 +97,7 @@ def enqueue(redis: Redis, settings: Settings, record: JobRecord, pipeline: Pipel
     """Queue the skinning of a stored upload (as part of `pipeline`, when given, which the caller executes)."""
     payload = JobPayload(
         job_id=record.id,
-        store=str(settings.data_dir / "blobs"),
+        store=settings.store_url,
         inputs=record.inputs,
         params=record.params,
         limits=settings.limits,

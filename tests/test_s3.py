@@ -236,6 +236,11 @@ def test_an_api_and_two_workers_share_only_redis_and_the_bucket(tmp_path, bucket
         assert int(download.headers["content-length"]) == len(download.content)
         assert download.content == stored[f"heatskin/results/{first}/result.glb"]
         assert stored[f"heatskin/uploads/{first}/mesh"] == meshes["SimpleSkin"]
+        other = next(f for f in httpx.get(f"{base}/v1/jobs/{first}").json()["formats"] if f != "glb")
+        written = httpx.get(f"{base}/v1/jobs/{first}/result", params={"format": other})  # on demand, then kept
+        assert written.status_code == 200 and int(written.headers["content-length"]) == len(written.content)
+        stored = objects(bucket)
+        assert stored[f"heatskin/results/{first}/result.{other}"] == written.content
 
         again = httpx.post(
             f"{base}/v1/jobs",
@@ -244,15 +249,14 @@ def test_an_api_and_two_workers_share_only_redis_and_the_bucket(tmp_path, bucket
         )
         cached = again.json()
         assert cached["status"] == "succeeded" and cached["id"] != first
-        copied = {
-            k.split("/")[-1]: v for k, v in objects(bucket).items() if k.startswith(f"heatskin/results/{cached['id']}/")
-        }
+        now = objects(bucket)
+        copied = {k.split("/")[-1]: v for k, v in now.items() if k.startswith(f"heatskin/results/{cached['id']}/")}
         originals = {k.split("/")[-1]: v for k, v in stored.items() if k.startswith(f"heatskin/results/{first}/")}
         assert copied == originals and "result.glb" in copied
         assert httpx.get(f"{base}/v1/jobs/{cached['id']}/result").content == download.content
 
         sweep_expired(redis, open_store(storage_url), 3600)
-        assert objects(bucket).keys() == stored.keys() | {f"heatskin/results/{cached['id']}/{name}" for name in copied}
+        assert objects(bucket).keys() == now.keys()
         time.sleep(0.01)
         sweep_expired(redis, open_store(storage_url), 0)  # what the API's janitor runs, with every file expired
         assert objects(bucket) == {}

@@ -38,7 +38,7 @@ class JobPayload(BaseModel):
 
     job_id: str
     store: str
-    """Where the blobs are: the local blob directory."""
+    """Where the blobs are, as open_store takes it: ``s3://bucket/prefix`` or a local blob directory."""
     inputs: dict[str, str]
     """Upload role ("mesh", "skeleton") -> the file's name as uploaded."""
     params: SkinParams
