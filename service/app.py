@@ -20,7 +20,7 @@ from service.limits import BodySizeLimit
 from service.routes import batches, health, jobs, page
 from service.settings import Settings
 from worker.errors import HeatskinError, first_error
-from worker.storage import LocalStore
+from worker.storage import StoreUnavailable, open_store
 
 log = logging.getLogger("heatskin")
 
@@ -46,13 +46,15 @@ async def _janitor(app: FastAPI) -> None:
         except RedisError as exc:  # the sweep must outlive Redis going away and coming back
             log.warning("cleanup sweep skipped: Redis unavailable (%s)", exc)
             interrupted = True
+        except StoreUnavailable as exc:  # and the object store doing the same
+            log.warning("cleanup sweep skipped: %s", exc.message)
         except Exception:  # and a passing disk error
             log.exception("cleanup sweep failed")
         await asyncio.sleep(settings.cleanup_interval_s)
 
 
 def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
-    """The HTTP API over `redis` (default: settings.redis_url) and the blob store in the data dir."""
+    """The HTTP API over `redis` (default: settings.redis_url) and the blob store settings.store_url names."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -70,7 +72,7 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.redis = redis or queue.connect(settings)
-    app.state.store = LocalStore(settings.data_dir / "blobs")
+    app.state.store = open_store(settings.store_url)
     for router in (jobs.router, batches.router, health.router, page.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=page.WEB_DIR), name="static")
@@ -88,6 +90,16 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
     @app.exception_handler(HeatskinError)
     async def heatskin_error(request: Request, exc: HeatskinError) -> JSONResponse:
         return heatskin_error_response(exc)
+
+    @app.exception_handler(StoreUnavailable)
+    async def store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
+        log.warning("blob store unavailable: %s", exc.message)
+        return error_response(
+            http_status(exc),
+            exc.code,
+            "the file store is unavailable for a moment; retry shortly",
+            {"Retry-After": str(settings.redis_retry_after_s)},
+        )
 
     @app.exception_handler(RedisError)
     async def redis_unavailable(request: Request, exc: RedisError) -> JSONResponse:
