@@ -1,8 +1,11 @@
 """Small FBX files for the tests and the fuzz target: two ASCII boxes kept as text (no free tool
-writes ASCII FBX), and Blender-made binary files of the shared models (tests/blender_fbx.py).
+writes ASCII FBX), Blender-made binary files of the shared models (tests/blender_fbx.py), and a
+hostile binary file put together record by record (a deflate bomb no exporter would write).
 """
 
+import struct
 import subprocess
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -115,3 +118,37 @@ def blender_fbx(*args: str, timeout_s: float = 300) -> subprocess.CompletedProce
     """Run tests/blender_fbx.py under bpy's Python (None-safe callers check BLENDER_PYTHON first)."""
     script = str(ROOT / "tests" / "blender_fbx.py")
     return subprocess.run([str(BLENDER_PYTHON), script, *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+def _record(name: bytes, properties: list[bytes], children: list, offset: int) -> bytes:
+    """One binary FBX 7.4 node record at `offset`; `children` build theirs from their own offset."""
+    head = 13 + len(name) + sum(len(p) for p in properties)
+    nested, position = b"", offset + head
+    for child in children:
+        built = child(position)
+        nested, position = nested + built, position + len(built)
+    if children:
+        nested += bytes(13)  # the null record that closes a nested list
+    end = offset + head + len(nested)
+    fields = struct.pack("<IIIB", end, len(properties), head - 13 - len(name), len(name))
+    return fields + name + b"".join(properties) + nested
+
+
+def deflate_bomb(doubles: int) -> bytes:
+    """A binary FBX whose one mesh declares `doubles` vertex coordinates, all zero, deflated: a
+    gibibyte of them takes about a megabyte. Hostile input for the reader's memory cap."""
+    packer = zlib.compressobj(9)
+    chunk = bytes(2**20)
+    squeezed = b"".join(packer.compress(chunk) for _ in range(doubles * 8 // len(chunk))) + packer.flush()
+    vertices = b"d" + struct.pack("<III", doubles, 1, len(squeezed)) + squeezed
+
+    def text(value: bytes) -> bytes:
+        return b"S" + struct.pack("<I", len(value)) + value
+
+    header = b"Kaydara FBX Binary  \x00\x1a\x00" + struct.pack("<I", 7400)
+    geometry_fields = [b"L" + struct.pack("<q", 1), text(b"Geometry::Body\x00\x01Geometry"), text(b"Mesh")]
+
+    def geometry(offset: int) -> bytes:
+        return _record(b"Geometry", geometry_fields, [lambda o: _record(b"Vertices", [vertices], [], o)], offset)
+
+    return header + _record(b"Objects", [], [geometry], len(header)) + bytes(13)

@@ -17,7 +17,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from tests.conftest import ROOT, serving, shared_model
-from tests.fbx_samples import BLENDER_PYTHON, BOX_61, BOX_74, BOX_VERTICES, blender_fbx, box_points
+from tests.fbx_samples import BLENDER_PYTHON, BOX_61, BOX_74, BOX_VERTICES, blender_fbx, box_points, deflate_bomb
 from worker import formats
 from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
 from worker.formats import fbx
@@ -320,3 +320,14 @@ def test_an_fbx_gets_the_same_weights_as_the_glb_it_was_made_from(shared_models,
     from_glb = skin_files((source.name, source.read_bytes()), PARAMS, "json")
     from_fbx = skin_files(("fox.fbx", (tmp_path / "skinned.fbx").read_bytes()), PARAMS, "json")
     assert _largest_difference(_engine_weights(from_fbx.data), _engine_weights(from_glb.data)) < WEIGHT_TOLERANCE
+
+
+def test_a_deflate_bomb_is_refused_within_the_readers_memory_cap():
+    """A gibibyte of vertex coordinates deflated into about a megabyte: inflating it needs more
+    than the child may take (1 GiB plus 40 times the file)."""
+    bomb = deflate_bomb(2**27)
+    assert len(bomb) < 2 * 2**20
+    start = time.perf_counter()
+    with pytest.raises(InvalidAsset, match=r"(?i)out of memory"):
+        formats.read_asset("bomb.fbx", bomb)
+    assert time.perf_counter() - start < fbx.READ_TIMEOUT_S
