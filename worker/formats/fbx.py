@@ -6,8 +6,8 @@ with a reason instead of killing the worker. Writing hands the original file and
 to Blender's FBX importer and exporter (`worker.formats.fbx_blender`, run by the bpy Python in
 ``.venv-blender`` or ``$HEATSKIN_BLENDER_PYTHON``): the one free FBX writer that Blender, Unity
 and Unreal all read skinned. Blender imports binary FBX 7.1 and later only; an ASCII or 6.x file
-is written from its arrays instead (a glb of the parts on a skeleton of their own, skinned by the
-glTF writer, which Blender converts when FBX is asked for), without its materials.
+is written from its arrays instead (a glb of its parts on its skeleton, skinned by the glTF
+writer, which Blender converts when FBX is asked for), without its materials.
 The Asset's model space is right-handed, Y up, in meters.
 """
 
@@ -30,15 +30,18 @@ from worker.formats.ceilings import MAX_DEPTH, check_coordinates
 from worker.limits import Limits
 
 BINARY_MAGIC = b"Kaydara FBX Binary  \x00"
-ASCII_MARKERS = (b"FBXHeaderExtension", b"; FBX ")
-"""Text every ASCII FBX starts with (after comments): its header block, or the exporter's comment."""
+ASCII_COMMENT = b"; FBX "
+"""How exporters begin an ASCII FBX ("; FBX 7.4.0 project file")."""
+ASCII_HEADER = b"FBXHeaderExtension"
+"""The block an ASCII FBX opens with, after any comment lines."""
 READ_TIMEOUT_S = 60
-"""Wall time the ufbx child may take; ufbx reads a 100 MB file in about a second."""
+"""Wall time the ufbx child may take, in seconds (it reads the Adventurer, 0.9 MB, in 0.45 s)."""
 READ_MEMORY_FACTOR = 40
-"""Address space the ufbx child may take, in multiples of the file size (ufbx's scene is a few
-times the file; numpy and the interpreter need a fixed base besides)."""
+"""Address space the ufbx child may take for each byte of the file, in bytes: room for the scene
+ufbx builds and the arrays copied out of it."""
 READ_MEMORY_BASE_MB = 1024
-"""Address space of the ufbx child before the file's share, in MiB."""
+"""Address space of the ufbx child before the file's share, in MiB (the interpreter, numpy and
+ufbx map about 32 MiB; the child peaks at 52 MiB on the Adventurer)."""
 WRITE_TIMEOUT_S = 300
 """Wall time Blender may take to import, re-weight and export one file."""
 BLENDER_PYTHON_ENV = "HEATSKIN_BLENDER_PYTHON"
@@ -63,7 +66,7 @@ def is_fbx(head: bytes) -> bool:
     if head.startswith(BINARY_MAGIC):
         return True
     text = head.lstrip(b"\xef\xbb\xbf \t\r\n")
-    return text.startswith(ASCII_MARKERS[1]) or (text.startswith(b";") and ASCII_MARKERS[0] in head)
+    return text.startswith((ASCII_COMMENT, ASCII_HEADER)) or (text.startswith(b";") and ASCII_HEADER in head)
 
 
 def _scene(data: bytes, limits: Limits) -> dict[str, np.ndarray]:
