@@ -1,4 +1,4 @@
-"""The FBX scene as plain arrays, read by ufbx in a child process: `python -m worker.formats.fbx_scene`.
+"""The FBX scene as plain arrays, read by ufbx in a child process: `python -I fbx_scene.py CAPS`.
 
 The parent (`worker.formats.fbx`) sends the file on stdin and the caps as arguments, and reads an
 ``.npz`` archive (no pickles) from stdout. ufbx's Python binding frees an element's wrapper too
@@ -199,13 +199,13 @@ def read_scene(data: bytes, caps: dict[str, int]) -> bytes:
         parts = [p for p in parts if p[2]]
     if not parts:
         raise Refused(EXIT_INVALID, "the FBX has no mesh with triangles to skin")
+    metadata = scene.metadata
+    keep.append(metadata)
     meta = {
         "joint_names": [n.name for n in nodes],
         "parts": [name for name, _, _ in parts],
-        "skinned": any(skins for _, _, skins in parts),
-        "version": scene.metadata.version,
-        "ascii": scene.metadata.ascii,
-        "unit_meters": scene.settings.unit_meters,
+        "version": metadata.version,
+        "ascii": metadata.ascii,
         "warnings": warnings,
     }
     for i, (_, part, _) in enumerate(parts):
