@@ -26,7 +26,9 @@ from mathutils import Matrix, Vector
 EXIT_FAILED = 3
 """Exit status when the weights cannot be put on this file; stderr says why."""
 MIN_BONE_LENGTH_M = 1e-3
-"""Length given to a leaf bone of a built armature, in meters (Blender drops zero-length bones)."""
+"""Shortest bone kept pointing at its child, in Blender's units (meters); Blender drops zero-length bones."""
+LEAF_BONE_LENGTH_M = 1e-2
+"""Length given to a leaf bone of a built armature (or one too short), pointing up, in meters."""
 SAMPLE_VERTICES = 2048
 """Vertices used to fit the model-to-Blender similarity."""
 
@@ -44,7 +46,8 @@ def similarity(source: np.ndarray, target: np.ndarray) -> Matrix:
     sign = np.eye(3)
     sign[2, 2] = np.sign(np.linalg.det(u @ vt)) or 1.0
     rotation = u @ sign @ vt
-    scale = float(np.trace(np.diag(sigma) @ sign) / max((a**2).sum() / len(a), 1e-30))
+    spread = max(float((a**2).sum()) / len(a), np.finfo(float).tiny)  # all points at one place: no scale to find
+    scale = float(np.trace(np.diag(sigma) @ sign)) / spread
     out = np.eye(4)
     out[:3, :3] = scale * rotation
     out[:3, 3] = mu_t - scale * rotation @ mu_s
@@ -73,7 +76,7 @@ def build_armature(names: list[str], parents: np.ndarray, heads: np.ndarray, to_
         bone.head = placed[j]
         tail = placed[children[0]] if len(children) else None
         if tail is None or (tail - placed[j]).length < MIN_BONE_LENGTH_M:
-            tail = placed[j] + Vector((0.0, 0.0, MIN_BONE_LENGTH_M * 10))
+            tail = placed[j] + Vector((0.0, 0.0, LEAF_BONE_LENGTH_M))
         bone.tail = tail
         if parents[j] >= 0:
             bone.parent = bones[parents[j]]
