@@ -37,6 +37,7 @@ $('api-key').addEventListener('change', () => localStorage.setItem(API_KEY_KEY, 
 // --- files --------------------------------------------------------------------------------
 
 // What the service reads, from GET /v1/formats: extensions by role, and the mesh kinds with no skeleton.
+const formatsLoaded = loadFormats();
 async function loadFormats() {
   const formats = await (await api('/v1/formats')).json();
   const kindOf = new Map(formats.inputs.flatMap((f) => f.extensions.map((e) => [e.slice(1), f])));
@@ -98,6 +99,7 @@ async function referencedUris(file) {
 }
 
 async function take(files, replace = true) {
+  await formatsLoaded;  // files can arrive (a drop, a test) before the registry has
   const { mesh, skeleton } = state.formats;
   const list = [...files];
   if (replace) Object.assign(state, { models: [], skeletons: [], unknown: [] });
@@ -806,7 +808,7 @@ $('viewer').addEventListener('pointermove', (e) => {
 });
 $('viewer').addEventListener('pointerleave', () => showUnderCursor(null));
 
-await Promise.all([buildParams(), loadFormats()]);
+await Promise.all([buildParams(), formatsLoaded]);
 understood();
 renderRecent();
 const unfinished = recent().find((j) => !TERMINAL.includes(j.status));
