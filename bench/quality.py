@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from bench import checks
 from bench.models import MODEL_SETS, artist_weights, densify, model_paths, scored_vertices
@@ -33,12 +34,6 @@ ANIMATION_FRAMES_PER_CLIP = 6
 SEED = 7
 
 
-def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:
-    axis = axis / np.linalg.norm(axis)
-    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
-
-
 def random_poses(asset: Asset, rng: np.random.Generator) -> list[np.ndarray]:
     """(J, 4, 4) skinning matrices: every joint turned about its head, composed down the chain."""
     skeleton = asset.skeleton
@@ -47,7 +42,9 @@ def random_poses(asset: Asset, rng: np.random.Generator) -> list[np.ndarray]:
         pose = np.zeros((len(skeleton), 4, 4))
         for j in range(len(skeleton)):
             turn = np.eye(4)
-            turn[:3, :3] = _rotation(rng.normal(size=3), np.radians(rng.uniform(0, RANDOM_POSE_MAX_DEGREES)))
+            axis = rng.normal(size=3)
+            angle = np.radians(rng.uniform(0, RANDOM_POSE_MAX_DEGREES))
+            turn[:3, :3] = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix()
             head = skeleton.heads[j]
             about_head = np.eye(4)
             about_head[:3, 3] = head - turn[:3, :3] @ head

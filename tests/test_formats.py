@@ -92,6 +92,17 @@ def test_smd_round_trip_caps_links_at_three(shared_models):
         assert abs(sum(float(w) for w in corner[11::2]) - 1) < 1e-4
 
 
+def test_smd_angles_are_the_rotation_of_any_bind_matrix():
+    for angles in np.random.default_rng(3).uniform(-1.5, 1.5, (50, 3)):
+        rotation = smd.euler_to_matrix(angles)
+        assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(rotation)), rotation)
+        assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(0.01 * rotation)), rotation)  # scale dropped
+        assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(-rotation)), rotation)  # a mirror's image
+    locked = smd.euler_to_matrix(np.array([0.3, np.pi / 2, 0.2]))
+    assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(locked)), locked)
+    assert smd.matrix_to_euler(np.zeros((3, 3))).tolist() == [0, 0, 0]
+
+
 def test_obj_with_json_skeleton_becomes_a_skinned_glb(tmp_path, validator):
     meshes, skel = synthetic.two_legged_figure()
     obj = trimesh.util.concatenate(meshes).export(file_type="obj").encode()

@@ -114,6 +114,7 @@ def test_the_strided_window_is_proven_inside_its_buffer_for_writing_too():
         (_set("nodes.0.children", [10**9]), "children"),
         (_set("nodes.0.children", "abc"), "children"),
         (_set("nodes.0.rotation", [0, 0, 1]), "rotation"),
+        (_set("nodes.3.rotation", [0, 0, 0, 0]), "rotation"),
         (_set("nodes.0.matrix", [1] * 15), "matrix"),
         (_set("nodes.0.scale", [1, "x", 1]), "scale"),
         (_set("skins.0.joints", [0, -1]), "joints"),

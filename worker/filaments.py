@@ -4,6 +4,7 @@ import numpy as np
 from scipy import ndimage
 
 from worker.asset import Skeleton
+from worker.geometry import distance_to_segments, expand_runs
 
 LEAF_LENGTH_RATIO = 1.0
 """A true leaf's segment, as a fraction of its parent's segment length."""
@@ -183,10 +184,10 @@ def needed_controls(
     points = np.stack(sample, axis=1) + 0.5
     kept = np.full(len(points), np.inf)
     for chunk in np.array_split(np.flatnonzero(stays), max(1, stays.sum() // 64)):
-        kept = np.minimum(kept, _distance_to_segments(points[:, None], segments[chunk, 0], segments[chunk, 1]).min(1))
+        kept = np.minimum(kept, distance_to_segments(points[:, None], segments[chunk, 0], segments[chunk, 1]).min(1))
     for joint in np.unique(owner[~stays]):
         mine = owner == joint
-        near = _distance_to_segments(points[:, None], segments[mine, 0], segments[mine, 1]).min(axis=1)
+        near = distance_to_segments(points[:, None], segments[mine, 0], segments[mine, 1]).min(axis=1)
         alone = (kept > NEEDED_RATIO * near) & (kept > NEEDED_GAP_VOXELS)
         needed[joint] |= alone.mean() > NEEDED_SHARE
     return needed
@@ -208,14 +209,6 @@ def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray, gap: np.ndarra
     distance = gap[cells[:, 0], cells[:, 1], cells[:, 2]]
     inside = _in_solid(points, solid).mean()
     return bool(inside >= ALONG_INSIDE_SHARE and distance.mean() <= ALONG_GAP_SHARE * max(solid.shape))
-
-
-def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distances from points to segments a-b, broadcast over the leading axes: (..., 3) -> (...)."""
-    ab = b - a
-    length2 = (ab * ab).sum(axis=-1)
-    t = np.clip(((points - a) * ab).sum(axis=-1) / np.where(length2 > 0, length2, 1), 0, 1)
-    return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
 
 
 def _solid_samples_around(centre: np.ndarray, reach: float, solid: np.ndarray) -> np.ndarray:
@@ -241,7 +234,7 @@ def _body_part_beyond(head: np.ndarray, reach: float, others: np.ndarray, solid:
     points = _solid_samples_around(head, reach, solid)
     if not len(others):
         return points
-    nearest_other = _distance_to_segments(points[:, None], others[:, 0], others[:, 1]).min(axis=1)
+    nearest_other = distance_to_segments(points[:, None], others[:, 0], others[:, 1]).min(axis=1)
     return points[np.linalg.norm(points - head, axis=1) <= nearest_other + 1e-6]
 
 
@@ -310,7 +303,7 @@ def aim_leaves(
         reach = max(LEAF_REACH * length, 2.0)
         others = np.flatnonzero(np.arange(len(segments)) != i)
         # A segment farther than 2 * reach from the head is farther than reach from every point.
-        others = others[_distance_to_segments(head, segments[others, 0], segments[others, 1]) <= 2 * reach]
+        others = others[distance_to_segments(head, segments[others, 0], segments[others, 1]) <= 2 * reach]
         points = _body_part_beyond(head, reach, segments[others], solid)
         if len(points):  # sampled again, finer, over just the extent of the part
             points = _body_part_beyond(
@@ -372,8 +365,8 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
     segments = clip_to_grid(segments, solid.shape)
     lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
     counts = np.maximum(np.ceil(lengths * SAMPLES_PER_VOXEL).astype(np.int64), 1) + 1
-    seg = np.repeat(np.arange(len(segments)), counts)
-    t = (np.arange(len(seg)) - np.repeat(np.cumsum(counts) - counts, counts)) / np.repeat(counts - 1, counts).clip(1)
+    seg, step = expand_runs(counts)
+    t = step / (counts[seg] - 1).clip(1)
     points = segments[seg, 0] + t[:, None] * (segments[seg, 1] - segments[seg, 0])
     cells = np.clip(np.floor(points).astype(np.int64), 0, shape - 1)
     inside = solid[cells[:, 0], cells[:, 1], cells[:, 2]]
@@ -396,7 +389,7 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
     cells, seg = cells[inside], seg[inside]
     # Rounded so that a voxel as near to two segments (beside the joint they share) goes to the
     # first, whatever the rounding of the model's scale.
-    distance = np.round(_distance_to_segments(cells + 0.5, segments[seg, 0], segments[seg, 1]), 9)
+    distance = np.round(distance_to_segments(cells + 0.5, segments[seg, 0], segments[seg, 1]), 9)
     flat = np.ravel_multi_index(cells.T, solid.shape)
     order = np.lexsort((distance, flat))
     first = np.unique(flat[order], return_index=True)[1]

@@ -13,6 +13,7 @@ import numpy as np
 from scipy import ndimage
 
 from worker.errors import InvalidAsset, LimitExceeded
+from worker.geometry import expand_runs
 
 PADDING_VOXELS = 2
 """Empty voxels kept around the model so the outside is connected."""
@@ -89,11 +90,9 @@ def _expand_rectangles(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.n
     owner : (M,) int64, the rectangle each cell comes from
     cells : (M, 2) int64
     """
-    counts = np.clip(hi - lo + 1, 0, None)
-    per_rect = counts[:, 0] * counts[:, 1]
-    owner = np.repeat(np.arange(len(per_rect)), per_rect)
-    local = np.arange(len(owner)) - np.repeat(np.cumsum(per_rect) - per_rect, per_rect)
-    cells = lo[owner] + np.stack([local // counts[owner, 1], local % counts[owner, 1]], axis=1)
+    owner, local = expand_runs(_rectangle_cells(lo, hi))
+    columns = _rectangle_sides(lo, hi)[owner, 1]
+    cells = lo[owner] + np.stack([local // columns, local % columns], axis=1)
     return owner, cells
 
 
@@ -210,10 +209,15 @@ def _add_crossings(
     np.add.at(crossing, (cu[hit], cv[hit], first_above[hit]), -np.sign(area[owner][hit]).astype(np.int16))
 
 
+def _rectangle_sides(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N, 2) int64: integer cells along each side of each inclusive (N, 2) rectangle (0 where hi < lo)."""
+    return np.clip(hi - lo + 1, 0, None)
+
+
 def _rectangle_cells(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """(N,) int64: integer cells in each inclusive (N, 2) rectangle."""
-    counts = np.clip(hi - lo + 1, 0, None)
-    return counts[:, 0] * counts[:, 1]
+    sides = _rectangle_sides(lo, hi)
+    return sides[:, 0] * sides[:, 1]
 
 
 def _chunks(cells: np.ndarray) -> list[np.ndarray]:

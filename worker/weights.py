@@ -5,6 +5,7 @@ import scipy.sparse as sp
 from scipy.sparse import csgraph
 
 from worker.asset import PartWeights
+from worker.geometry import distance_to_segments
 from worker.voxelize import Grid
 
 FALLBACK_CHUNK_ELEMENTS = 2**22
@@ -81,15 +82,11 @@ def nearest_segment_bone(vertices: np.ndarray, segments: np.ndarray, owner: np.n
     -------
     (V,) int64
     """
-    a, b = segments[:, 0], segments[:, 1]
-    ab = b - a
-    length2 = np.where((ab**2).sum(axis=1) > 0, (ab**2).sum(axis=1), 1)
     rows = max(1, FALLBACK_CHUNK_ELEMENTS // len(segments))
-    nearest = []
-    for chunk in np.array_split(vertices, max(1, -(-len(vertices) // rows))):
-        t = np.clip(((chunk[:, None, :] - a[None]) * ab[None]).sum(axis=2) / length2, 0, 1)
-        gap = np.linalg.norm(chunk[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2)
-        nearest.append(owner[gap.argmin(axis=1)])
+    nearest = [
+        owner[distance_to_segments(chunk[:, None], segments[:, 0], segments[:, 1]).argmin(axis=1)]
+        for chunk in np.array_split(vertices, max(1, -(-len(vertices) // rows)))
+    ]
     return np.concatenate(nearest)
 
 

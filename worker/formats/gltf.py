@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
@@ -287,14 +288,10 @@ def _apply_sparse(document: Document, index: int, dense: np.ndarray) -> np.ndarr
 def _local_matrix(node: dict[str, Any]) -> np.ndarray:
     if "matrix" in node:
         return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
-    x, y, z, w = node.get("rotation", [0, 0, 0, 1])
-    rotation = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    quaternion = np.asarray(node.get("rotation", [0, 0, 0, 1]), dtype=np.float64)  # x, y, z, w as in scipy
+    # Scaled to its largest component (never 0, gltf_schema) so that scipy's normalization neither
+    # overflows nor underflows on a hostile 1e308 or 1e-320.
+    rotation = Rotation.from_quat(quaternion / np.abs(quaternion).max()).as_matrix()
     matrix = np.eye(4)
     matrix[:3, :3] = rotation * np.asarray(node.get("scale", [1, 1, 1]), dtype=np.float64)
     matrix[:3, 3] = node.get("translation", [0, 0, 0])

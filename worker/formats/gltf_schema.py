@@ -8,7 +8,7 @@ extensions and extras pass through to the output untouched.
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from worker.errors import InvalidAsset, first_error
 
@@ -84,6 +84,14 @@ class Node(_Object):
     rotation: Annotated[list[Finite], Field(min_length=4, max_length=4)] | None = None
     scale: Annotated[list[Finite], Field(min_length=3, max_length=3)] | None = None
     translation: Annotated[list[Finite], Field(min_length=3, max_length=3)] | None = None
+
+    @field_validator("rotation")
+    @classmethod
+    def _a_rotation(cls, value: list[float] | None) -> list[float] | None:
+        """A quaternion of length 0 is no rotation at all."""
+        if value is not None and not any(value):
+            raise ValueError(f"rotation {value} is no quaternion: its length must be above 0")
+        return value
 
 
 class Primitive(_Object):

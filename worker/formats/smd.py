@@ -4,10 +4,12 @@ Source's studiomdl takes at most 3 bone links per vertex and 128 bones.
 """
 
 import io
+import warnings
 from array import array
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
@@ -17,6 +19,8 @@ MAX_LINKS = 3
 """Bone links per vertex that studiomdl accepts."""
 MAX_BONES = 128
 """Bones per model that studiomdl accepts."""
+SMD_EULER_AXES = "xyz"
+"""SMD's angles in scipy's notation: lower case for rotations about the fixed (extrinsic) axes."""
 
 
 @dataclass(frozen=True)
@@ -28,22 +32,23 @@ class Corner:
 
 
 def euler_to_matrix(angles: np.ndarray) -> np.ndarray:
-    """SMD rotation (x, y, z radians, applied X then Y then Z) -> (3, 3)."""
-    cx, cy, cz = np.cos(angles)
-    sx, sy, sz = np.sin(angles)
-    rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    return rz @ ry @ rx
+    """SMD rotation (x, y, z radians, applied X then Y then Z about the fixed axes) -> (3, 3)."""
+    return Rotation.from_euler(SMD_EULER_AXES, angles).as_matrix()
 
 
 def matrix_to_euler(rotation: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation -> SMD (x, y, z) radians."""
-    sy = -rotation[2, 0]
-    y = np.arcsin(np.clip(sy, -1, 1))
-    if abs(sy) < 1 - 1e-9:
-        return np.array([np.arctan2(rotation[2, 1], rotation[2, 2]), y, np.arctan2(rotation[1, 0], rotation[0, 0])])
-    return np.array([np.arctan2(-rotation[1, 2], rotation[1, 1]), y, 0.0])
+    """(3, 3) matrix -> SMD (x, y, z) radians.
+
+    SMD holds neither scale nor mirroring: a scaled matrix gives its nearest rotation, a mirrored
+    one that of its mirror image through the origin, and a flat one (a zero scale) none. At gimbal
+    lock z is 0, as Source's own tools write it.
+    """
+    determinant = np.linalg.det(rotation)
+    if not (np.isfinite(determinant) and determinant != 0):
+        return np.zeros(3)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Gimbal lock detected", UserWarning)
+        return Rotation.from_matrix(np.sign(determinant) * rotation).as_euler(SMD_EULER_AXES)
 
 
 BLOCK_LINES = {"nodes": MAX_JOINTS, "skeleton": MAX_JOINTS + 1, "triangles": MAX_VERTICES // 3 * 4}
