@@ -62,6 +62,32 @@ def two_legged_figure(gap: float = 0.08, scale: float = 1.0) -> tuple[list[trime
     return parts, skeleton(joints, deform)
 
 
+def robot() -> tuple[list[trimesh.Trimesh], Skeleton]:
+    """A 1.7-unit-tall robot whose body bone is a hub near the bottom of its torso, as game robots
+    are rigged: its children are a head bone up the torso, a gun on top and two legs to the sides.
+
+    Joints: Body, Head, Gun, Leg.L, Leg.R, each child with an end site (``*_end``).
+    """
+    parts = [
+        capsule((0, 0, 0.5), (0, 0, 1.1), 0.3),
+        capsule((0, 0, 1.45), (0, 0, 1.7), 0.06),
+        capsule((0.45, 0, 0.6), (0.6, 0, 0.05), 0.08),
+        capsule((-0.45, 0, 0.6), (-0.6, 0, 0.05), 0.08),
+    ]
+    joints = [
+        ("Body", -1, (0, -0.06, 0.55)),
+        ("Head", 0, (0, 0, 0.56)),
+        ("Head_end", 1, (0, 0, 1.05)),
+        ("Gun", 0, (0, 0, 1.45)),
+        ("Gun_end", 3, (0, 0, 1.7)),
+        ("Leg.L", 0, (0.45, 0, 0.6)),
+        ("Leg.L_end", 5, (0.6, 0, 0.05)),
+        ("Leg.R", 0, (-0.45, 0, 0.6)),
+        ("Leg.R_end", 7, (-0.6, 0, 0.05)),
+    ]
+    return parts, skeleton(joints, [not name.endswith("_end") for name, _, _ in joints])
+
+
 def as_asset(meshes: list[trimesh.Trimesh], skel: Skeleton) -> Asset:
     """An in-memory Asset of the meshes (one part each)."""
     parts = tuple(

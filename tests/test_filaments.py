@@ -1,7 +1,8 @@
 import numpy as np
 
 from tests import synthetic
-from worker import filaments
+from worker import filaments, pipeline
+from worker.params import SkinParams
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -63,3 +64,23 @@ def test_ground_and_control_bones_are_those_with_nothing_inside_above_them():
     heads = np.array([(10.0, 10, 1), (10.0, 10, 10), (10.0, 10, 18), (10.0, 1, 3), (10.0, 2, 2)])
     parents = np.array([-1, 0, 1, 0, 3])  # root on the floor, hips, a prop above the head, an IK target and its end
     assert filaments.ground_controls(heads, parents, solid).tolist() == [True, False, False, True, True]
+
+
+def test_a_hub_bone_gives_its_torso_to_the_bone_that_runs_up_it_not_to_the_gun_on_top():
+    meshes, skel = synthetic.robot()
+    segments, owner = filaments.bone_segments(skel, skel.deform)
+    body = segments[owner == skel.names.index("Body")]
+    assert not np.isclose(body[:, 1], skel.heads[skel.names.index("Gun")]).all(axis=1).any()
+    assert len(body) == 3  # to the head and the two legs
+    asset = synthetic.as_asset(meshes, skel)
+    torso = pipeline.skin(asset, SkinParams(resolution=64)).weights[0]
+    strongest = torso.joints[np.arange(len(torso.joints)), torso.weights.argmax(axis=1)]
+    upper = asset.parts[0].vertices[:, 2] > 0.8
+    assert (strongest[upper] == skel.names.index("Head")).mean() > 0.95
+
+
+def test_a_hand_keeps_its_segments_to_fingers_side_by_side():
+    fingers = [(f"finger{i}", 0, (1.0, 0.02 * i, 0.0)) for i in range(4)]
+    skel = synthetic.skeleton([("hand", -1, (0.0, 0, 0)), *fingers, ("thumb", 0, (0.2, -0.05, 0))])
+    _, owner = filaments.bone_segments(skel, skel.deform)
+    assert (owner == 0).sum() == 5

@@ -35,6 +35,11 @@ END_SITE_SAMPLES = 64
 END_SITE_MIN_VOXELS = 2.0
 """An end site nearer than this to its bone's head (a 1 cm stub) tells less than aiming the bone as
 a leaf does."""
+SHADOW_SAMPLES = 16
+SHADOW_RATIO = 0.25
+SHADOW_COS = 0.9
+SHADOW_COVER = 0.5
+"""When a segment to one of several children is a sibling's (see shadowed_segments)."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
@@ -98,19 +103,61 @@ def bone_segments(
     """
     heads, parents = skeleton.heads, skeleton.parents
     ignored = np.zeros(len(parents), dtype=bool) if ignored is None else ignored
-    segments, owner = [], []
+    segments, owner, child = [], [], []
     for joint in np.flatnonzero(sources):
         children = np.flatnonzero((parents == joint) & ~ignored)
         if len(children):
-            tails = heads[children]
+            tails, ends = heads[children], children
         elif parents[joint] >= 0:
-            tails = heads[joint] + LEAF_LENGTH_RATIO * (heads[joint] - heads[parents[joint]])[None]
+            tails, ends = heads[joint] + LEAF_LENGTH_RATIO * (heads[joint] - heads[parents[joint]])[None], [-1]
         else:
-            tails = heads[joint][None]
-        for tail in tails:
+            tails, ends = heads[joint][None], [-1]
+        for tail, end in zip(tails, ends, strict=True):
             segments.append((heads[joint], tail))
             owner.append(joint)
-    return np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3), np.asarray(owner, dtype=np.int64)
+            child.append(end)
+    segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3)
+    owner = np.asarray(owner, dtype=np.int64)
+    keep = ~shadowed_segments(segments, owner, np.asarray(child, dtype=np.int64))
+    return segments[keep], owner[keep]
+
+
+def shadowed_segments(segments: np.ndarray, owner: np.ndarray, child: np.ndarray) -> np.ndarray:
+    """Segments from a joint with several children to one of them that run along a sibling's bone.
+
+    A robot's body bone has children all over its torso (a head, legs, an eye, a gun on top); the
+    segment to the gun runs up through the torso beside the head bone's own segment, and would take
+    the torso from it. A segment to a child is the sibling's when a segment of that sibling runs
+    the same way (or back along it: |cos| SHADOW_COS or more), is at least SHADOW_COVER of its
+    length, and lies on average within SHADOW_RATIO of its length from SHADOW_SAMPLES points
+    along it.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, any one unit
+    owner : (S,) int64
+    child : (S,) int64, the child each segment runs to, -1 for a leaf's
+
+    Returns
+    -------
+    (S,) bool
+    """
+    shadowed = np.zeros(len(segments), dtype=bool)
+    counts = np.bincount(owner, minlength=owner.max(initial=-1) + 1)
+    steps = (np.arange(SHADOW_SAMPLES) + 0.5)[:, None] / SHADOW_SAMPLES
+    along = segments[:, 1] - segments[:, 0]
+    length = np.linalg.norm(along, axis=1)
+    for i in np.flatnonzero((counts[owner] > 1) & (child >= 0) & (length > 0)):
+        siblings = child[(owner == owner[i]) & (child != child[i])]
+        others = np.flatnonzero(np.isin(owner, siblings) & (length >= SHADOW_COVER * length[i]))
+        cos = np.abs(along[others] @ along[i]) / (length[others] * length[i])
+        others = others[cos >= SHADOW_COS]
+        if not len(others):
+            continue
+        points = segments[i, 0] + steps * along[i]
+        near = distance_to_segments(points[:, None], segments[others, 0], segments[others, 1])
+        shadowed[i] = (near.mean(axis=0) < SHADOW_RATIO * length[i]).any()
+    return shadowed
 
 
 def _in_solid(points: np.ndarray, solid: np.ndarray) -> np.ndarray:
