@@ -84,3 +84,30 @@ def test_a_hand_keeps_its_segments_to_fingers_side_by_side():
     skel = synthetic.skeleton([("hand", -1, (0.0, 0, 0)), *fingers, ("thumb", 0, (0.2, -0.05, 0))])
     _, owner = filaments.bone_segments(skel, skel.deform)
     assert (owner == 0).sum() == 5
+
+
+def test_a_bone_in_the_empty_middle_of_a_hollow_base_binds_to_the_base_not_to_the_pad_above_it():
+    x, y, z = np.meshgrid(np.arange(40), np.arange(40), np.arange(44), indexing="ij")
+    radius = np.hypot(x + 0.5 - 20, y + 0.5 - 20)
+    solid = (radius <= 16) & (z >= 34) & (z < 40)  # the top pad, above where its bone starts
+    solid |= (radius >= 14) & (radius <= 16) & (z >= 2) & (z < 34)  # the base, a ring open at the bottom
+    segments = np.array([[(20.0, 20, 1), (20.0, 20, 32)], [(20.0, 20, 32), (20.0, 20, 42)]])  # root, top
+    seeds, attached = filaments.seed_voxels(segments, np.array([0, 1]), solid)
+    assert attached.tolist() == [0]
+    root = np.argwhere(seeds == 0)
+    assert len(root) > 100 and root[:, 2].max() < 34
+    assert (seeds[solid & (z >= 34)] != 0).all()
+
+
+def test_a_leaf_that_ends_in_the_air_away_from_the_body_is_a_control():
+    solid = np.zeros((30, 30, 30), dtype=bool)
+    solid[5:25, 12:18, 12:18] = True  # a snake's body along x
+    segments = np.array(
+        [
+            [(6.0, 15, 15), (24.0, 15, 15)],  # the root, inside
+            [(10.0, 2, 15), (10.0, 2, 25)],  # its pole target, 10 voxels off the body
+            [(20.0, 10, 15), (20.0, 10, 25)],  # a wing, 2 voxels off the body
+        ]
+    )
+    leaves = np.array([False, True, True])
+    assert filaments.stray_leaves(segments, np.arange(3), leaves, solid).tolist() == [False, True, False]

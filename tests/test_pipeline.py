@@ -123,7 +123,7 @@ def test_same_weights_at_any_scale(scale):
         assert np.abs(a - b).max() < 1e-3
 
 
-def test_bone_sticking_out_of_the_mesh_is_clipped_and_one_outside_is_attached():
+def test_bone_sticking_out_of_the_mesh_is_clipped_and_a_leaf_in_the_air_takes_no_weight():
     meshes, skel = synthetic.two_legged_figure()
     joints = [(n, int(p), tuple(h)) for n, p, h in zip(skel.names, skel.parents, skel.heads, strict=True)]
     joints[3] = ("head_end", 2, (0.0, 0.0, 2.6))  # the head bone now pokes out of the skull
@@ -133,7 +133,8 @@ def test_bone_sticking_out_of_the_mesh_is_clipped_and_one_outside_is_attached():
     asset = synthetic.as_asset(meshes, skel2)
     result = pipeline.skin(asset, PARAMS)
     _check_clean(result, asset, 4)
-    assert any("prop" in w and "exclude_bones" in w for w in result.report["warnings"])
+    assert any("prop" in w and "in the air" in w for w in result.report["warnings"])
+    assert max(part[:, skel2.names.index("prop")].max() for part in _dense(asset, result)) == 0
     head = _dense(asset, result)[1]
     assert (head.argmax(axis=1) == skel2.names.index("head")).mean() > 0.8
 

@@ -12,6 +12,8 @@ SAMPLES_PER_VOXEL = 4
 """Points per voxel length when rasterizing a segment."""
 ATTACH_SLACK_VOXELS = 1.0
 """An outside bone binds to solid voxels up to this much farther than its nearest one."""
+ATTACH_CHUNK = 2**22
+"""Voxel x segment distances computed at a time when attaching an outside bone (96 MiB)."""
 LEAF_REACH = 4.0
 """How far beyond its head a leaf looks for its body part, in multiples of its parent's length
 (a head bone is often a fifth of the head's height)."""
@@ -28,6 +30,8 @@ NEEDED_SHARE = 0.12
 than to every other bone, and NEEDED_GAP_VOXELS or more from them. Measured at resolution 128: the
 tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and pole target the
 artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
+STRAY_SAMPLES = 33
+"""Points along a leaf's segment that tell whether it lies wholly outside the solid (stray_leaves)."""
 POINT_BONE_VOXELS = 0.5
 """A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
 END_SITE_SAMPLES = 64
@@ -190,6 +194,36 @@ def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -
     for joint in np.flatnonzero(parents >= 0):
         ground[joint] &= ground[parents[joint]]
     return ground
+
+
+def stray_leaves(segments: np.ndarray, owner: np.ndarray, leaves: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """Leaves whose every segment keeps more than NEEDED_GAP_VOXELS from the solid: controls such
+    as a snake's pole target, hanging in the air from a root inside its body.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    owner : (S,) int64
+    leaves : (J,) bool, joints with no child that takes weight
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    (J,) bool
+    """
+    stray = np.zeros(len(leaves), dtype=bool)
+    steps = np.linspace(0, 1, STRAY_SAMPLES)[:, None]
+    for joint in np.intersect1d(np.flatnonzero(leaves), owner):
+        mine = clip_to_grid(segments[owner == joint], solid.shape)
+        points = np.concatenate([a + steps * (b - a) for a, b in mine])
+        if _in_solid(points, solid).any():
+            continue
+        # Only the solid in the box around the segments, grown by the gap, can be that near.
+        low = np.clip(np.floor(points.min(axis=0) - NEEDED_GAP_VOXELS).astype(np.int64), 0, solid.shape)
+        high = np.clip(np.ceil(points.max(axis=0) + NEEDED_GAP_VOXELS).astype(np.int64) + 1, 0, solid.shape)
+        near = np.argwhere(solid[low[0] : high[0], low[1] : high[1], low[2] : high[2]]) + low + 0.5
+        stray[joint] = not len(near) or all(distance_to_segments(near, a, b).min() > NEEDED_GAP_VOXELS for a, b in mine)
+    return stray
 
 
 def needed_controls(
@@ -389,11 +423,45 @@ def clip_to_grid(segments: np.ndarray, shape: tuple[int, int, int]) -> np.ndarra
     return np.where(crosses[:, None, None], clipped, np.clip(segments, 0, np.asarray(shape)))
 
 
+def _attach_cells(
+    solid_cells: np.ndarray, segments: np.ndarray, claimed_gap: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The solid voxels a bone wholly outside the solid binds to: those within ATTACH_SLACK_VOXELS
+    of its nearest, among the voxels that much nearer to it than to the filament of any bone
+    inside the solid (among all, where none is).
+
+    A bouncer's root runs up the empty middle of its hollow base to the top pad; the solid nearest
+    to it is the pad, which the top bone's filament runs into, and the base it carries lies
+    farther away.
+
+    Parameters
+    ----------
+    solid_cells : (N, 3) int64, every solid voxel
+    segments : (K, 2, 3) float64, voxel units, the bone's
+    claimed_gap : (N,) float64, voxel units, each solid voxel's distance to the nearest voxel that
+        the filament of a bone with some of it inside the solid runs through
+
+    Returns
+    -------
+    cells : (A, 3) int64
+    nearest : (A,) int64, the segment nearest to each
+    """
+    gap = np.empty(len(solid_cells))
+    nearest = np.empty(len(solid_cells), dtype=np.int64)
+    for chunk in np.array_split(np.arange(len(solid_cells)), max(1, len(solid_cells) * len(segments) // ATTACH_CHUNK)):
+        distance = distance_to_segments(solid_cells[chunk, None] + 0.5, segments[:, 0], segments[:, 1])
+        gap[chunk], nearest[chunk] = distance.min(axis=1), distance.argmin(axis=1)
+    own = gap + ATTACH_SLACK_VOXELS < claimed_gap  # nearer by a voxel at least: the grid rounds both
+    pool = own if own.any() else np.ones(len(gap), dtype=bool)
+    close = pool & (gap <= gap[pool].min() + ATTACH_SLACK_VOXELS)
+    return solid_cells[close], nearest[close]
+
+
 def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rasterize segments (in voxel units) into the solid; each voxel goes to the nearest bone.
 
     The part of a segment outside the solid is dropped. A joint none of whose segments touch
-    the solid is bound to the solid voxels nearest to it.
+    the solid is bound to the solid voxels nearest to it (see `_attach_cells`).
 
     Parameters
     ----------
@@ -421,16 +489,20 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
     outside_joints = np.setdiff1d(owner, owner[seg[inside]])
     attached = []
     if len(outside_joints):
-        nearest = ndimage.distance_transform_edt(~solid, return_distances=False, return_indices=True)
+        unclaimed = np.ones(solid.shape, dtype=bool)
+        unclaimed[tuple(cells[~np.isin(owner[seg], outside_joints)].T)] = False  # inside the solid or not
+        solid_cells = np.argwhere(solid)
+        claimed_gap = (
+            ndimage.distance_transform_edt(unclaimed)[tuple(solid_cells.T)]
+            if not unclaimed.all()
+            else np.full(len(solid_cells), np.inf)
+        )
         for joint in outside_joints:
-            mine = owner[seg] == joint
-            hits = nearest[:, cells[mine, 0], cells[mine, 1], cells[mine, 2]].T
-            gap = np.linalg.norm(hits + 0.5 - points[mine], axis=1)
-            close = gap <= gap.min() + ATTACH_SLACK_VOXELS
-            cells = np.concatenate([cells, hits[close]])
-            points = np.concatenate([points, hits[close] + 0.5])
-            seg = np.concatenate([seg, seg[mine][close]])
-            inside = np.concatenate([inside, np.ones(close.sum(), dtype=bool)])
+            mine = np.flatnonzero(owner == joint)
+            hits, nearest = _attach_cells(solid_cells, segments[mine], claimed_gap)
+            cells = np.concatenate([cells, hits])
+            seg = np.concatenate([seg, mine[nearest]])
+            inside = np.concatenate([inside, np.ones(len(hits), dtype=bool)])
             attached.append(joint)
 
     cells, seg = cells[inside], seg[inside]

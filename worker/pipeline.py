@@ -202,16 +202,17 @@ def skin(
         heads = grid.to_voxel(skeleton.heads)
         misleading = filaments.misleading_end_sites(heads, skeleton.parents, skeleton.deform, solid)
         parents = np.where(misleading, -1, skeleton.parents)  # the tree as the segments see it
+        _, owner, in_voxels = _bone_segments(skeleton, sources, misleading, grid)
+        leaves = ~np.isin(np.arange(len(skeleton)), parents[skeleton.deform])
         ground = filaments.ground_controls(heads, skeleton.parents, solid) & sources
+        ground |= filaments.stray_leaves(in_voxels, owner, leaves & sources, solid)
         if ground.any():
-            _, owner, in_voxels = _bone_segments(skeleton, sources, misleading, grid)
-            leaves = ~np.isin(np.arange(len(skeleton)), parents[skeleton.deform])
             ground &= ~filaments.needed_controls(in_voxels, owner, ground, leaves, solid)
         if ground.any() and (sources & ~ground).any():  # a skeleton wholly off the mesh keeps every bone
             sources = sources & ~ground
             report["warnings"].append(
-                "ground and control bones take no weight, since they and every bone above them lie outside the mesh: "
-                + ", ".join(skeleton.names[j] for j in np.flatnonzero(ground))
+                "ground and control bones take no weight, since they and every bone above them lie outside the mesh "
+                "or they end in the air away from it: " + ", ".join(skeleton.names[j] for j in np.flatnonzero(ground))
             )
         segments, owner, in_voxels = _bone_segments(skeleton, sources, misleading, grid)
         aim, reach_lengths = filaments.segments_to_aim(in_voxels, owner, parents)
