@@ -15,12 +15,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import queue
 from service.cleanup import sweep_expired
-from service.errors import RateLimited
+from service.errors import RateLimited, http_status
 from service.limits import BodySizeLimit
 from service.routes import batches, health, jobs, page
 from service.settings import Settings
 from worker.errors import HeatskinError, first_error
-from worker.storage import LocalStore
+from worker.storage import StoreUnavailable, open_store
 
 log = logging.getLogger("heatskin")
 
@@ -31,8 +31,7 @@ def error_response(status: int, code: str, message: str, headers: dict[str, str]
 
 def heatskin_error_response(exc: HeatskinError) -> JSONResponse:
     headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, RateLimited) else None
-    status = exc.http_status if 400 <= exc.http_status < 500 else 422
-    return error_response(status, exc.code, exc.message, headers)
+    return error_response(http_status(exc), exc.code, exc.message, headers)
 
 
 async def _janitor(app: FastAPI) -> None:
@@ -47,13 +46,15 @@ async def _janitor(app: FastAPI) -> None:
         except RedisError as exc:  # the sweep must outlive Redis going away and coming back
             log.warning("cleanup sweep skipped: Redis unavailable (%s)", exc)
             interrupted = True
+        except StoreUnavailable as exc:  # and the object store doing the same
+            log.warning("cleanup sweep skipped: %s", exc.message)
         except Exception:  # and a passing disk error
             log.exception("cleanup sweep failed")
         await asyncio.sleep(settings.cleanup_interval_s)
 
 
 def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
-    """The HTTP API over `redis` (default: settings.redis_url) and the blob store in the data dir."""
+    """The HTTP API over `redis` (default: settings.redis_url) and the blob store settings.store_url names."""
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -66,10 +67,12 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
         version="0.1.0",
         lifespan=lifespan,
         description="Automatic skin weights by volumetric heat diffusion.",
+        docs_url=None,  # served by routes/page.py from local Swagger UI files; ReDoc would need a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.redis = redis or queue.connect(settings)
-    app.state.store = LocalStore(settings.data_dir / "blobs")
+    app.state.store = open_store(settings.store_url)
     for router in (jobs.router, batches.router, health.router, page.router):
         app.include_router(router)
     app.mount("/static", StaticFiles(directory=page.WEB_DIR), name="static")
@@ -79,10 +82,24 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
         log.warning(
             "three.js not found at %s: the page's 3D preview will not load (run npm install)", settings.web_vendor_dir
         )
+    if settings.docs_vendor_dir.is_dir():
+        app.mount("/vendor/swagger-ui", StaticFiles(directory=settings.docs_vendor_dir), name="swagger-ui")
+    else:
+        log.warning("Swagger UI not found at %s: /docs will not render (run npm install)", settings.docs_vendor_dir)
 
     @app.exception_handler(HeatskinError)
     async def heatskin_error(request: Request, exc: HeatskinError) -> JSONResponse:
         return heatskin_error_response(exc)
+
+    @app.exception_handler(StoreUnavailable)
+    async def store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
+        log.warning("blob store unavailable: %s", exc.message)
+        return error_response(
+            http_status(exc),
+            exc.code,
+            "the file store is unavailable for a moment; retry shortly",
+            {"Retry-After": str(settings.redis_retry_after_s)},
+        )
 
     @app.exception_handler(RedisError)
     async def redis_unavailable(request: Request, exc: RedisError) -> JSONResponse:

@@ -6,37 +6,37 @@ from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from worker.limits import Limits
-from worker.params import MAX_RESOLUTION
+from worker.storage import S3_SCHEME, parse_s3_url
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 
 
-class Settings(BaseSettings):
-    """Every operational knob, with its unit in the name. Built explicitly: no global instance."""
+class Settings(BaseSettings, Limits):
+    """Every operational knob, with its unit in the name. Built explicitly: no global instance.
 
-    model_config = SettingsConfigDict(env_prefix="HEATSKIN_", extra="ignore")
+    The caps of one job (max_vertices, max_resolution, ...) are `Limits`' fields, inherited, so
+    each is defined once and set like any other knob (HEATSKIN_MAX_VERTICES).
+    """
+
+    model_config = SettingsConfigDict(env_prefix="HEATSKIN_", extra="ignore", frozen=False)
 
     redis_url: str | None = Field(None, description="Redis to use; none starts a private one (embedded mode).")
     data_dir: Path = Field(Path("heatskin-data"), description="Uploads, results and the embedded Redis live here.")
+    storage_url: str | None = Field(
+        None, description="Where uploads and results live: s3://bucket/prefix or a folder; none: DATA_DIR/blobs."
+    )
     max_upload_mb: int = Field(64, ge=1, le=2048, description="Largest request body accepted, in MiB.")
     result_ttl_hours: float = Field(24, gt=0, le=24 * 90, description="How long results are kept.")
     require_api_key: bool = Field(False, description="Single jobs need an X-API-Key too (batches always do).")
     api_key_hashes: list[str] = Field(default_factory=list, description="SHA-256 hex digests of accepted keys.")
     rate_limit_per_minute: int = Field(60, ge=1, description="Job submissions per key (or IP) per minute.")
-    max_vertices: int = Field(2_000_000, ge=1, description="Vertices per job, checked before voxelizing.")
-    max_triangles: int = Field(4_000_000, ge=1, description="Triangles per job.")
-    max_joints: int = Field(1024, ge=1, description="Joints per skeleton.")
-    max_resolution: int = Field(
-        MAX_RESOLUTION, ge=32, le=MAX_RESOLUTION, description="Highest resolution a job may ask."
-    )
-    max_job_memory_mb: int = Field(
-        8192,
-        ge=256,
-        description="Estimated memory one job may use; a bigger job fails at once, naming a resolution that fits.",
-    )
     job_timeout_s: int = Field(600, ge=10, description="Job time limit at resolution 128; scales with resolution^3.")
     web_vendor_dir: Path = Field(
         PROJECT_ROOT / "node_modules" / "three", description="three.js from npm, served to the page (no CDN)."
+    )
+    docs_vendor_dir: Path = Field(
+        PROJECT_ROOT / "node_modules" / "swagger-ui-dist",
+        description="Swagger UI from npm, served to /docs (no CDN).",
     )
     cleanup_interval_s: float = Field(10, gt=0, description="How often expired results and dead jobs are swept.")
     redis_socket_timeout_s: float = Field(
@@ -64,6 +64,13 @@ class Settings(BaseSettings):
             raise ValueError("HEATSKIN_DATA_DIR is empty: name a folder, or unset it for ./heatskin-data")
         return value
 
+    @field_validator("storage_url")
+    @classmethod
+    def _storage_url(cls, value: str | None) -> str | None:
+        if value is not None and value.startswith(S3_SCHEME):
+            parse_s3_url(value)
+        return value or None
+
     @field_validator("api_key_hashes")
     @classmethod
     def _hex_digests(cls, value: list[str]) -> list[str]:
@@ -75,13 +82,12 @@ class Settings(BaseSettings):
     @property
     def limits(self) -> Limits:
         """The caps one job may reach, as the engine checks them."""
-        return Limits(
-            max_vertices=self.max_vertices,
-            max_triangles=self.max_triangles,
-            max_joints=self.max_joints,
-            max_resolution=self.max_resolution,
-            max_job_memory_mb=self.max_job_memory_mb,
-        )
+        return Limits(**self.model_dump(include=set(Limits.model_fields)))
+
+    @property
+    def store_url(self) -> str:
+        """The blob store's URL or folder, as open_store takes it (and each job receives it)."""
+        return self.storage_url or str(self.data_dir / "blobs")
 
     @property
     def max_upload_bytes(self) -> int:

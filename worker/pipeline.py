@@ -9,17 +9,18 @@ import sys
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
 
 from worker import diffuse, filaments, voxelize, weights
 from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.limits import Limits
 from worker.params import MIN_RESOLUTION, SkinParams, joint_matches
+from worker.report import Report
 
 Progress = Callable[[str, float], None]
 """Called with (stage name, fraction of the whole job done in 0..1)."""
@@ -43,11 +44,15 @@ class Volume:
     grid : voxelize.Grid
     solid : (X, Y, Z) bool
     seeds : (X, Y, Z) int32, the bone of each filament voxel, -1 elsewhere
+    index : (X, Y, Z) int32, the row of each solid voxel in `fields`, -1 outside
+    fields : (N, J) csr float64, every bone's heat at every solid voxel
     """
 
     grid: voxelize.Grid
     solid: np.ndarray
     seeds: np.ndarray
+    index: np.ndarray
+    fields: sp.csr_matrix
 
 
 @dataclass
@@ -55,7 +60,7 @@ class SkinResult:
     """Weights per mesh part, in the asset's part order, plus the report (and the volume, when kept)."""
 
     weights: list[PartWeights]
-    report: dict[str, Any] = field(default_factory=dict)
+    report: Report
     volume: Volume | None = None
 
 
@@ -90,7 +95,7 @@ def _peak_memory_mib() -> float:
 @dataclass
 class _Stages:
     progress: Progress
-    report: dict[str, Any]
+    report: Report
     done: float = 0.0
 
     @contextmanager
@@ -159,13 +164,12 @@ def skin(
     limits = limits or Limits()
     skeleton = asset.skeleton
     limits.check("joints", len(skeleton), "max_joints")
-    if params.resolution > limits.max_resolution:
-        raise LimitExceeded(f"resolution {params.resolution} is over this service's limit of {limits.max_resolution}")
+    limits.check_resolution(params.resolution)
     names = set(skeleton.names)
     unknown = sorted(
         p for p in {*params.exclude_bones, *params.bone_sharpness} if not any(joint_matches(p, n) for n in names)
     )
-    report: dict[str, Any] = {"resolution": params.resolution, "stages": {}, "warnings": list(asset.warnings)}
+    report: Report = {"resolution": params.resolution, "stages": {}, "warnings": list(asset.warnings)}
     if unknown:
         report["warnings"].append(f"unknown bone names ignored: {', '.join(unknown)}")
     excluded = np.array([any(joint_matches(p, n) for p in params.exclude_bones) for n in skeleton.names])
@@ -269,4 +273,4 @@ def skin(
     report["vertices"] = len(vertices)
     report["triangles"] = len(faces)
     report["joints"] = len(skeleton)
-    return SkinResult(results, report, Volume(grid, solid, seeds) if keep_volume else None)
+    return SkinResult(results, report, Volume(grid, solid, seeds, index, fields) if keep_volume else None)

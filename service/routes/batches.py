@@ -1,38 +1,40 @@
 """/v1/batches: many assets with shared parameters, for studios (an API key is required)."""
 
 import asyncio
-import io
+import contextlib
 import json
 import time
 import uuid
 import zipfile
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import PurePath
 
 from fastapi import APIRouter, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse, StreamingResponse
 from redis import Redis
 from starlette.datastructures import UploadFile
 
-from service import archive, queue
+from service import archive, queue, records
 from service.deps import KeyedClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, NotFound
 from service.filenames import clean_upload_name, content_disposition, unique_names
 from service.limits import check_rate
+from service.records import BatchEntry, BatchRecord
 from service.settings import Settings
 from service.submit import create_job, parse_params
-from worker import formats
+from worker import formats, registry
 from worker.errors import HeatskinError
+from worker.jobs import JobError
 from worker.params import SkinParams
-from worker.storage import BlobStore, result_key
+from worker.storage import BlobMissing, BlobStore, result_key
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
-BATCH_KEY = "heatskin:batch:{}"
 
 
 def _pair_inputs(
     files: list[tuple[str, bytes]],
-) -> tuple[list[tuple[tuple[str, bytes], tuple[str, bytes] | None]], list[dict]]:
+) -> tuple[list[tuple[tuple[str, bytes], tuple[str, bytes] | None]], list[BatchEntry]]:
     """Meshes, each with the skeleton file of the same stem if there is one, and an entry for each
     file that is no model Heatskin reads (a `notes.txt` beside the meshes), skipped with its reason."""
     kinds, skipped = {}, []
@@ -40,11 +42,11 @@ def _pair_inputs(
         try:
             kinds[name] = formats.detect(name, data)
         except HeatskinError as exc:
-            skipped.append({"input": name, "job_id": None, "status": "skipped", "error": exc.as_dict()})
-    skeletons = {PurePath(n).stem: (n, d) for n, d in files if kinds.get(n) in ("bvh", "skeleton_json")}
-    meshes = [(n, d) for n, d in files if n in kinds and kinds[n] not in ("bvh", "skeleton_json")]
+            skipped.append(BatchEntry(input=name, job_id=None, status="skipped", error=JobError(**exc.as_dict())))
+    skeletons = {PurePath(n).stem: (n, d) for n, d in files if n in kinds and registry.is_skeleton_only(kinds[n])}
+    meshes = [(n, d) for n, d in files if n in kinds and not registry.is_skeleton_only(kinds[n])]
     if not meshes:
-        reason = f" ({len(skipped)} files skipped: {skipped[0]['error']['message']})" if skipped else ""
+        reason = f" ({len(skipped)} files skipped: {skipped[0].error.message})" if skipped and skipped[0].error else ""
         raise BadRequest(f"the batch holds no mesh files{reason}")
     return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes], skipped
 
@@ -56,19 +58,19 @@ def _create_batch(
     files: list[tuple[str, bytes]],
     params: SkinParams,
     owner: str | None,
-) -> tuple[str, list[dict]]:
-    """Store and queue a job per mesh, and the batch that lists them; returns its id and entries."""
+) -> BatchRecord:
+    """Store and queue a job per mesh, and the batch that lists them."""
     batch_id = uuid.uuid4().hex
     pairs, entries = _pair_inputs(files)
     for mesh, skeleton in pairs:
         try:
             record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=owner)
-            entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
+            entries.append(BatchEntry(input=mesh[0], job_id=record.id))
         except HeatskinError as exc:
-            entries.append({"input": mesh[0], "job_id": None, "error": exc.as_dict()})
-    batch = {"id": batch_id, "created_at": time.time(), "owner": owner, "entries": entries}
-    redis.set(BATCH_KEY.format(batch_id), json.dumps(batch))
-    return batch_id, entries
+            entries.append(BatchEntry(input=mesh[0], job_id=None, status="failed", error=JobError(**exc.as_dict())))
+    batch = BatchRecord(id=batch_id, created_at=time.time(), owner=owner, entries=entries)
+    records.save_batch(redis, batch)
+    return batch
 
 
 BATCH_BODY = {
@@ -117,34 +119,37 @@ async def submit(
         raise BadRequest("send 'mesh' file parts, or one .zip of assets")
     params_field = form.get("params")
     params = parse_params(params_field if isinstance(params_field, str) else None)
-    batch_id, entries = await asyncio.to_thread(_create_batch, redis, store, settings, files, params, owner)
+    batch = await asyncio.to_thread(_create_batch, redis, store, settings, files, params, owner)
+    batch_id = batch.id
     body = {
         "id": batch_id,
-        "jobs": entries,
+        "jobs": [entry.model_dump(mode="json") for entry in batch.entries],
         "links": {"self": f"/v1/batches/{batch_id}", "result": f"/v1/batches/{batch_id}/result"},
     }
     return JSONResponse(body, status_code=202, headers={"Location": f"/v1/batches/{batch_id}"})
 
 
-def _batch(redis: RedisDep, batch_id: str, owner: str | None) -> dict:
+def _batch(redis: RedisDep, batch_id: str, owner: str | None) -> BatchRecord:
     """The batch, if it was made with the caller's key (others get the answer for a missing one)."""
-    raw = redis.get(BATCH_KEY.format(batch_id))
-    batch = json.loads(raw) if raw is not None else None
-    if batch is None or batch.get("owner") not in (None, owner):
+    batch = records.load_batch(redis, batch_id)
+    if batch is None or batch.owner not in (None, owner):
         raise NotFound(f"no batch with id {batch_id!r}")
     return batch
 
 
-def _statuses(redis: RedisDep, batch: dict) -> list[dict]:
+def _statuses(redis: RedisDep, batch: BatchRecord) -> list[dict]:
+    """Each entry with its job's status, error and formats now."""
     out = []
-    for entry in batch["entries"]:
-        record = queue.load_record(redis, entry["job_id"]) if entry["job_id"] else None
+    for entry in batch.entries:
+        record = records.load_job(redis, entry.job_id) if entry.job_id else None
         view = queue.view(redis, record) if record else None
+        error = view.error if view and view.error else entry.error
         out.append(
-            entry
-            | {
-                "status": view.status if view else entry.get("status", "failed"),
-                "error": (view.error.model_dump() if view and view.error else entry["error"]),
+            {
+                "input": entry.input,
+                "job_id": entry.job_id,
+                "status": view.status if view else entry.status or "failed",
+                "error": error.model_dump() if error else None,
                 "formats": view.formats if view else [],
             }
         )
@@ -171,27 +176,61 @@ def _output_names(jobs: list[dict], store: BlobStore) -> list[str | None]:
     return [next(distinct) if has_result else None for has_result in present]
 
 
-@router.get("/{batch_id}/result", summary="A zip of every succeeded result plus manifest.json")
-def batch_result(batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep, owner: OwnerDep) -> Response:
-    jobs = _statuses(redis, _batch(redis, batch_id, owner))
-    buffer = io.BytesIO()
-    manifest = []
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as bundle:
-        for job, output in zip(jobs, _output_names(jobs, store), strict=True):
+class _ZipSink:
+    """Collects what zipfile writes, to hand it on in pieces. A zip written to a stream that
+    cannot seek carries each entry's sizes after its data, so it goes out as it is made."""
+
+    def __init__(self) -> None:
+        self._parts: list[bytes] = []
+
+    def write(self, data: bytes) -> int:
+        self._parts.append(bytes(data))
+        return len(data)
+
+    def flush(self) -> None:
+        """Nothing to flush: the parts wait for take()."""
+
+    def take(self) -> bytes:
+        data = b"".join(self._parts)
+        self._parts.clear()
+        return data
+
+
+def _zip_chunks(jobs: list[dict], outputs: list[str | None], store: BlobStore) -> Iterator[bytes]:
+    """The result zip, made as it is sent: each result copied chunk by chunk, then manifest.json.
+    A result removed since it was listed (the TTL sweep) becomes a manifest entry without output."""
+    sink, manifest = _ZipSink(), []
+    with zipfile.ZipFile(sink, "w", zipfile.ZIP_DEFLATED) as bundle:
+        for job, output in zip(jobs, outputs, strict=True):
+            blob = None
             if output is not None:
-                bundle.writestr(output, store.get(result_key(job["job_id"], job["formats"][0])))
+                with contextlib.suppress(BlobMissing):
+                    blob = store.open_read(result_key(job["job_id"], job["formats"][0]))
+            if blob is not None and output is not None:
+                with bundle.open(output, "w", force_zip64=blob.size > zipfile.ZIP64_LIMIT) as entry:
+                    for chunk in blob.chunks:
+                        entry.write(chunk)
+                        yield sink.take()
             manifest.append(
                 {
                     "input": job["input"],
                     "job_id": job["job_id"],
                     "status": job["status"],
                     "error": job["error"],
-                    "output": output,
+                    "output": output if blob is not None else None,
                 }
             )
         bundle.writestr("manifest.json", json.dumps(manifest, indent=2))
-    return Response(
-        buffer.getvalue(),
+    yield sink.take()
+
+
+@router.get("/{batch_id}/result", summary="A zip of every succeeded result plus manifest.json")
+def batch_result(
+    batch_id: str, redis: RedisDep, store: StoreDep, client: KeyedClientDep, owner: OwnerDep
+) -> StreamingResponse:
+    jobs = _statuses(redis, _batch(redis, batch_id, owner))
+    return StreamingResponse(
+        _zip_chunks(jobs, _output_names(jobs, store), store),
         media_type="application/zip",
         headers={"Content-Disposition": content_disposition(f"batch-{batch_id}.zip")},
     )
