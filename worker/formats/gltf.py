@@ -18,7 +18,8 @@ import numpy as np
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
-from worker.formats import buffers, gltf_schema
+from worker.formats import buffers, gltf_compressed, gltf_schema
+from worker.formats.gltf_compressed import MESHOPT
 from worker.limits import Limits
 
 GLB_MAGIC = b"glTF"
@@ -27,8 +28,17 @@ _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 51
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
 _ARRAY_BUFFER = 34962
-KNOWN_REQUIRED_EXTENSIONS = ("KHR_materials_unlit", "KHR_texture_transform", "KHR_materials_emissive_strength")
-"""Required extensions that change nothing the reader reads (materials and textures pass through)."""
+KNOWN_REQUIRED_EXTENSIONS = (
+    "KHR_materials_unlit",
+    "KHR_texture_transform",
+    "KHR_materials_emissive_strength",
+    "KHR_mesh_quantization",
+    gltf_compressed.MESHOPT,
+    gltf_compressed.DRACO,
+)
+"""Required extensions the reader knows: materials and textures pass through, quantized attributes
+are normalized or plain integers that `read_accessor` widens, and compressed data is decoded
+(`gltf_compressed`) before anything is read."""
 _KEPT_WEIGHT_SET = re.compile(r"JOINTS_([0-3])")
 """Old weight sets a re-skin keeps in place (zeroed when unused): the first four, never more."""
 SYNTHESIZED_FLOOR_BYTES = 2**20
@@ -89,30 +99,39 @@ def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> 
     structure = gltf_schema.check(doc)
     if not structure.asset.version.startswith("2"):
         raise InvalidAsset(f"not a glTF 2.0 document: asset.version is {structure.asset.version!r}")
-    blobs = []
+    blobs, empty = [], set()
     for i, buffer in enumerate(structure.buffers):
         if buffer.uri is not None:
             blobs.append(_decode_uri(buffer.uri, resources))
         elif i == 0 and chunks is not None:
             blobs.append(chunks)
+        elif gltf_compressed.is_meshopt_fallback(doc["buffers"][i]):
+            blobs.append(b"")  # stands in for compressed views only, checked below
+            empty.add(i)
+            continue
         else:
             raise InvalidAsset(f"glTF buffer {i} has no data")
         if len(blobs[-1]) < buffer.byteLength:
             raise InvalidAsset(f"glTF buffer {i} claims {buffer.byteLength} bytes but holds {len(blobs[-1])}")
+    sources = []
     for i, view in enumerate(structure.bufferViews):
         if view.byteOffset + view.byteLength > structure.buffers[view.buffer].byteLength:
             raise InvalidAsset(
                 f"glTF bufferView {i} spans bytes {view.byteOffset} to {view.byteOffset + view.byteLength} "
                 f"of buffer {view.buffer}, which has {structure.buffers[view.buffer].byteLength}"
             )
+        sources.append(_compressed_source(doc["bufferViews"][i], i, structure, empty))
     merged, starts = bytearray(), []
     for blob in blobs:
         merged += b"\0" * (-len(merged) % 16)
         starts.append(len(merged))
         merged += blob
-    for view in doc.get("bufferViews", []):
+    for view, source in zip(doc.get("bufferViews", []), sources, strict=True):
         view["byteOffset"] = view.get("byteOffset", 0) + starts[view["buffer"]]
         view["buffer"] = 0
+        if source is not None:
+            source |= {"byteOffset": source["byteOffset"] + starts[source["buffer"]], "buffer": 0}
+            view["extensions"][gltf_compressed.MESHOPT] = source
     if doc.get("buffers"):
         doc["buffers"] = [{k: v for k, v in doc["buffers"][0].items() if k != "uri"} | {"byteLength": len(merged)}]
     document = Document(doc, merged)
@@ -125,6 +144,29 @@ def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> 
         elif uri and not uri.startswith("data:"):
             document.warnings.append(f"image {uri!r} was not provided; the output still refers to it")
     return document
+
+
+def _compressed_source(
+    view: dict[str, Any], index: int, structure: gltf_schema.Document, empty: set[int]
+) -> dict[str, Any] | None:
+    """The meshopt block of bufferView `index`, proven to lie in a buffer with data; None for a
+    plain view, which may not lie in a meshopt fallback buffer that has none."""
+    source = gltf_compressed.meshopt_source(view, index)
+    if source is None:
+        if view["buffer"] in empty:
+            raise InvalidAsset(f"glTF bufferView {index} lies in buffer {view['buffer']}, which holds no data")
+        return None
+    if source["buffer"] >= len(structure.buffers) or source["buffer"] in empty:
+        raise InvalidAsset(
+            f"glTF bufferView {index}'s compressed data is in buffer {source['buffer']!r}, which has none"
+        )
+    end = source["byteOffset"] + source["byteLength"]
+    if end > structure.buffers[source["buffer"]].byteLength:
+        raise InvalidAsset(
+            f"glTF bufferView {index}'s compressed data spans bytes {source['byteOffset']} to {end} of buffer "
+            f"{source['buffer']}, which has {structure.buffers[source['buffer']].byteLength}"
+        )
+    return source
 
 
 def _split_glb(data: bytes) -> tuple[dict[str, Any], bytes | None]:
@@ -621,9 +663,12 @@ def check(data: bytes, resources: Mapping[str, bytes] | None = None, limits: Lim
             "export it without that compression or extension"
         )
     check_size(document, limits or Limits())
+    gltf_compressed.draco_primitives(document.json)
     blob = buffers.byte_array(document.blob)
+    views = document.json.get("bufferViews", [])
     for index, accessor in enumerate(document.json.get("accessors", [])):
-        if "bufferView" in accessor:
+        # A compressed view's bytes exist once decoded: its size was checked against its block.
+        if "bufferView" in accessor and gltf_compressed.extension_block(views[accessor["bufferView"]], MESHOPT) is None:
             _accessor_window(blob, document.json, index)
     return document
 
@@ -643,6 +688,7 @@ def read(
     """
     limits = limits or Limits()
     document = check(data, resources, limits)
+    gltf_compressed.decompress(document.json, document.blob, limits)
     tree = _hierarchy(document.json)
     has_skin = any("mesh" in n and "skin" in n for n in document.json.get("nodes", []))
     if has_skin and skeleton is not None:

@@ -1,0 +1,252 @@
+"""Compressed glTF: EXT_meshopt_compression bufferViews and KHR_draco_mesh_compression primitives
+decoded into plain accessors, so the reader and the writer see an ordinary document.
+
+Decoding is the only step whose output size is not the file's size: every decoded size is taken
+from the JSON (meshopt's count and stride, the accessor counts Draco must reproduce) and checked
+against the job's memory before anything is decoded, and what a decoder returns must have
+exactly that size. The decoders are meshoptimizer's own (the `meshopt` binding) and Google's
+Draco (`DracoPy`); both check their input's bounds themselves.
+"""
+
+from typing import Any
+
+import DracoPy
+import meshopt
+import numpy as np
+
+from worker.errors import InvalidAsset, LimitExceeded
+from worker.formats import buffers
+from worker.limits import Limits
+
+MESHOPT = "EXT_meshopt_compression"
+DRACO = "KHR_draco_mesh_compression"
+DECODED_SHARE_OF_JOB_MEMORY = 0.25
+"""Fraction of a job's memory (Limits.max_job_memory_mb) its decompressed arrays may take, all
+decoders together: the pipeline needs the rest."""
+_MESHOPT_FILTERS = ("NONE", "OCTAHEDRAL", "QUATERNION", "EXPONENTIAL", "COLOR")
+_MESHOPT_ATTRIBUTE_STRIDE_BYTES = range(4, 257, 4)
+_MESHOPT_INDEX_STRIDE_BYTES = (2, 4)
+_DRACO_MAGIC = b"DRACO"
+_COMPONENT_DTYPE = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+
+
+def extension_block(item: dict[str, Any], name: str) -> Any:
+    """`item`'s extension `name` (None when absent, or when "extensions" is not an object)."""
+    extensions = item.get("extensions")
+    return extensions.get(name) if isinstance(extensions, dict) else None
+
+
+def is_meshopt_fallback(buffer: dict[str, Any]) -> bool:
+    """A buffer that only stands in for meshopt-compressed views and may hold no data."""
+    extension = extension_block(buffer, MESHOPT)
+    return isinstance(extension, dict) and extension.get("fallback") is True
+
+
+def meshopt_source(view: dict[str, Any], index: int) -> dict[str, Any] | None:
+    """The EXT_meshopt_compression block of bufferView `index`, its fields checked; None when plain.
+
+    Returns the block with defaults filled in: buffer, byteOffset, byteLength, byteStride, count,
+    mode, filter. Raises InvalidAsset when a field is missing, of the wrong type or out of range.
+    """
+    block = extension_block(view, MESHOPT)
+    if block is None:
+        return None
+    where = f"glTF bufferView {index}'s {MESHOPT}"
+    if not isinstance(block, dict):
+        raise InvalidAsset(f"{where} is not an object")
+    fields = {"byteOffset": 0, "filter": "NONE"} | block
+    for name in ("buffer", "byteOffset", "byteLength", "byteStride", "count"):
+        if not buffers.is_count(fields.get(name)):
+            raise InvalidAsset(f"{where} has an invalid {name}: {fields.get(name)!r}")
+    strides = _MESHOPT_ATTRIBUTE_STRIDE_BYTES if fields.get("mode") == "ATTRIBUTES" else _MESHOPT_INDEX_STRIDE_BYTES
+    if fields.get("mode") not in ("ATTRIBUTES", "TRIANGLES", "INDICES") or fields["filter"] not in _MESHOPT_FILTERS:
+        raise InvalidAsset(f"{where} has an unknown mode {fields.get('mode')!r} or filter {fields['filter']!r}")
+    if fields["byteStride"] not in strides or (fields["mode"] == "TRIANGLES" and fields["count"] % 3):
+        raise InvalidAsset(
+            f"{where} has a byteStride of {fields['byteStride']} or count {fields['count']} its mode forbids"
+        )
+    if fields["count"] * fields["byteStride"] != view.get("byteLength"):
+        raise InvalidAsset(
+            f"{where} decodes to {fields['count']} x {fields['byteStride']} bytes, "
+            f"but the bufferView is {view.get('byteLength')!r} bytes long"
+        )
+    return fields
+
+
+def decoded_budget_bytes(limits: Limits) -> int:
+    """Bytes of decompressed data one job may hold."""
+    return int(limits.max_job_memory_mb * 2**20 * DECODED_SHARE_OF_JOB_MEMORY)
+
+
+def _check_budget(expected: int, limits: Limits, what: str) -> None:
+    if expected > decoded_budget_bytes(limits):
+        raise LimitExceeded(
+            f"the glTF's {what} would decompress to {expected:,} bytes; "
+            f"this service decompresses at most {decoded_budget_bytes(limits):,}"
+        )
+
+
+def decode_meshopt_views(doc: dict[str, Any], blob: bytearray, limits: Limits) -> None:
+    """Replace every meshopt-compressed bufferView of `doc` by its decoded bytes, appended to `blob`.
+
+    Expects the merged single-buffer form of `worker.formats.gltf.load_document`, where each
+    block's byteOffset already counts from the start of `blob`.
+    """
+    views = doc.get("bufferViews", [])
+    sources = [(i, meshopt_source(view, i)) for i, view in enumerate(views)]
+    sources = [(i, source) for i, source in sources if source is not None]
+    _check_budget(sum(s["count"] * s["byteStride"] for _, s in sources), limits, "meshopt bufferViews")
+    for i, source in sources:
+        compressed = _bytes_at(blob, source["byteOffset"], source["byteLength"], f"glTF bufferView {i}'s meshopt data")
+        try:
+            decoded = meshopt.decode_gltf_buffer(
+                compressed, source["count"], source["byteStride"], source["mode"], source["filter"]
+            )
+        except ValueError as exc:
+            raise InvalidAsset(f"glTF bufferView {i} holds malformed meshopt data: {exc}") from exc
+        payload = np.ascontiguousarray(decoded).tobytes()
+        if len(payload) != source["count"] * source["byteStride"]:
+            raise InvalidAsset(f"glTF bufferView {i}'s meshopt data decoded to {len(payload)} bytes")
+        blob += b"\0" * (-len(blob) % 4)
+        others = {k: v for k, v in views[i]["extensions"].items() if k != MESHOPT}
+        views[i] = {k: v for k, v in views[i].items() if k != "extensions"} | {
+            "buffer": 0,
+            "byteOffset": len(blob),
+            "byteLength": len(payload),
+        }
+        if others:
+            views[i]["extensions"] = others
+        blob += payload
+    _drop_extension_name(doc, MESHOPT)
+
+
+def _bytes_at(blob: bytearray, start: int, length: int, what: str) -> bytes:
+    """A copy of `length` bytes of `blob` from `start`, proven inside it (a copy, so that `blob`
+    may grow afterwards: a bytearray with a live numpy view cannot be resized)."""
+    return buffers.strided_window(buffers.byte_array(blob), start, 1, length, length, what).tobytes()
+
+
+def _accessor_bytes(accessor: dict[str, Any]) -> int:
+    return accessor["count"] * _WIDTH[accessor["type"]] * np.dtype(_COMPONENT_DTYPE[accessor["componentType"]]).itemsize
+
+
+def draco_primitives(doc: dict[str, Any]) -> list[tuple[int, int, dict[str, Any]]]:
+    """(mesh, primitive, extension block) of every Draco-compressed primitive, the blocks checked.
+
+    Raises InvalidAsset when a block names a bufferView or an attribute that does not exist, or a
+    compressed primitive has no indices accessor.
+    """
+    found = []
+    views = doc.get("bufferViews", [])
+    for m, mesh in enumerate(doc.get("meshes", [])):
+        for p, primitive in enumerate(mesh.get("primitives", [])):
+            block = extension_block(primitive, DRACO)
+            if block is None:
+                continue
+            where = f"glTF mesh {m} primitive {p}'s {DRACO}"
+            if not isinstance(block, dict) or not isinstance(block.get("attributes"), dict):
+                raise InvalidAsset(f"{where} has no attributes object")
+            if not buffers.is_count(block.get("bufferView")) or block["bufferView"] >= len(views):
+                raise InvalidAsset(f"{where} refers to bufferView {block.get('bufferView')!r}, which does not exist")
+            for name, unique_id in block["attributes"].items():
+                if name not in primitive["attributes"] or not buffers.is_count(unique_id):
+                    raise InvalidAsset(f"{where} maps {name!r} to {unique_id!r}: not an attribute of the primitive")
+            if "indices" not in primitive or primitive.get("mode", 4) != 4:
+                raise InvalidAsset(f"{where} must have indices and triangles, as the extension requires")
+            found.append((m, p, block))
+    return found
+
+
+def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits) -> None:
+    """Decode every Draco-compressed primitive of `doc` into plain accessors appended to `blob`.
+
+    The accessors the primitive names keep their count, type and componentType: the decoded
+    mesh must have exactly as many points and triangle corners, else the file is refused.
+    Accessors that already have data (an uncompressed fallback) are left as they are.
+    """
+    accessors = doc.get("accessors", [])
+    found = draco_primitives(doc)
+    expected = 0
+    for m, p, block in found:
+        primitive = doc["meshes"][m]["primitives"][p]
+        named = [primitive["attributes"][name] for name in block["attributes"]] + [primitive["indices"]]
+        expected += sum(_accessor_bytes(accessors[i]) for i in set(named) if "bufferView" not in accessors[i])
+    _check_budget(expected, limits, "Draco meshes")
+    for m, p, block in found:
+        primitive = doc["meshes"][m]["primitives"][p]
+        where = f"glTF mesh {m} primitive {p}"
+        view = doc["bufferViews"][block["bufferView"]]
+        data = _bytes_at(blob, view.get("byteOffset", 0), view["byteLength"], f"{where}'s Draco data")
+        if not data.startswith(_DRACO_MAGIC):
+            raise InvalidAsset(f"{where}'s Draco data does not start with the Draco header")
+        decoded = _draco_decode(data, where)
+        corners = np.asarray(decoded.faces).reshape(-1)
+        _store(doc, blob, primitive["indices"], corners, where, "indices")
+        for name, unique_id in block["attributes"].items():
+            attribute = decoded.get_attribute_by_unique_id(unique_id)
+            if attribute is None:
+                raise InvalidAsset(f"{where}'s Draco data has no attribute {unique_id} for {name}")
+            _store(doc, blob, primitive["attributes"][name], np.asarray(attribute["data"]), where, name)
+        rest = {k: v for k, v in primitive["extensions"].items() if k != DRACO}
+        primitive.pop("extensions")
+        if rest:
+            primitive["extensions"] = rest
+    _drop_extension_name(doc, DRACO)
+
+
+def _draco_decode(data: bytes, where: str) -> Any:
+    try:
+        return DracoPy.decode(data)
+    except (DracoPy.FileTypeException, ValueError, RuntimeError) as exc:
+        raise InvalidAsset(f"{where}'s Draco data cannot be decoded: {exc}") from exc
+
+
+def _store(doc: dict[str, Any], blob: bytearray, index: int, values: np.ndarray, where: str, what: str) -> None:
+    """Give accessor `index` a new bufferView holding `values`, which must match its count and width."""
+    accessor = doc["accessors"][index]
+    if "bufferView" in accessor:
+        return
+    width = _WIDTH[accessor["type"]]
+    rows = values.reshape(len(values), -1) if values.ndim > 1 else values.reshape(-1, 1)
+    if rows.shape != (accessor["count"], width):
+        raise InvalidAsset(
+            f"{where}'s Draco data decodes {what} as {rows.shape[0]} x {rows.shape[1]} values; "
+            f"its accessor {index} expects {accessor['count']} x {width}"
+        )
+    stored = np.ascontiguousarray(rows.astype(_COMPONENT_DTYPE[accessor["componentType"]]))
+    payload = stored.tobytes()
+    # The bounds a writer gives are those of its data before quantization; plain data must lie
+    # within its accessor's bounds, so they become those of the decoded values.
+    for bound, reduce in (("min", np.min), ("max", np.max)):
+        if bound in accessor and len(stored):
+            accessor[bound] = reduce(stored, axis=0).tolist()
+    blob += b"\0" * (-len(blob) % 4)
+    views = doc.setdefault("bufferViews", [])
+    views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(payload)})
+    blob += payload
+    accessor.pop("byteOffset", None)
+    accessor["bufferView"] = len(views) - 1
+
+
+def _drop_extension_name(doc: dict[str, Any], name: str) -> None:
+    """Take a decoded extension out of extensionsUsed/Required and off the buffers."""
+    for key in ("extensionsUsed", "extensionsRequired"):
+        if key in doc:
+            doc[key] = [n for n in doc[key] if n != name]
+            if not doc[key]:
+                del doc[key]
+    for buffer in doc.get("buffers", []):
+        extensions = buffer.get("extensions")
+        if isinstance(extensions, dict) and name in extensions:
+            del extensions[name]
+            if not extensions:
+                del buffer["extensions"]
+
+
+def decompress(doc: dict[str, Any], blob: bytearray, limits: Limits) -> None:
+    """Decode every compressed part of a merged document in place (meshopt views, then Draco)."""
+    decode_meshopt_views(doc, blob, limits)
+    decode_draco_primitives(doc, blob, limits)
+    if doc.get("buffers"):
+        doc["buffers"][0]["byteLength"] = len(blob)
