@@ -13,6 +13,7 @@ import meshopt
 import numpy as np
 
 from worker.formats import buffers, gltf
+from worker.formats.gltf_compressed import DRACO, MESHOPT
 
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 _INT16_MAX = 32767
@@ -24,6 +25,13 @@ def split(data: bytes) -> tuple[dict[str, Any], bytes]:
     """The JSON and the merged binary data of a GLB, every bufferView in buffer 0."""
     document = gltf.load_document(data)
     return document.json, bytes(document.blob)
+
+
+def split_raw(data: bytes) -> tuple[dict[str, Any], bytes]:
+    """The JSON (unchecked, buffers as they are) and the BIN chunk of a GLB."""
+    json_length = struct.unpack_from("<I", data, 12)[0]
+    rest = data[20 + json_length :]
+    return json.loads(data[20 : 20 + json_length]), rest[8 : 8 + struct.unpack_from("<I", rest)[0]] if rest else b""
 
 
 def join(doc: dict[str, Any], blob: bytes) -> bytes:
@@ -100,7 +108,7 @@ def meshopt_compressed(data: bytes) -> bytes:
             continue
         compressed += b"\0" * (-len(compressed) % 4)
         view["extensions"] = {
-            "EXT_meshopt_compression": {
+            MESHOPT: {
                 "buffer": 0,
                 "byteOffset": len(compressed),
                 "byteLength": len(encoded),
@@ -126,9 +134,9 @@ def meshopt_compressed(data: bytes) -> bytes:
             fallback_offset += view["byteLength"] + (-view["byteLength"] % 4)
     doc["buffers"] = [
         {"byteLength": len(compressed)},
-        {"byteLength": fallback_offset, "extensions": {"EXT_meshopt_compression": {"fallback": True}}},
+        {"byteLength": fallback_offset, "extensions": {MESHOPT: {"fallback": True}}},
     ]
-    _require(doc, "EXT_meshopt_compression")
+    _require(doc, MESHOPT)
     return join(doc, bytes(compressed))
 
 
@@ -156,12 +164,10 @@ def draco_compressed(data: bytes) -> bytes:
             out += b"\0" * (-len(out) % 4)
             doc["bufferViews"].append({"buffer": 0, "byteOffset": len(out), "byteLength": len(encoded)})
             out += encoded
-            primitive["extensions"] = {
-                "KHR_draco_mesh_compression": {"bufferView": len(doc["bufferViews"]) - 1, "attributes": ids}
-            }
+            primitive["extensions"] = {DRACO: {"bufferView": len(doc["bufferViews"]) - 1, "attributes": ids}}
             for index in [*attributes.values(), primitive["indices"]]:
                 doc["accessors"][index].pop("bufferView", None)
-    _require(doc, "KHR_draco_mesh_compression")
+    _require(doc, DRACO)
     return join(doc, bytes(out))
 
 
