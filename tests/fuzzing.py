@@ -342,6 +342,20 @@ def glb_hot_offsets(data: bytes) -> tuple[int, ...]:
     return (0, 4, 8, 12, 16, json_end, json_end + 4, json_end + 8, json_end + 12)
 
 
+def compressed_hot_offsets(data: bytes) -> tuple[int, ...]:
+    """The GLB's hot offsets plus the first bytes of each Draco and meshopt stream: headers, counts
+    and the first blocks the decoders read."""
+    document, _ = split_glb(data)
+    bin_start = 20 + struct.unpack_from("<I", data, 12)[0] + 8
+    starts = [v.get("byteOffset", 0) for v in document.get("bufferViews", []) if v.get("buffer") == 0]
+    starts += [
+        v["extensions"]["EXT_meshopt_compression"]["byteOffset"]
+        for v in document.get("bufferViews", [])
+        if "EXT_meshopt_compression" in v.get("extensions", {})
+    ]
+    return glb_hot_offsets(data) + tuple(bin_start + s + k for s in starts for k in (0, 1, 5, 8, 11, 12, 16, 24))
+
+
 @st.composite
 def mutated_glb_json(draw: st.DrawFn, data: bytes) -> bytes:
     document, blob = split_glb(data)
@@ -428,6 +442,17 @@ def mesh_seeds(file_type: str) -> list[Seed]:
 def glb_seeds() -> list[Seed]:
     """Three small shared models: two bones, a rigged cylinder, an animated fox."""
     return [(name, (MODELS_DIR / name).read_bytes()) for name in ("SimpleSkin.glb", "RiggedSimple.glb", "Fox.glb")]
+
+
+def compressed_glb_seeds() -> list[Seed]:
+    """The rigged cylinder compressed with Draco and with meshopt."""
+    from tests import gltf_variants
+
+    data = (MODELS_DIR / "RiggedSimple.glb").read_bytes()
+    return [
+        ("draco.glb", gltf_variants.draco_compressed(data)),
+        ("meshopt.glb", gltf_variants.meshopt_compressed(data)),
+    ]
 
 
 def zip_seed() -> Seed:
@@ -522,6 +547,12 @@ TARGETS = {
     for target in (
         Target("glb-json", glb_seeds, mutated_glb_json, read_mesh),
         Target("glb-binary", glb_seeds, lambda d: mutated_bytes(d, glb_hot_offsets(d)), read_mesh),
+        Target(
+            "glb-compressed",
+            compressed_glb_seeds,
+            lambda d: mutated_glb_json(d) | mutated_bytes(d, compressed_hot_offsets(d)),
+            read_mesh,
+        ),
         Target("obj", lambda: mesh_seeds("obj"), mutated_text, read_mesh),
         Target("ply", lambda: mesh_seeds("ply"), _text_or_bytes, read_mesh),
         Target("stl", lambda: mesh_seeds("stl"), lambda d: mutated_bytes(d, (80, 84, 96)) | mutated_text(d), read_mesh),
