@@ -38,7 +38,7 @@ POLL_INTERVAL_S = 0.5
 TIMEOUT_S = 60.0
 NO_WORKER_AFTER_S = 5.0
 """How long a job may sit queued before the client asks the server whether any worker is alive."""
-MODEL_SUFFIXES = frozenset((".glb", ".gltf", ".obj", ".ply", ".stl", ".off", ".smd", ".bvh", ".json"))
+MODEL_SUFFIXES = frozenset((".glb", ".gltf", ".vrm", ".obj", ".ply", ".stl", ".off", ".smd", ".bvh", ".json"))
 """The files a folder batch sends (meshes and skeletons); anything else is skipped and reported."""
 SHOWN_FIELDS = ("status", "stage", "progress", "queue_position", "counts")
 
@@ -165,6 +165,30 @@ def folder_inputs(folder: Path) -> tuple[list[Path], list[Path]]:
     return models, [p for p in files if p not in models]
 
 
+def referenced_files(mesh: Path) -> list[tuple[str, Path]]:
+    """(relative path, file) of each file beside a .gltf that it refers to (buffers, images).
+
+    Only paths inside the .gltf's folder are followed: a file that names `../secret` or
+    `file:///etc/passwd` sends nothing (and the server says what is missing).
+    """
+    if mesh.suffix.lower() != ".gltf":
+        return []
+    try:
+        doc = json.loads(mesh.read_bytes())
+        uris = [item.get("uri") for key in ("buffers", "images") for item in doc.get(key, [])]
+    except (ValueError, AttributeError, TypeError):
+        return []  # the server names what is wrong with the file
+    found = []
+    for uri in dict.fromkeys(u for u in uris if isinstance(u, str) and not u.startswith("data:")):
+        parts = [part for part in unquote(uri).replace("\\", "/").split("/") if part not in ("", ".")]
+        if not parts or ".." in parts or ":" in uri or uri.startswith("/"):
+            continue
+        path = mesh.parent.joinpath(*parts)
+        if path.is_file():
+            found.append(("/".join(parts), path))
+    return found
+
+
 def skipped_entry(path: Path) -> dict[str, Any]:
     """The manifest entry of a file a folder batch did not send."""
     reason = "hidden file" if path.name.startswith(".") else f"not a model file ({path.suffix or 'no extension'})"
@@ -205,10 +229,11 @@ class Client:
         return response
 
     def submit(self, mesh: Path | str, skeleton: Path | str | None = None, params: dict[str, Any] | None = None) -> str:
-        """Upload a mesh (and skeleton); returns the job id."""
-        files = {"mesh": (Path(mesh).name, Path(mesh).read_bytes())}
+        """Upload a mesh (and skeleton, and the files a .gltf refers to); returns the job id."""
+        files = [("mesh", (Path(mesh).name, Path(mesh).read_bytes()))]
         if skeleton is not None:
-            files["skeleton"] = (Path(skeleton).name, Path(skeleton).read_bytes())
+            files.append(("skeleton", (Path(skeleton).name, Path(skeleton).read_bytes())))
+        files += [("resources", (name, path.read_bytes())) for name, path in referenced_files(Path(mesh))]
         response = self._call("POST", "/v1/jobs", files=files, data={"params": json.dumps(params or {})})
         return response.json()["id"]
 
@@ -313,8 +338,11 @@ class Client:
         if not models:
             raise FileNotFoundError(errno.ENOENT, "no model files in the folder", str(folder))
         files = [("mesh", (p.name, p.read_bytes())) for p in models]
+        # A batch knows its files by name: a .gltf's .bin and images go with it, flat.
+        referenced = {path for p in models for _, path in referenced_files(p)} - set(models)
+        files += [("mesh", (path.name, path.read_bytes())) for path in sorted(referenced)]
         response = self._call("POST", "/v1/batches", files=files, data={"params": json.dumps(params or {})})
-        return response.json()["id"], skipped
+        return response.json()["id"], [p for p in skipped if p not in referenced]
 
     def wait_batch(
         self, batch_id: str, progress: Progress | None = None, timeout_s: float | None = None

@@ -119,7 +119,16 @@ def _asset_entries(archive: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
     return entries
 
 
-def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
+def _entry_name(raw: str, keep_folders: bool) -> str:
+    """An entry's clean name, or with `keep_folders` its path of clean parts ("textures/skin.png";
+    a ".." part cleans to a plain name, so no path leaves the archive)."""
+    if not keep_folders:
+        return clean_upload_name(raw, "upload")
+    parts = [part for part in raw.replace("\\", "/").split("/") if part not in ("", ".")]
+    return "/".join(clean_upload_name(part, "upload") for part in parts) or "upload"
+
+
+def read_zip(data: bytes, caps: ZipCaps, keep_folders: bool = False) -> list[tuple[str, bytes]]:
     """The files of a .zip as (clean name, bytes), refusing bombs and unreadable entries.
 
     Parameters
@@ -128,6 +137,8 @@ def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
         The uploaded archive.
     caps : ZipCaps
         Per-entry and whole-archive limits on expanded size, in bytes.
+    keep_folders : bool
+        Name each file by its path in the archive (cleaned part by part), not its last part.
 
     Returns
     -------
@@ -148,5 +159,5 @@ def read_zip(data: bytes, caps: ZipCaps) -> list[tuple[str, bytes]]:
             except MALFORMED as exc:
                 raise BadRequest(f"zip entry {info.filename!r} cannot be read: {exc}") from exc
             total += len(content)
-            files.append((clean_upload_name(info.filename, "upload"), content))
+            files.append((_entry_name(info.filename, keep_folders), content))
     return files

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from pydantic import ValidationError
 
 from worker.errors import HeatskinError, first_error
-from worker.formats import OUTPUT_FORMATS, skeleton_json
+from worker.formats import OUTPUT_FORMATS, result_suffix, skeleton_json
 from worker.local import skin_files
 from worker.params import SkinParams
 
@@ -82,7 +82,8 @@ def cmd_skin(args: argparse.Namespace) -> int:
         _resources(mesh_path),
         ProgressBar(args.quiet),
     )
-    output = Path(args.output) if args.output else mesh_path.with_name(f"{mesh_path.stem}.skinned.{outcome.fmt}")
+    written_as = result_suffix(mesh_path.name, outcome.fmt)
+    output = Path(args.output) if args.output else mesh_path.with_name(f"{mesh_path.stem}.skinned.{written_as}")
     output.write_bytes(outcome.data)
     if args.report:
         Path(args.report).write_text(json.dumps(outcome.report, indent=2))

@@ -13,7 +13,7 @@ from service.settings import Settings
 from worker import formats
 from worker.errors import first_error
 from worker.params import SkinParams
-from worker.storage import BlobStore, upload_key
+from worker.storage import BlobStore, resource_key, upload_key
 
 CACHE_KEY = "heatskin:cache:{}:{}"
 """Redis string per (owner, content hash) -> the job id that made that result."""
@@ -31,12 +31,19 @@ def parse_params(text: str | None) -> SkinParams:
         raise Unprocessable(first_error(exc, root="params")) from exc
 
 
-def content_hash(mesh: tuple[str, bytes], skeleton: tuple[str, bytes] | None, params: SkinParams) -> str:
+def content_hash(
+    mesh: tuple[str, bytes],
+    skeleton: tuple[str, bytes] | None,
+    params: SkinParams,
+    resources: dict[str, bytes] | None = None,
+) -> str:
     digest = hashlib.sha256()
     for part in (mesh, skeleton):
         if part is not None:
             digest.update(part[1])
             digest.update(b"\0")
+    for uri, data in sorted((resources or {}).items()):
+        digest.update(hashlib.sha256(uri.encode()).digest() + hashlib.sha256(data).digest())
     digest.update(params.model_dump_json().encode())
     return digest.hexdigest()
 
@@ -50,14 +57,18 @@ def create_job(
     params: SkinParams,
     batch_id: str | None = None,
     owner: str | None = None,
+    resources: dict[str, bytes] | None = None,
 ) -> dict[str, Any]:
     """Store and queue one skinning job (or copy a cached result); returns its record.
+
+    `resources` (URI -> bytes) are the files a .gltf refers to, stored beside the mesh.
 
     A job with an `owner` (an API key's owner id) is visible to that key only, and the content
     cache answers an owner only with its own results: otherwise a hit would tell one key that
     another had already processed that exact file.
     """
-    formats.check_upload(*mesh, role="mesh", limits=settings.limits)
+    resources = resources or {}
+    formats.check_upload(*mesh, role="mesh", limits=settings.limits, resources=resources)
     if skeleton is not None:
         formats.check_upload(*skeleton, role="skeleton", limits=settings.limits)
     if params.resolution > settings.max_resolution:
@@ -67,11 +78,13 @@ def create_job(
     record: dict[str, Any] = {
         "id": queue.new_id(),
         "created_at": time.time(),
-        "inputs": {"mesh": mesh[0]} | ({"skeleton": skeleton[0]} if skeleton else {}),
+        "inputs": {"mesh": mesh[0]}
+        | ({"skeleton": skeleton[0]} if skeleton else {})
+        | ({"resources": list(resources)} if resources else {}),
         "params": params.model_dump(),
         "batch_id": batch_id,
         "owner": owner,
-        "content_hash": content_hash(mesh, skeleton, params),
+        "content_hash": content_hash(mesh, skeleton, params, resources),
     }
     cache_key = CACHE_KEY.format(owner or ANONYMOUS_OWNER, record["content_hash"])
     cached_id = redis.get(cache_key)
@@ -92,6 +105,8 @@ def create_job(
     store.put(upload_key(record["id"], "mesh"), mesh[1])
     if skeleton is not None:
         store.put(upload_key(record["id"], "skeleton"), skeleton[1])
+    for index, data in enumerate(resources.values()):
+        store.put(resource_key(record["id"], index), data)
     with redis.pipeline() as transaction:  # one round trip, and never a record without its queued job
         transaction.multi()  # explicitly, as RQ expects of a pipeline it is given
         queue.save_record(transaction, record)

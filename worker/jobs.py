@@ -18,7 +18,7 @@ from worker.errors import HeatskinError, LimitExceeded
 from worker.limits import Limits
 from worker.local import skin_files
 from worker.params import SkinParams
-from worker.storage import LocalStore, result_key, upload_key
+from worker.storage import LocalStore, resource_key, result_key, upload_key
 
 STAGE_SECONDS_KEY = "heatskin:metrics:stage_seconds"
 """Redis hash: stage name -> total seconds spent in it by succeeded jobs."""
@@ -69,7 +69,10 @@ def run_job(job_id: str, data_dir: str, inputs: dict[str, str], params: dict[str
         skeleton = (inputs["skeleton"], store.get(upload_key(job_id, "skeleton"))) if "skeleton" in inputs else None
         progress("load", 0.0)
         mesh = (inputs["mesh"], store.get(upload_key(job_id, "mesh")))
-        skinned = skin_files(mesh, skin_params, formats.output_formats, skeleton, progress=progress, limits=job_limits)
+        resources = {uri: store.get(resource_key(job_id, i)) for i, uri in enumerate(inputs.get("resources", []))}
+        skinned = skin_files(
+            mesh, skin_params, formats.output_formats, skeleton, resources, progress=progress, limits=job_limits
+        )
         for fmt, data in skinned.files.items():
             store.put(result_key(job_id, fmt), data)
         outcome: dict[str, Any] = {"report": skinned.report, "formats": list(skinned.files), "error": None}

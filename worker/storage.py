@@ -24,6 +24,11 @@ def upload_key(job_id: str, role: str) -> str:
     return f"uploads/{job_id}/{role}"
 
 
+def resource_key(job_id: str, index: int) -> str:
+    """The `index`-th file a job's .gltf refers to; its URI is the record's inputs["resources"][index]."""
+    return upload_key(job_id, f"resource-{index}")
+
+
 def result_key(job_id: str, fmt: str) -> str:
     return f"results/{job_id}/result.{fmt}"
 

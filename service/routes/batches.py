@@ -14,7 +14,7 @@ from fastapi.responses import JSONResponse, Response
 from redis import Redis
 from starlette.datastructures import UploadFile
 
-from service import archive, queue
+from service import archive, queue, uploads
 from service.deps import KeyedClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, NotFound
 from service.filenames import clean_upload_name, content_disposition, unique_names
@@ -59,10 +59,11 @@ def _create_batch(
 ) -> tuple[str, list[dict]]:
     """Store and queue a job per mesh, and the batch that lists them; returns its id and entries."""
     batch_id = uuid.uuid4().hex
+    files, resources = uploads.batch_resources(files)
     pairs, entries = _pair_inputs(files)
     for mesh, skeleton in pairs:
         try:
-            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id=batch_id, owner=owner)
+            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id, owner, resources.get(mesh[0]))
             entries.append({"input": mesh[0], "job_id": record["id"], "error": None})
         except HeatskinError as exc:
             entries.append({"input": mesh[0], "job_id": None, "error": exc.as_dict()})
@@ -163,7 +164,9 @@ def _output_names(jobs: list[dict], store: BlobStore) -> list[str | None]:
         job["status"] == "succeeded" and store.exists(result_key(job["job_id"], job["formats"][0])) for job in jobs
     ]
     names = [
-        clean_upload_name(f"{PurePath(job['input']).stem}.skinned.{job['formats'][0]}", "result")
+        clean_upload_name(
+            f"{PurePath(job['input']).stem}.skinned.{formats.result_suffix(job['input'], job['formats'][0])}", "result"
+        )
         for job, has_result in zip(jobs, present, strict=True)
         if has_result
     ]

@@ -11,13 +11,14 @@ from redis import Redis
 from redis.exceptions import RedisError
 from starlette.datastructures import UploadFile
 
-from service import queue
+from service import queue, uploads
 from service.deps import AUTHENTICATED, ClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.filenames import clean_upload_name, content_disposition
 from service.limits import check_rate
 from service.settings import Settings
 from service.submit import create_job, describe, idempotent, parse_params
+from worker.formats import result_suffix
 from worker.params import SkinParams
 from worker.storage import BlobStore, result_key
 
@@ -51,13 +52,17 @@ def _create(
     settings: Settings,
     mesh_file: tuple[str, bytes],
     skeleton_file: tuple[str, bytes] | None,
+    resource_files: list[tuple[str, bytes]],
     params: SkinParams,
     owner: str | None,
     client: str,
     idempotency_key: str | None,
 ) -> dict:
     """Store and queue the job, and remember it under the idempotency key."""
-    record = create_job(redis, store, settings, mesh_file, skeleton_file, params, owner=owner)
+    upload = uploads.gather(mesh_file, skeleton_file, resource_files, settings.max_upload_bytes)
+    record = create_job(
+        redis, store, settings, upload.mesh, upload.skeleton, params, owner=owner, resources=upload.resources
+    )
     idempotent(redis, client, idempotency_key, record["id"])
     return record
 
@@ -74,10 +79,15 @@ UPLOAD_BODY = {
                         "mesh": {
                             "type": "string",
                             "format": "binary",
-                            "description": ".glb .gltf .obj .ply .stl .off .smd",
+                            "description": ".glb .gltf .vrm .obj .ply .stl .off .smd, or .zip (a .gltf and its files)",
                         },
                         "skeleton": {"type": "string", "format": "binary", "description": ".bvh .smd .json"},
                         "params": {"type": "string", "description": "SkinParams as a JSON object (see /v1/params)"},
+                        "resources": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "the files a .gltf refers to, each named as its URI (scene.bin)",
+                        },
                     },
                 }
             },
@@ -111,9 +121,11 @@ async def submit(
     if content_type.startswith("multipart/form-data"):
         form = await request.form(max_part_size=settings.max_upload_bytes)
         mesh, skeleton = form.get("mesh"), form.get("skeleton")
-        unknown = set(form.keys()) - {"mesh", "skeleton", "params"}
+        unknown = set(form.keys()) - {"mesh", "skeleton", "params", uploads.RESOURCE_FIELD}
         if unknown:
-            raise BadRequest(f"unknown form fields: {', '.join(sorted(unknown))} (expected mesh, skeleton, params)")
+            raise BadRequest(
+                f"unknown form fields: {', '.join(sorted(unknown))} (expected mesh, skeleton, params, resources)"
+            )
         if not isinstance(mesh, UploadFile):
             raise BadRequest("the form has no 'mesh' file")
         mesh_file = (clean_upload_name(mesh.filename, "upload"), await mesh.read())
@@ -122,14 +134,29 @@ async def submit(
             if isinstance(skeleton, UploadFile)
             else None
         )
+        resource_files = await uploads.read_parts(form)
         params = parse_params(form.get("params") if isinstance(form.get("params"), str) else None)
     else:
         if not filename:
             raise BadRequest("send multipart/form-data with a 'mesh' file, or a raw body with ?filename=NAME")
-        mesh_file, skeleton_file = (clean_upload_name(filename, "upload"), await request.body()), None
+        mesh_file, skeleton_file, resource_files = (
+            (clean_upload_name(filename, "upload"), await request.body()),
+            None,
+            [],
+        )
         params = parse_params(params_query)
     record = await asyncio.to_thread(
-        _create, redis, store, settings, mesh_file, skeleton_file, params, owner, client, idempotency_key
+        _create,
+        redis,
+        store,
+        settings,
+        mesh_file,
+        skeleton_file,
+        resource_files,
+        params,
+        owner,
+        client,
+        idempotency_key,
     )
     return _accepted(record)
 
@@ -190,10 +217,11 @@ def result(
     if time.time() > finished + settings.result_ttl_s or not store.exists(result_key(job_id, fmt)):
         raise Gone("the result has expired and was removed; submit the file again")
     stem = PurePath(record["inputs"]["mesh"]).stem
+    suffix = result_suffix(record["inputs"]["mesh"], fmt)
     return Response(
         store.get(result_key(job_id, fmt)),
         media_type=MEDIA_TYPES[fmt],
-        headers={"Content-Disposition": content_disposition(f"{stem}.skinned.{fmt}")},
+        headers={"Content-Disposition": content_disposition(f"{stem}.skinned.{suffix}")},
     )
 
 

@@ -45,23 +45,36 @@ def detect(filename: str, data: bytes) -> str:
     if suffix == "obj" or any(line.startswith(("v ", "f ")) for line in text.splitlines()[:200]):
         return "obj"
     raise UnsupportedFormat(
-        f"{filename or 'the file'} is not a format Heatskin reads; meshes: .glb/.gltf, .obj, .ply, .stl, .off, .smd; "
-        "skeletons: .bvh, .smd, .json"
+        f"{filename or 'the file'} is not a format Heatskin reads; "
+        "meshes: .glb/.gltf/.vrm, .obj, .ply, .stl, .off, .smd; skeletons: .bvh, .smd, .json"
     )
 
 
-def check_upload(filename: str, data: bytes, role: str, limits: Limits | None = None) -> str:
+def check_upload(
+    filename: str, data: bytes, role: str, limits: Limits | None = None, resources: Mapping[str, bytes] | None = None
+) -> str:
     """Cheap checks an upload must pass before it is queued: a known format for its role, and
     for glTF a well-formed document within `limits` whose accessors all stay inside their data
-    (nothing is decoded). Returns the kind.
+    (nothing is decoded), its external files among `resources` (URI -> bytes). Returns the kind.
     """
     kind = detect(filename, data)
     allowed = MESH_FORMATS if role == "mesh" else SKELETON_FORMATS
     if kind not in allowed:
         raise UnsupportedFormat(f"{filename} looks like a {kind} file, which is not a {role} Heatskin reads")
     if kind == "gltf":
-        gltf.check(data, limits=limits)
+        gltf.check(data, resources, limits=limits)
     return kind
+
+
+VRM_SUFFIX = "vrm"
+"""A VRM avatar is a GLB; its result keeps the suffix avatar tools look for."""
+
+
+def result_suffix(mesh_name: str, fmt: str) -> str:
+    """The file suffix of a result in `fmt` for the upload `mesh_name` (a .vrm's GLB stays .vrm)."""
+    if fmt == "glb" and PurePath(mesh_name).suffix.lower() == f".{VRM_SUFFIX}":
+        return VRM_SUFFIX
+    return fmt
 
 
 def read_skeleton(filename: str, data: bytes, limits: Limits | None = None) -> Skeleton:
@@ -166,4 +179,13 @@ def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
     return to_json(asset, weights)
 
 
-__all__ = ["OUTPUT_FORMATS", "check_output", "detect", "output_formats", "read_asset", "read_skeleton", "write"]
+__all__ = [
+    "OUTPUT_FORMATS",
+    "check_output",
+    "detect",
+    "output_formats",
+    "read_asset",
+    "read_skeleton",
+    "result_suffix",
+    "write",
+]

@@ -28,6 +28,9 @@ _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 51
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
 _ARRAY_BUFFER = 34962
+VRM_EXTENSIONS = ("VRM", "VRMC_vrm", "VRMC_springBone", "VRMC_node_constraint", "VRMC_materials_mtoon")
+"""VRM 0.x and 1.0: humanoid bone names, look-at, spring bones and toon materials, all read by the
+avatar's runtime, none by the reader; the writer keeps them as they are."""
 KNOWN_REQUIRED_EXTENSIONS = (
     "KHR_materials_unlit",
     "KHR_texture_transform",
@@ -35,10 +38,11 @@ KNOWN_REQUIRED_EXTENSIONS = (
     "KHR_mesh_quantization",
     gltf_compressed.MESHOPT,
     gltf_compressed.DRACO,
+    *VRM_EXTENSIONS,
 )
 """Required extensions the reader knows: materials and textures pass through, quantized attributes
-are normalized or plain integers that `read_accessor` widens, and compressed data is decoded
-(`gltf_compressed`) before anything is read."""
+are normalized or plain integers that `read_accessor` widens, compressed data is decoded
+(`gltf_compressed`) before anything is read, and VRM's blocks pass through."""
 _KEPT_WEIGHT_SET = re.compile(r"JOINTS_([0-3])")
 """Old weight sets a re-skin keeps in place (zeroed when unused): the first four, never more."""
 SYNTHESIZED_FLOOR_BYTES = 2**20
@@ -78,6 +82,15 @@ def _decode_uri(uri: str, resources: Mapping[str, bytes]) -> bytes:
     if uri not in resources:
         raise InvalidAsset(f"glTF refers to an external file {uri!r} that was not provided")
     return resources[uri]
+
+
+def external_uris(data: bytes) -> list[str]:
+    """The URIs of the files a .gltf or .glb refers to (buffers, then images; no data: URIs), each
+    once, as the document writes them. Only the JSON is read."""
+    doc = _split_glb(data)[0] if data[:4] == GLB_MAGIC else buffers.load_json(data, "the glTF JSON")
+    structure = gltf_schema.check(doc)
+    uris = [buffer.uri for buffer in structure.buffers] + [image.uri for image in structure.images]
+    return list(dict.fromkeys(uri for uri in uris if uri is not None and not uri.startswith("data:")))
 
 
 def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> Document:

@@ -1,0 +1,221 @@
+"""Several files as one job (a .gltf with its .bin and textures, as parts or one .zip) and VRM
+avatars: through the upload rules, the API, the batch API, `Client.submit` and the CLI."""
+
+import io
+import json
+import zipfile
+from pathlib import Path
+
+import pytest
+from redis import Redis
+
+from bench.models import MODELS_DIR
+from heatskin import Client
+from heatskin.client import referenced_files
+from service import keys, uploads
+from service.errors import BadRequest, Unprocessable
+from tests.conftest import serving
+from tests.test_service import service, wait
+from worker import formats
+from worker.formats import gltf
+from worker.local import skin_files
+from worker.params import SkinParams
+
+FAST = SkinParams(resolution=32)
+CLIENT_PORT = 19231
+BUFFER_URI = "Cesium%20Man.bin"
+"""Percent-encoded, as the spec writes a space in a URI; the file itself is `Cesium Man.bin`."""
+IMAGE_URI = "textures/skin.png"
+
+
+def gltf_with_files() -> tuple[bytes, dict[str, bytes]]:
+    """CesiumMan as a .gltf whose buffer and texture are separate files: (JSON, path -> bytes)."""
+    document = gltf.load_document((MODELS_DIR / "CesiumMan.glb").read_bytes())
+    doc, blob = document.json, bytes(document.blob)
+    image = doc["images"][0]
+    view = doc["bufferViews"][image.pop("bufferView")]
+    texture = blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
+    image["uri"] = IMAGE_URI
+    doc["buffers"][0]["uri"] = BUFFER_URI
+    return json.dumps(doc).encode(), {"Cesium Man.bin": blob, IMAGE_URI: texture}
+
+
+def zip_of(entries: dict[str, bytes]) -> bytes:
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name, data in entries.items():
+            archive.writestr(name, data)
+    return buffer.getvalue()
+
+
+def vrm_from(stem: str) -> tuple[bytes, dict]:
+    """A shared GLB made VRM-shaped: a VRMC_vrm block naming its joints as humanoid bones."""
+    doc, blob = _split((MODELS_DIR / f"{stem}.glb").read_bytes())
+    joints = doc["skins"][0]["joints"]
+    block = {
+        "specVersion": "1.0",
+        "meta": {"name": stem, "authors": ["Heatskin tests"], "licenseUrl": "https://vrm.dev/licenses/1.0/"},
+        "humanoid": {"humanBones": {"hips": {"node": joints[0]}, "spine": {"node": joints[1]}}},
+    }
+    doc.setdefault("extensions", {})["VRMC_vrm"] = block
+    doc["extensionsUsed"] = [*doc.get("extensionsUsed", []), "VRMC_vrm"]
+    return gltf.pack_glb(gltf.Document(doc, bytearray(blob))), block
+
+
+def _split(data: bytes) -> tuple[dict, bytes]:
+    document = gltf.load_document(data)
+    return document.json, bytes(document.blob)
+
+
+# --- the upload rules -------------------------------------------------------------------
+
+
+def test_resources_match_the_uris_as_the_gltf_writes_them():
+    text, files = gltf_with_files()
+    matched = uploads.match_resources(("man.gltf", text), files.items())
+    assert matched == {BUFFER_URI: files["Cesium Man.bin"], IMAGE_URI: files[IMAGE_URI]}
+
+
+def test_a_missing_file_is_named_before_queueing():
+    text, files = gltf_with_files()
+    del files[IMAGE_URI]
+    with pytest.raises(Unprocessable, match=r"'textures/skin\.png', which was not uploaded"):
+        uploads.match_resources(("man.gltf", text), files.items())
+
+
+@pytest.mark.parametrize(
+    "uri", ["../secret.bin", "textures/../../secret.bin", "/etc/passwd", "file:///etc/passwd", "http://example.com/a"]
+)
+def test_uris_that_leave_the_upload_are_refused(uri):
+    text, files = gltf_with_files()
+    doc = json.loads(text)
+    doc["buffers"][0]["uri"] = uri
+    with pytest.raises(BadRequest, match="not a relative path among the uploaded files"):
+        uploads.match_resources(("man.gltf", json.dumps(doc).encode()), files.items())
+
+
+@pytest.mark.parametrize("name", ["../scene.bin", "/abs/scene.bin", "C:scene.bin", "a/\x00b.bin"])
+def test_resource_names_that_leave_the_upload_are_refused(name):
+    with pytest.raises(BadRequest, match="relative path"):
+        uploads.resource_path(name, "the resource file")
+
+
+def test_a_zip_holds_the_gltf_and_its_files_in_their_folders():
+    text, files = gltf_with_files()
+    entries = {"pack/man.gltf": text, "readme.txt": b"-"} | {f"pack/{k}": v for k, v in files.items()}
+    upload = uploads.gather(("man.zip", zip_of(entries)), None, [], 2**26)
+    assert upload.mesh == ("man.gltf", text)
+    assert set(upload.resources) == {BUFFER_URI, IMAGE_URI}
+    with pytest.raises(BadRequest, match="exactly one"):
+        uploads.gather(("two.zip", zip_of({"a.gltf": text, "b.glb": b"glTF"})), None, [], 2**26)
+
+
+def test_a_batch_counts_a_gltf_and_its_files_as_one_model():
+    text, files = gltf_with_files()
+    flat = [("man.gltf", text), ("Cesium Man.bin", files["Cesium Man.bin"]), ("skin.png", files[IMAGE_URI])]
+    left, resources = uploads.batch_resources([*flat, ("notes.txt", b"x")])
+    assert [name for name, _ in left] == ["man.gltf", "notes.txt"]
+    assert set(resources["man.gltf"]) == {BUFFER_URI, IMAGE_URI}
+
+
+def test_the_client_sends_only_files_inside_the_gltf_folder(tmp_path):
+    text, files = gltf_with_files()
+    doc = json.loads(text)
+    doc["images"].append({"uri": "../outside.png"})
+    (tmp_path / "outside.png").write_bytes(b"secret")
+    folder = tmp_path / "model"
+    (folder / "textures").mkdir(parents=True)
+    for name, data in files.items():
+        (folder / name).write_bytes(data)
+    (folder / "man.gltf").write_text(json.dumps(doc))
+    assert sorted(name for name, _ in referenced_files(folder / "man.gltf")) == ["Cesium Man.bin", IMAGE_URI]
+
+
+# --- through the API --------------------------------------------------------------------
+
+
+def test_a_gltf_with_its_files_as_parts_or_a_zip_is_one_job(redis_url, tmp_path, validator):
+    text, files = gltf_with_files()
+    parts = [("mesh", ("man.gltf", text))] + [("resources", (name, data)) for name, data in files.items()]
+    with service(redis_url, tmp_path) as client:
+        missing = client.post("/v1/jobs", files=parts[:-1])
+        assert missing.status_code == 422 and "skin.png" in missing.json()["error"]["message"]
+        outside = client.post("/v1/jobs", files=[*parts, ("resources", ("../x.bin", b"x"))])
+        assert outside.status_code == 400 and "relative path" in outside.json()["error"]["message"]
+        submitted = client.post("/v1/jobs", files=parts, data={"params": '{"resolution": 32}'})
+        assert submitted.status_code == 202, submitted.text
+        zipped = client.post(
+            "/v1/jobs",
+            files={"mesh": ("man.zip", zip_of({"man.gltf": text, **files}))},
+            data={"params": '{"resolution": 32, "max_influences": 3}'},
+        )
+        assert zipped.status_code == 202, zipped.text
+        for answer in (submitted, zipped):
+            assert wait(client, answer.json()["id"])["status"] == "succeeded"
+            result = client.get(f"/v1/jobs/{answer.json()['id']}/result")
+            assert "man.skinned.glb" in result.headers["content-disposition"]
+            validator(result.content)
+            doc = gltf.load_document(result.content).json  # self-contained: no resources needed
+            assert "uri" not in doc["images"][0] and "uri" not in doc["buffers"][0]
+
+
+def test_a_batch_zip_with_a_gltf_and_its_bin_is_one_job(redis_url, tmp_path):
+    text, files = gltf_with_files()
+    entries = {"man.gltf": text, "Cesium Man.bin": files["Cesium Man.bin"], "skin.png": files[IMAGE_URI]}
+    entries["simple.glb"] = (MODELS_DIR / "SimpleSkin.glb").read_bytes()
+    with service(redis_url, tmp_path, require_api_key=True) as client:
+        key = keys.add(Redis.from_url(redis_url), "studio")
+        batch = client.post(
+            "/v1/batches",
+            files={"mesh": ("models.zip", zip_of(entries))},
+            data={"params": '{"resolution": 32}'},
+            headers={"X-API-Key": key},
+        )
+        assert batch.status_code == 202, batch.text
+        assert sorted(job["input"] for job in batch.json()["jobs"]) == ["man.gltf", "simple.glb"]
+        for job in batch.json()["jobs"]:
+            assert wait(client, job["job_id"], headers={"X-API-Key": key})["status"] == "succeeded"
+
+
+def test_client_submit_sends_the_files_a_gltf_refers_to(tmp_path, validator):
+    text, files = gltf_with_files()
+    (tmp_path / "model" / "textures").mkdir(parents=True)
+    for name, data in files.items():
+        (tmp_path / "model" / name).write_bytes(data)
+    (tmp_path / "model" / "man.gltf").write_bytes(text)
+    with serving(tmp_path / "data", CLIENT_PORT) as base:
+        written = Client(base).skin(tmp_path / "model" / "man.gltf", params={"resolution": 32})
+    assert Path(written).name == "man.skinned.glb"
+    validator(Path(written).read_bytes())
+
+
+# --- VRM --------------------------------------------------------------------------------
+
+
+def test_a_vrm_is_reskinned_with_its_extensions_untouched(validator):
+    data, block = vrm_from("CesiumMan")
+    assert formats.check_upload("avatar.vrm", data, "mesh") == "gltf"
+    outcome = skin_files(("avatar.vrm", data), FAST)
+    doc = gltf.load_document(outcome.data).json
+    assert doc["extensions"]["VRMC_vrm"] == block and "VRMC_vrm" in doc["extensionsUsed"]
+    assert formats.result_suffix("avatar.vrm", outcome.fmt) == "vrm"
+    validator(outcome.data)
+
+
+def test_a_vrm_that_requires_its_extension_is_read(validator):
+    data, _ = vrm_from("RiggedSimple")
+    doc, blob = _split(data)
+    doc["extensionsRequired"] = ["VRMC_vrm"]
+    outcome = skin_files(("avatar.vrm", gltf.pack_glb(gltf.Document(doc, bytearray(blob)))), FAST)
+    assert gltf.load_document(outcome.data).json["extensionsRequired"] == ["VRMC_vrm"]
+
+
+def test_the_api_names_a_vrm_result_vrm(redis_url, tmp_path):
+    data, _ = vrm_from("RiggedSimple")
+    with service(redis_url, tmp_path) as client:
+        answer = client.post("/v1/jobs", files={"mesh": ("avatar.vrm", data)}, data={"params": '{"resolution": 32}'})
+        assert answer.status_code == 202, answer.text
+        assert wait(client, answer.json()["id"])["status"] == "succeeded"
+        result = client.get(f"/v1/jobs/{answer.json()['id']}/result")
+        assert "avatar.skinned.vrm" in result.headers["content-disposition"]
+        assert result.headers["content-type"] == "model/gltf-binary"
