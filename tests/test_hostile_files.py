@@ -176,8 +176,8 @@ def test_overflowing_transforms_fail_with_a_reason():
 
 def test_an_unknown_required_extension_is_named_before_any_geometry():
     assert_refused(
-        mutated("CesiumMan", _set("extensionsRequired", ["KHR_draco_mesh_compression"])),
-        "KHR_draco_mesh_compression",
+        mutated("CesiumMan", _set("extensionsRequired", ["EXT_texture_webp", "KHR_draco_mesh_compression"])),
+        "extension EXT_texture_webp, which",
         UnsupportedFormat,
     )
 
