@@ -157,6 +157,9 @@ def test_a_gltf_with_its_files_as_parts_or_a_zip_is_one_job(redis_url, tmp_path,
             validator(result.content)
             doc = gltf.load_document(result.content).json  # self-contained: no resources needed
             assert "uri" not in doc["images"][0] and "uri" not in doc["buffers"][0]
+            # another format is written on demand from the stored upload and its files
+            weights = client.get(f"/v1/jobs/{answer.json()['id']}/result", params={"format": "json"})
+            assert weights.status_code == 200 and len(weights.json()["parts"][0]["weights"]) == 3273
 
 
 def test_a_batch_zip_with_a_gltf_and_its_bin_is_one_job(redis_url, tmp_path):
