@@ -12,7 +12,7 @@ from bench.models import MODELS_DIR
 from tests import gltf_variants
 from worker import formats
 from worker.errors import InvalidAsset, LimitExceeded
-from worker.formats import gltf
+from worker.formats import gltf, gltf_compressed
 from worker.limits import Limits
 from worker.local import skin_files
 from worker.params import SkinParams
@@ -35,6 +35,7 @@ VARIANTS: dict[str, tuple[Callable[[bytes], bytes], float]] = {
 def dense_weights(data: bytes) -> list[np.ndarray]:
     """Per primitive, (V, nodes) weight of each node on each vertex, read from a written GLB."""
     document = gltf.load_document(data)
+    gltf_compressed.decompress(document.json, document.blob, Limits())
     doc, out = document.json, []
     for node in doc["nodes"]:
         if "mesh" not in node:
@@ -71,13 +72,27 @@ def test_variant_reads_skins_and_validates_like_the_plain_file(variant, cesium_m
     outcome = skin_files((f"CesiumMan.{variant}.glb", data), FAST)
     report = validator(outcome.data)
     doc = gltf.load_document(outcome.data).json
-    assert not {gltf_variants.MESHOPT, gltf_variants.DRACO} & set(doc.get("extensionsUsed", []))
+    kept = {gltf_variants.DRACO} if variant == "draco" else set()
+    assert {gltf_variants.MESHOPT, gltf_variants.DRACO} & set(doc.get("extensionsRequired", [])) == kept
     assert report["errors"] == 0
     weights = dense_weights(outcome.data)
     assert [w.shape for w in weights] == [w.shape for w in plain_weights]
     for mine, plain in zip(weights, plain_weights, strict=True):
         assert np.allclose(mine.sum(axis=1), 1.0, atol=1e-4)  # every vertex weighted
         assert np.abs(mine - plain).max() <= tolerance
+
+
+def test_a_draco_file_is_written_draco_compressed_with_its_new_weights(cesium_man):
+    plain = skin_files(("CesiumMan.glb", cesium_man), FAST).data
+    written = skin_files(("CesiumMan.draco.glb", gltf_variants.draco_compressed(cesium_man)), FAST).data
+    doc = gltf.load_document(written).json
+    primitive = doc["meshes"][0]["primitives"][0]
+    assert set(primitive["extensions"][gltf_variants.DRACO]["attributes"]) == set(primitive["attributes"])
+    assert all("bufferView" not in doc["accessors"][i] for i in primitive["attributes"].values())
+    assert len(written) < len(plain)  # the plain data it was decoded to is gone
+    again = formats.read_asset("again.glb", written).parts[0].vertices
+    first = formats.read_asset("first.glb", gltf_variants.draco_compressed(cesium_man)).parts[0].vertices
+    assert np.abs(again - first).max() <= np.ptp(first, axis=0).max() / 2**gltf_compressed.DRACO_POSITION_BITS
 
 
 def test_compressed_vertices_match_the_plain_ones(cesium_man):

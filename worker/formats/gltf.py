@@ -56,6 +56,8 @@ class Document:
     json: dict[str, Any]
     blob: bytearray
     warnings: list[str] = field(default_factory=list)
+    draco: list[tuple[int, int]] = field(default_factory=list)
+    """(mesh, primitive) of each primitive decoded from Draco, which the writer compresses again."""
 
 
 @dataclass(frozen=True)
@@ -290,8 +292,7 @@ def read_accessor(document: Document, index: int) -> np.ndarray:
     dtype = np.dtype(_COMPONENT[acc["componentType"]])
     width, count = _WIDTH[acc["type"]], acc["count"]
     if "bufferView" in acc:
-        rows = _accessor_window(buffers.byte_array(document.blob), document.json, index)
-        out = np.ascontiguousarray(rows).view(dtype).reshape(count, width)
+        out = _stored_values(document, index)
     else:
         expanded = count * _element_size(acc)
         if expanded > max(len(document.blob), SYNTHESIZED_FLOOR_BYTES):
@@ -305,6 +306,15 @@ def read_accessor(document: Document, index: int) -> np.ndarray:
     if acc.get("normalized") and dtype.kind in "iu":
         return np.maximum(out / np.iinfo(dtype).max, -1.0)
     return out
+
+
+def _stored_values(document: Document, index: int) -> np.ndarray:
+    """(count, width) values of accessor `index`'s bufferView, in its stored component type: a copy,
+    so that the blob may grow while they are held."""
+    accessor = document.json["accessors"][index]
+    rows = _accessor_window(buffers.byte_array(document.blob), document.json, index)
+    dtype = np.dtype(_COMPONENT[accessor["componentType"]])
+    return np.array(rows).view(dtype).reshape(accessor["count"], _WIDTH[accessor["type"]])
 
 
 def _apply_sparse(document: Document, index: int, dense: np.ndarray) -> np.ndarray:
@@ -701,7 +711,7 @@ def read(
     """
     limits = limits or Limits()
     document = check(data, resources, limits)
-    gltf_compressed.decompress(document.json, document.blob, limits)
+    document.draco = gltf_compressed.decompress(document.json, document.blob, limits)
     tree = _hierarchy(document.json)
     has_skin = any("mesh" in n and "skin" in n for n in document.json.get("nodes", []))
     if has_skin and skeleton is not None:
@@ -895,7 +905,7 @@ def _repack_strided_non_vertex_data(document: Document) -> None:
 def write(asset: Asset, weights: list[PartWeights]) -> bytes:
     """The input document as GLB, with new skin weights and, if it had none, a new skin."""
     source, binding = asset.document
-    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob))
+    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob), draco=list(source.draco))
     _repack_strided_non_vertex_data(document)
     doc = document.json
     nodes = doc["nodes"]
@@ -934,4 +944,41 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
         for name in [a for a in attributes if a.startswith(("JOINTS_", "WEIGHTS_"))]:
             del attributes[name]
         attributes.update(written[key])
+    if document.draco:
+        _draco_again(document)
     return pack_glb(document)
+
+
+def _draco_again(document: Document) -> None:
+    """Compress the primitives that came Draco-compressed again, new weights included, and drop the
+    plain data they were decoded to. Where that is not safe (an accessor another part reads,
+    integer positions, an encoding that does not decode to the same mesh) all stay plain."""
+    doc = document.json
+    shared = gltf_compressed.accessors_used_outside(doc, set(document.draco))
+    planned = []
+    for m, p in document.draco:
+        primitive = doc["meshes"][m]["primitives"][p]
+        attributes = primitive["attributes"]
+        used = [*attributes.values(), primitive["indices"]]
+        positions = _stored_values(document, attributes["POSITION"])
+        if shared & set(used) or any("sparse" in doc["accessors"][i] for i in used) or positions.dtype != np.float32:
+            return
+        others = [name for name in attributes if name != "POSITION"]
+        faces = read_accessor(document, primitive["indices"]).reshape(-1, 3).astype(np.uint32)
+        encoded = gltf_compressed.draco_encode(
+            positions, faces, [_stored_values(document, attributes[n]) for n in others]
+        )
+        if encoded is None:
+            return
+        planned.append((primitive, encoded[0], dict(zip(["POSITION", *others], encoded[1], strict=True)), used))
+    for primitive, stream, ids, used in planned:
+        block = {"bufferView": _append(document, stream), "attributes": ids}
+        primitive.setdefault("extensions", {})[gltf_compressed.DRACO] = block
+        for index in used:
+            doc["accessors"][index].pop("bufferView", None)
+            doc["accessors"][index].pop("byteOffset", None)
+    for key in ("extensionsUsed", "extensionsRequired"):
+        doc[key] = sorted({*doc.get(key, []), gltf_compressed.DRACO})
+    compacted = gltf_compressed.compact(doc, document.blob)
+    if compacted is not None:
+        document.blob = compacted

@@ -8,6 +8,7 @@ exactly that size. The decoders are meshoptimizer's own (the `meshopt` binding) 
 Draco (`DracoPy`); both check their input's bounds themselves.
 """
 
+import json
 from typing import Any
 
 import DracoPy
@@ -158,12 +159,13 @@ def draco_primitives(doc: dict[str, Any]) -> list[tuple[int, int, dict[str, Any]
     return found
 
 
-def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits) -> None:
+def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits) -> list[tuple[int, int]]:
     """Decode every Draco-compressed primitive of `doc` into plain accessors appended to `blob`.
 
     The accessors the primitive names keep their count, type and componentType: the decoded
     mesh must have exactly as many points and triangle corners, else the file is refused.
-    Accessors that already have data (an uncompressed fallback) are left as they are.
+    Accessors that already have data (an uncompressed fallback) are left as they are. Returns
+    the (mesh, primitive) of each primitive decoded.
     """
     accessors = doc.get("accessors", [])
     found = draco_primitives(doc)
@@ -193,6 +195,7 @@ def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits
         if rest:
             primitive["extensions"] = rest
     _drop_extension_name(doc, DRACO)
+    return [(m, p) for m, p, _ in found]
 
 
 def _draco_decode(data: bytes, where: str) -> Any:
@@ -244,9 +247,113 @@ def _drop_extension_name(doc: dict[str, Any], name: str) -> None:
                 del buffer["extensions"]
 
 
-def decompress(doc: dict[str, Any], blob: bytearray, limits: Limits) -> None:
-    """Decode every compressed part of a merged document in place (meshopt views, then Draco)."""
+def decompress(doc: dict[str, Any], blob: bytearray, limits: Limits) -> list[tuple[int, int]]:
+    """Decode every compressed part of a merged document in place (meshopt views, then Draco);
+    returns the (mesh, primitive) of each primitive that was Draco-compressed."""
     decode_meshopt_views(doc, blob, limits)
-    decode_draco_primitives(doc, blob, limits)
+    draco = decode_draco_primitives(doc, blob, limits)
     if doc.get("buffers"):
         doc["buffers"][0]["byteLength"] = len(blob)
+    return draco
+
+
+# --- writing ----------------------------------------------------------------------------
+
+DRACO_POSITION_BITS = 16
+"""Quantization of re-encoded Draco positions: on the grid of any coarser quantization the input
+had (exporters use 11 to 14 bits), so a round trip moves no vertex further."""
+_DRACO_GENERIC = 4
+"""Draco's attribute type for data it stores as it is (no quantization): everything but positions."""
+_VIEW_ALIGNMENT_BYTES = 16
+"""Start of each bufferView in a compacted blob: a multiple of every component and matrix size."""
+
+
+def draco_encode(positions: np.ndarray, faces: np.ndarray, others: list[np.ndarray]) -> tuple[bytes, list[int]] | None:
+    """One primitive as a KHR_draco_mesh_compression stream.
+
+    Parameters
+    ----------
+    positions : (V, 3) float32, model units
+    faces : (F, 3) uint32
+    others : list of (V, k) arrays, each attribute in its stored component type (normals, UVs,
+        joints, weights), stored losslessly; positions are quantized to DRACO_POSITION_BITS.
+
+    Returns
+    -------
+    The stream and the Draco unique id of the positions, then of each of `others`; None when
+    decoding the stream does not give back the same vertex count and triangles.
+    """
+    encoded = DracoPy.encode(
+        positions,
+        faces,
+        generic_attributes=dict(enumerate(others)),
+        preserve_order=True,
+        quantization_bits=DRACO_POSITION_BITS,
+    )
+    decoded = DracoPy.decode(encoded)
+    if len(decoded.points) != len(positions) or not np.array_equal(decoded.faces, faces):
+        return None
+    position_id = next(a["unique_id"] for a in decoded.attributes if a["attribute_type"] != _DRACO_GENERIC)
+    return encoded, [position_id, *range(len(others))]
+
+
+def accessors_used_outside(doc: dict[str, Any], primitives: set[tuple[int, int]]) -> set[int]:
+    """Accessors read by a primitive not in `primitives`, a morph target, a skin or an animation."""
+    used: set[int] = set()
+    for m, mesh in enumerate(doc.get("meshes", [])):
+        for p, primitive in enumerate(mesh.get("primitives", [])):
+            if (m, p) not in primitives:
+                used |= set(primitive.get("attributes", {}).values()) | {primitive.get("indices")}
+            used |= {i for target in primitive.get("targets", []) for i in target.values()}
+    used |= {skin.get("inverseBindMatrices") for skin in doc.get("skins", [])}
+    used |= {i for a in doc.get("animations", []) for s in a.get("samplers", []) for i in (s["input"], s["output"])}
+    return used
+
+
+def compact(doc: dict[str, Any], blob: bytearray) -> bytearray | None:
+    """A blob holding only the bufferViews something refers to, the views renumbered in `doc`;
+    None (nothing changed) when an extension this module does not know may refer to a view."""
+    known = {DRACO, MESHOPT}
+    unknown_refs = [
+        name
+        for item in _objects(doc)
+        for name, block in (item.get("extensions") or {}).items()
+        if name not in known and "bufferView" in json.dumps(block)
+    ]
+    if unknown_refs:
+        return None
+    refs: list[tuple[dict[str, Any], str]] = [(a, "bufferView") for a in doc.get("accessors", []) if "bufferView" in a]
+    for accessor in doc.get("accessors", []):
+        if "sparse" in accessor:
+            refs += [(accessor["sparse"]["indices"], "bufferView"), (accessor["sparse"]["values"], "bufferView")]
+    refs += [(image, "bufferView") for image in doc.get("images", []) if "bufferView" in image]
+    for mesh in doc.get("meshes", []):
+        for primitive in mesh.get("primitives", []):
+            if isinstance(extension_block(primitive, DRACO), dict):
+                refs.append((primitive["extensions"][DRACO], "bufferView"))
+    views = doc.get("bufferViews", [])
+    kept = sorted({holder[key] for holder, key in refs})
+    new_index = {old: new for new, old in enumerate(kept)}
+    out = bytearray()
+    for old in kept:
+        view = views[old]
+        out += b"\0" * (-len(out) % _VIEW_ALIGNMENT_BYTES)
+        start = view.get("byteOffset", 0)
+        payload = _bytes_at(blob, start, view["byteLength"], f"glTF bufferView {old}")
+        view["byteOffset"] = len(out)
+        out += payload
+    for holder, key in refs:
+        holder[key] = new_index[holder[key]]
+    doc["bufferViews"] = [views[old] for old in kept]
+    if not doc["bufferViews"]:
+        del doc["bufferViews"]
+    if doc.get("buffers"):
+        doc["buffers"][0]["byteLength"] = len(out)
+    return out
+
+
+def _objects(value: Any) -> list[dict[str, Any]]:
+    """Every JSON object in a tree."""
+    if isinstance(value, dict):
+        return [value] + [o for v in value.values() for o in _objects(v)]
+    return [o for v in value for o in _objects(v)] if isinstance(value, list) else []
