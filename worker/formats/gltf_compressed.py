@@ -260,8 +260,8 @@ def decompress(doc: dict[str, Any], blob: bytearray, limits: Limits) -> list[tup
 # --- writing ----------------------------------------------------------------------------
 
 DRACO_POSITION_BITS = 16
-"""Quantization of re-encoded Draco positions: on the grid of any coarser quantization the input
-had (exporters use 11 to 14 bits), so a round trip moves no vertex further."""
+"""Quantization of re-encoded Draco positions, in bits per coordinate: a vertex moves by at most
+1/65536 of the model's extent, finer than the 11 to 14 bits exporters use."""
 _DRACO_GENERIC = 4
 """Draco's attribute type for data it stores as it is (no quantization): everything but positions."""
 _VIEW_ALIGNMENT_BYTES = 16
