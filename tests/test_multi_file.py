@@ -3,6 +3,8 @@ avatars: through the upload rules, the API, the batch API, `Client.submit` and t
 
 import io
 import json
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -180,16 +182,30 @@ def test_a_batch_zip_with_a_gltf_and_its_bin_is_one_job(redis_url, tmp_path):
             assert wait(client, job["job_id"], headers={"X-API-Key": key})["status"] == "succeeded"
 
 
-def test_client_submit_sends_the_files_a_gltf_refers_to(tmp_path, validator):
+def test_the_client_sends_the_files_a_gltf_refers_to_alone_and_in_a_folder_batch(tmp_path, validator):
     text, files = gltf_with_files()
-    (tmp_path / "model" / "textures").mkdir(parents=True)
+    folder = tmp_path / "model"
+    (folder / "textures").mkdir(parents=True)
     for name, data in files.items():
-        (tmp_path / "model" / name).write_bytes(data)
-    (tmp_path / "model" / "man.gltf").write_bytes(text)
-    with serving(tmp_path / "data", CLIENT_PORT) as base:
-        written = Client(base).skin(tmp_path / "model" / "man.gltf", params={"resolution": 32})
-    assert Path(written).name == "man.skinned.glb"
-    validator(Path(written).read_bytes())
+        (folder / name).write_bytes(data)
+    (folder / "man.gltf").write_bytes(text)
+    (folder / "simple.glb").write_bytes((MODELS_DIR / "SimpleSkin.glb").read_bytes())
+    data_dir = tmp_path / "data"
+    with serving(data_dir, CLIENT_PORT) as base:
+        written = Client(base).skin(folder / "man.gltf", output=tmp_path, params={"resolution": 32})
+        assert Path(written).name == "man.skinned.glb"
+        validator(Path(written).read_bytes())
+        added = subprocess.run(
+            [sys.executable, "-m", "service.cli", "keys", "add", "studio"],
+            capture_output=True,
+            text=True,
+            env={"HEATSKIN_DATA_DIR": str(data_dir), "PATH": "/usr/bin:/bin"},
+            check=True,
+        )
+        batch = Client(base, api_key=added.stdout.strip()).skin_folder(folder, tmp_path / "out", {"resolution": 32})
+    assert sorted(entry["input"] for entry in batch.manifest) == ["man.gltf", "simple.glb"]
+    assert {entry["status"] for entry in batch.manifest} == {"succeeded"}
+    validator((tmp_path / "out" / "man.skinned.glb").read_bytes())
 
 
 # --- VRM --------------------------------------------------------------------------------
