@@ -563,7 +563,7 @@ TARGETS = {
         Target("zip", lambda: [zip_seed()], lambda d: mutated_bytes(d, (14, 18, 22, 26, 28)), read_batch),
         Target(
             "skin",
-            lambda: [*glb_seeds()[:2], skeleton_json_seed()],
+            lambda: [*glb_seeds()[:2], *compressed_glb_seeds(), skeleton_json_seed()],
             lambda d: mutated_glb_json(d) if d[:4] == b"glTF" else _json_text(d),
             skin_job,
             SKIN_TIMEOUT_S,

@@ -72,7 +72,7 @@ def test_variant_reads_skins_and_validates_like_the_plain_file(variant, cesium_m
     outcome = skin_files((f"CesiumMan.{variant}.glb", data), FAST)
     report = validator(outcome.data)
     doc = gltf.load_document(outcome.data).json
-    kept = {gltf_variants.DRACO} if variant == "draco" else set()
+    kept = {"draco": {gltf_variants.DRACO}, "meshopt": {gltf_variants.MESHOPT}}.get(variant, set())
     assert {gltf_variants.MESHOPT, gltf_variants.DRACO} & set(doc.get("extensionsRequired", [])) == kept
     assert report["errors"] == 0
     weights = dense_weights(outcome.data)
@@ -93,6 +93,17 @@ def test_a_draco_file_is_written_draco_compressed_with_its_new_weights(cesium_ma
     again = formats.read_asset("again.glb", written).parts[0].vertices
     first = formats.read_asset("first.glb", gltf_variants.draco_compressed(cesium_man)).parts[0].vertices
     assert np.abs(again - first).max() <= np.ptp(first, axis=0).max() / 2**gltf_compressed.DRACO_POSITION_BITS
+
+
+def test_a_meshopt_file_is_written_meshopt_compressed_with_its_new_weights(cesium_man, plain_weights):
+    plain = skin_files(("CesiumMan.glb", cesium_man), FAST).data
+    written = skin_files(("CesiumMan.meshopt.glb", gltf_variants.meshopt_compressed(cesium_man)), FAST).data
+    doc, _ = gltf_variants.split_raw(written)
+    compressed = [v for v in doc["bufferViews"] if gltf_variants.MESHOPT in v.get("extensions", {})]
+    assert compressed and all(v["buffer"] == 1 for v in compressed)
+    assert doc["buffers"][1]["extensions"][gltf_variants.MESHOPT] == {"fallback": True}
+    assert len(written) < len(plain)
+    assert all(np.array_equal(a, b) for a, b in zip(dense_weights(written), plain_weights, strict=True))
 
 
 def test_compressed_vertices_match_the_plain_ones(cesium_man):

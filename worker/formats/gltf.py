@@ -56,8 +56,8 @@ class Document:
     json: dict[str, Any]
     blob: bytearray
     warnings: list[str] = field(default_factory=list)
-    draco: list[tuple[int, int]] = field(default_factory=list)
-    """(mesh, primitive) of each primitive decoded from Draco, which the writer compresses again."""
+    decoded: gltf_compressed.Decoded = field(default_factory=gltf_compressed.Decoded)
+    """What was decompressed on reading, which the writer compresses again."""
 
 
 @dataclass(frozen=True)
@@ -711,7 +711,7 @@ def read(
     """
     limits = limits or Limits()
     document = check(data, resources, limits)
-    document.draco = gltf_compressed.decompress(document.json, document.blob, limits)
+    document.decoded = gltf_compressed.decompress(document.json, document.blob, limits)
     tree = _hierarchy(document.json)
     has_skin = any("mesh" in n and "skin" in n for n in document.json.get("nodes", []))
     if has_skin and skeleton is not None:
@@ -905,7 +905,7 @@ def _repack_strided_non_vertex_data(document: Document) -> None:
 def write(asset: Asset, weights: list[PartWeights]) -> bytes:
     """The input document as GLB, with new skin weights and, if it had none, a new skin."""
     source, binding = asset.document
-    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob), draco=list(source.draco))
+    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob), decoded=source.decoded)
     _repack_strided_non_vertex_data(document)
     doc = document.json
     nodes = doc["nodes"]
@@ -944,32 +944,77 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
         for name in [a for a in attributes if a.startswith(("JOINTS_", "WEIGHTS_"))]:
             del attributes[name]
         attributes.update(written[key])
-    if document.draco:
-        _draco_again(document)
+    if _draco_again(document) | _meshopt_again(document):
+        compacted = gltf_compressed.compact(doc, document.blob)
+        if compacted is not None:
+            document.blob = compacted
     return pack_glb(document)
 
 
-def _draco_again(document: Document) -> None:
-    """Compress the primitives that came Draco-compressed again, new weights included, and drop the
-    plain data they were decoded to. Where that is not safe (an accessor another part reads,
-    integer positions, an encoding that does not decode to the same mesh) all stay plain."""
+def _view_rows(document: Document, index: int, stride: int) -> np.ndarray:
+    """(rows, stride) uint8 copy of bufferView `index`'s bytes (a copy, so that the blob may grow)."""
+    view = document.json["bufferViews"][index]
+    count = view["byteLength"] // stride
+    where = f"glTF bufferView {index}"
+    blob = buffers.byte_array(document.blob)
+    return np.array(buffers.strided_window(blob, view.get("byteOffset", 0), count, stride, stride, where))
+
+
+def _meshopt_again(document: Document) -> bool:
+    """Compress the views that came meshopt-compressed again (their bytes as written now, new
+    weights included), behind a fallback buffer with no data; True when any was."""
+    views = document.decoded.meshopt
+    if not views:
+        return False
     doc = document.json
-    shared = gltf_compressed.accessors_used_outside(doc, set(document.draco))
+    fallback_bytes = 0
+    for item in views:
+        view = doc["bufferViews"][item.view]
+        stream = gltf_compressed.meshopt_encode(_view_rows(document, item.view, item.stride), item.mode)
+        document.blob += b"\0" * (-len(document.blob) % 4)
+        block = {
+            "buffer": 0,
+            "byteOffset": len(document.blob),
+            "byteLength": len(stream),
+            "byteStride": item.stride,
+            "count": view["byteLength"] // item.stride,
+            "mode": item.mode,
+        }
+        document.blob += stream
+        view.setdefault("extensions", {})[gltf_compressed.MESHOPT] = block
+        view |= {"buffer": 1, "byteOffset": fallback_bytes}
+        fallback_bytes += view["byteLength"] + (-view["byteLength"] % 4)
+    doc["buffers"][0]["byteLength"] = len(document.blob)
+    doc["buffers"][1:] = [{"byteLength": fallback_bytes, "extensions": {gltf_compressed.MESHOPT: {"fallback": True}}}]
+    for key in ("extensionsUsed", "extensionsRequired"):
+        doc[key] = sorted({*doc.get(key, []), gltf_compressed.MESHOPT})
+    return True
+
+
+def _draco_again(document: Document) -> bool:
+    """Compress the primitives that came Draco-compressed again, new weights included; True when
+    they were. Where that is not safe (an accessor another part reads, integer positions, an
+    encoding that does not decode to the same mesh) all stay plain."""
+    doc = document.json
+    primitives = document.decoded.draco
+    if not primitives:
+        return False
+    shared = gltf_compressed.accessors_used_outside(doc, set(primitives))
     planned = []
-    for m, p in document.draco:
+    for m, p in primitives:
         primitive = doc["meshes"][m]["primitives"][p]
         attributes = primitive["attributes"]
         used = [*attributes.values(), primitive["indices"]]
         positions = _stored_values(document, attributes["POSITION"])
         if shared & set(used) or any("sparse" in doc["accessors"][i] for i in used) or positions.dtype != np.float32:
-            return
+            return False
         others = [name for name in attributes if name != "POSITION"]
         faces = read_accessor(document, primitive["indices"]).reshape(-1, 3).astype(np.uint32)
         encoded = gltf_compressed.draco_encode(
             positions, faces, [_stored_values(document, attributes[n]) for n in others]
         )
         if encoded is None:
-            return
+            return False
         planned.append((primitive, encoded[0], dict(zip(["POSITION", *others], encoded[1], strict=True)), used))
     for primitive, stream, ids, used in planned:
         block = {"bufferView": _append(document, stream), "attributes": ids}
@@ -979,6 +1024,4 @@ def _draco_again(document: Document) -> None:
             doc["accessors"][index].pop("byteOffset", None)
     for key in ("extensionsUsed", "extensionsRequired"):
         doc[key] = sorted({*doc.get(key, []), gltf_compressed.DRACO})
-    compacted = gltf_compressed.compact(doc, document.blob)
-    if compacted is not None:
-        document.blob = compacted
+    return True

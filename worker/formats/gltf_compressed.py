@@ -9,6 +9,7 @@ Draco (`DracoPy`); both check their input's bounds themselves.
 """
 
 import json
+from dataclasses import dataclass
 from typing import Any
 
 import DracoPy
@@ -88,8 +89,18 @@ def _check_budget(expected: int, limits: Limits, what: str) -> None:
         )
 
 
-def decode_meshopt_views(doc: dict[str, Any], blob: bytearray, limits: Limits) -> None:
-    """Replace every meshopt-compressed bufferView of `doc` by its decoded bytes, appended to `blob`.
+@dataclass(frozen=True)
+class MeshoptView:
+    """A bufferView that was meshopt-compressed: how to compress it again."""
+
+    view: int
+    mode: str
+    stride: int
+
+
+def decode_meshopt_views(doc: dict[str, Any], blob: bytearray, limits: Limits) -> list[MeshoptView]:
+    """Replace every meshopt-compressed bufferView of `doc` by its decoded bytes, appended to `blob`;
+    returns those views.
 
     Expects the merged single-buffer form of `worker.formats.gltf.load_document`, where each
     block's byteOffset already counts from the start of `blob`.
@@ -120,6 +131,7 @@ def decode_meshopt_views(doc: dict[str, Any], blob: bytearray, limits: Limits) -
             views[i]["extensions"] = others
         blob += payload
     _drop_extension_name(doc, MESHOPT)
+    return [MeshoptView(i, source["mode"], source["byteStride"]) for i, source in sources]
 
 
 def _bytes_at(blob: bytearray, start: int, length: int, what: str) -> bytes:
@@ -247,14 +259,30 @@ def _drop_extension_name(doc: dict[str, Any], name: str) -> None:
                 del buffer["extensions"]
 
 
-def decompress(doc: dict[str, Any], blob: bytearray, limits: Limits) -> list[tuple[int, int]]:
-    """Decode every compressed part of a merged document in place (meshopt views, then Draco);
-    returns the (mesh, primitive) of each primitive that was Draco-compressed."""
-    decode_meshopt_views(doc, blob, limits)
+@dataclass(frozen=True)
+class Decoded:
+    """What `decompress` decoded, for the writer to compress again."""
+
+    draco: tuple[tuple[int, int], ...] = ()
+    """(mesh, primitive) of each primitive that was Draco-compressed."""
+    meshopt: tuple[MeshoptView, ...] = ()
+
+
+def decompress(doc: dict[str, Any], blob: bytearray, limits: Limits) -> Decoded:
+    """Decode every compressed part of a merged document in place (meshopt views, then Draco)."""
+    meshopt_views = decode_meshopt_views(doc, blob, limits)
     draco = decode_draco_primitives(doc, blob, limits)
     if doc.get("buffers"):
         doc["buffers"][0]["byteLength"] = len(blob)
-    return draco
+    return Decoded(tuple(draco), tuple(meshopt_views))
+
+
+def meshopt_encode(rows: np.ndarray, mode: str) -> bytes:
+    """(count, stride) uint8 rows as an EXT_meshopt_compression stream of `mode` (no filter: the
+    decoded bytes come back exactly)."""
+    if mode == "ATTRIBUTES":
+        return meshopt.encode_gltf_buffer(rows, mode)
+    return meshopt.encode_gltf_buffer(rows.view(np.uint16 if rows.shape[1] == 2 else np.uint32).ravel(), mode)
 
 
 # --- writing ----------------------------------------------------------------------------
@@ -337,10 +365,11 @@ def compact(doc: dict[str, Any], blob: bytearray) -> bytearray | None:
     out = bytearray()
     for old in kept:
         view = views[old]
+        # A compressed view's bytes are its stream's, in buffer 0; its own range is in the fallback.
+        place = view["extensions"][MESHOPT] if isinstance(extension_block(view, MESHOPT), dict) else view
         out += b"\0" * (-len(out) % _VIEW_ALIGNMENT_BYTES)
-        start = view.get("byteOffset", 0)
-        payload = _bytes_at(blob, start, view["byteLength"], f"glTF bufferView {old}")
-        view["byteOffset"] = len(out)
+        payload = _bytes_at(blob, place.get("byteOffset", 0), place["byteLength"], f"glTF bufferView {old}")
+        place["byteOffset"] = len(out)
         out += payload
     for holder, key in refs:
         holder[key] = new_index[holder[key]]
