@@ -5,6 +5,7 @@ the Khronos validator passes; hostile variants are refused with their reason."""
 import json
 from collections.abc import Callable
 
+import DracoPy
 import numpy as np
 import pytest
 
@@ -186,6 +187,28 @@ def test_draco_counts_that_lie_are_refused(small_draco, what):
 
     with pytest.raises(InvalidAsset, match="expects"):
         formats.read_asset("bad.glb", edited(small_draco, lie))
+
+
+@pytest.mark.parametrize(("offset", "match"), [(11, "declares 189 triangles"), (13, "declares 161 points")])
+def test_a_draco_header_that_lies_is_refused_before_decoding(small_draco, offset, match, monkeypatch):
+    """The rigged cylinder's sequential stream declares 188 triangles, then 160 points, as varints."""
+
+    def lie(doc, blob):
+        blob[doc["bufferViews"][_draco_block(doc)["bufferView"]]["byteOffset"] + offset] += 1
+
+    def no_decoding(data):
+        raise AssertionError("decoded")
+
+    monkeypatch.setattr(gltf_compressed.DracoPy, "decode", no_decoding)
+    with pytest.raises(InvalidAsset, match=match):
+        formats.read_asset("bad.glb", edited(small_draco, lie))
+
+
+def test_the_draco_header_counts_are_read_from_both_encodings():
+    positions = np.random.default_rng(1).random((300, 3), dtype=np.float32)
+    faces = np.arange(297, dtype=np.uint32).reshape(-1, 3)
+    assert gltf_compressed.draco_header_counts(DracoPy.encode(positions, faces, preserve_order=True)) == (300, 99)
+    assert gltf_compressed.draco_header_counts(DracoPy.encode(positions, faces)) == (None, 99)
 
 
 def test_draco_attribute_ids_must_exist(small_draco):

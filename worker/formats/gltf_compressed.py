@@ -29,6 +29,9 @@ _MESHOPT_FILTERS = ("NONE", "OCTAHEDRAL", "QUATERNION", "EXPONENTIAL", "COLOR")
 _MESHOPT_ATTRIBUTE_STRIDE_BYTES = range(4, 257, 4)
 _MESHOPT_INDEX_STRIDE_BYTES = (2, 4)
 _DRACO_MAGIC = b"DRACO"
+_DRACO_HEADER_BYTES = 11
+"""Magic, version (2), encoder type, method and flags (2): what precedes the connectivity counts."""
+_DRACO_TRIANGULAR_MESH, _DRACO_SEQUENTIAL, _DRACO_EDGEBREAKER, _DRACO_METADATA_FLAG = 1, 0, 1, 0x8000
 _COMPONENT_DTYPE = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 
@@ -194,6 +197,8 @@ def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits
         data = _bytes_at(blob, view.get("byteOffset", 0), view["byteLength"], f"{where}'s Draco data")
         if not data.startswith(_DRACO_MAGIC):
             raise InvalidAsset(f"{where}'s Draco data does not start with the Draco header")
+        points = accessors[primitive["attributes"]["POSITION"]]["count"] if "POSITION" in block["attributes"] else None
+        _check_declared_counts(data, points, accessors[primitive["indices"]]["count"] // 3, where)
         decoded = _draco_decode(data, where)
         corners = np.asarray(decoded.faces).reshape(-1)
         _store(doc, blob, primitive["indices"], corners, where, "indices")
@@ -208,6 +213,56 @@ def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits
             primitive["extensions"] = rest
     _drop_extension_name(doc, DRACO)
     return [(m, p) for m, p, _ in found]
+
+
+def draco_header_counts(data: bytes) -> tuple[int | None, int] | None:
+    """(points, triangles) a Draco mesh stream declares ahead of its data, read without decoding;
+    points is None for edgebreaker streams, whose seams may add points. None when the header is
+    not one this reads (metadata first, a point cloud, a version before 2.2): the decoded sizes
+    are still checked after decoding."""
+    if len(data) < _DRACO_HEADER_BYTES or not data.startswith(_DRACO_MAGIC):
+        return None
+    major, minor, encoder_type, method = data[5:9]
+    flags = int.from_bytes(data[9:11], "little")
+    if encoder_type != _DRACO_TRIANGULAR_MESH or flags & _DRACO_METADATA_FLAG or (major, minor) < (2, 2):
+        return None
+    if method == _DRACO_SEQUENTIAL:
+        triangles, at = _varint(data, _DRACO_HEADER_BYTES)
+        points, _ = _varint(data, at)
+        return points, triangles
+    if method == _DRACO_EDGEBREAKER:
+        _, at = _varint(data, _DRACO_HEADER_BYTES + 1)  # after the traversal type: encoded vertices
+        triangles, _ = _varint(data, at)
+        return None, triangles
+    return None
+
+
+def _varint(data: bytes, at: int) -> tuple[int, int]:
+    """An unsigned LEB128 number of at most five bytes at `at`, and the offset after it."""
+    value = 0
+    for shift in range(0, 35, 7):
+        if at >= len(data):
+            raise InvalidAsset("the Draco header is truncated")
+        value |= (data[at] & 0x7F) << shift
+        at += 1
+        if not data[at - 1] & 0x80:
+            return value, at
+    raise InvalidAsset("the Draco header has a count longer than five bytes")
+
+
+def _check_declared_counts(data: bytes, points: int | None, triangles: int, where: str) -> None:
+    """Refuse a Draco stream whose header promises other counts than the glTF accessors."""
+    declared = draco_header_counts(data)
+    if declared is None:
+        return
+    if declared[1] != triangles:
+        raise InvalidAsset(
+            f"{where}'s Draco data declares {declared[1]} triangles; its indices accessor expects {triangles}"
+        )
+    if None not in (declared[0], points) and declared[0] != points:
+        raise InvalidAsset(
+            f"{where}'s Draco data declares {declared[0]} points; its POSITION accessor expects {points}"
+        )
 
 
 def _draco_decode(data: bytes, where: str) -> Any:
