@@ -33,6 +33,7 @@ from service.settings import Settings
 from worker import jobs, keyspace
 from worker.jobs import JobError, JobOutcome, JobPayload
 from worker.params import SkinParams
+from worker.report import Report
 
 RETRIES_AFTER_WORKER_DEATH = 1
 STATUS_GRACE_S = 7 * 24 * 3600
@@ -58,7 +59,7 @@ class JobView(BaseModel):
     finished_at: float | None
     params: SkinParams
     error: JobError | None
-    report: dict[str, Any] | None
+    report: Report | None
     formats: list[str]
     links: dict[str, str]
 
@@ -96,7 +97,7 @@ def enqueue(redis: Redis, settings: Settings, record: JobRecord, pipeline: Pipel
     """Queue the skinning of a stored upload (as part of `pipeline`, when given, which the caller executes)."""
     payload = JobPayload(
         job_id=record.id,
-        store=str(settings.data_dir / "blobs"),
+        store=settings.store_url,
         inputs=record.inputs,
         resources=record.resources,
         params=record.params,

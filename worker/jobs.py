@@ -10,7 +10,6 @@ exception, so RQ does not retry what cannot succeed.
 import contextlib
 import logging
 import resource
-from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict
@@ -21,7 +20,8 @@ from worker.errors import HeatskinError, LimitExceeded
 from worker.limits import Limits
 from worker.local import pack_weights, skin_files
 from worker.params import SkinParams
-from worker.storage import BlobStore, LocalStore, resource_key, result_key, upload_key, weights_key
+from worker.report import Report
+from worker.storage import BlobStore, open_store, resource_key, result_key, upload_key, weights_key
 
 ADDRESS_SPACE_FACTOR = 1.5
 """Address space a job may reserve per MiB of its memory limit: the estimate is no exact science."""
@@ -38,7 +38,7 @@ class JobPayload(BaseModel):
 
     job_id: str
     store: str
-    """Where the blobs are: the local blob directory."""
+    """Where the blobs are, as open_store takes it: ``s3://bucket/prefix`` or a local blob directory."""
     inputs: dict[str, str]
     """Upload role ("mesh", "skeleton") -> the file's name as uploaded."""
     resources: list[str] = []
@@ -59,18 +59,21 @@ class JobOutcome(BaseModel):
 
     stage: str | None = None
     progress: float = 0.0
-    report: dict[str, Any] | None = None
+    report: Report | None = None
     error: JobError | None = None
     formats: list[str] = []
     """Every format the result can be downloaded in; the first is stored, the others written on demand."""
 
 
-def preload() -> None:
+def preload(store_url: str) -> None:
     """Import everything a job uses, in the worker before RQ forks a work horse for each job: the
     horse inherits the modules and pays no imports (numpy, scipy, pyamg and trimesh take about
     0.5 s to import, more than the solve of a small character). The engine itself is imported
-    with this module; trimesh only when a plain mesh arrives."""
+    with this module; trimesh only when a plain mesh arrives. Opening the store once does the
+    same for an S3 store's boto3 (about 1 s to import and load the S3 model)."""
     import trimesh  # noqa: F401
+
+    open_store(store_url)
 
 
 def _cap_address_space(limits: Limits) -> None:
@@ -93,7 +96,7 @@ def stored_resources(store: BlobStore, job_id: str, uris: list[str]) -> dict[str
 
 def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
     """Skin the job's uploads and store the result; a bad asset is an outcome with its error."""
-    store = LocalStore(Path(payload.store))
+    store = open_store(payload.store)
     try:
         _cap_address_space(payload.limits)
         progress("load", 0.0)
@@ -106,7 +109,8 @@ def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
             progress=progress,
             limits=payload.limits,
         )
-        store.put(result_key(payload.job_id, skinned.fmt), skinned.data)
+        for fmt, data in skinned.files.items():  # its own format, and the debug volume when asked
+            store.put(result_key(payload.job_id, fmt), data)
         store.put(weights_key(payload.job_id), pack_weights(skinned.weights))
         return JobOutcome(report=skinned.report, formats=list(skinned.formats))
     except HeatskinError as exc:

@@ -6,16 +6,18 @@ import io
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
 from worker import formats, pipeline
 from worker.asset import Asset, PartWeights
 from worker.errors import UnsupportedFormat
+from worker.formats import volume
 from worker.limits import Limits
 from worker.params import SkinParams
 from worker.pipeline import Progress
+from worker.registry import VOLUME
+from worker.report import Report
 
 SMD_CAP_WARNING = "influences capped at 3 in the SMD: studiomdl takes at most 3 links per vertex"
 
@@ -23,10 +25,11 @@ SMD_CAP_WARNING = "influences capped at 3 in the SMD: studiomdl takes at most 3 
 @dataclass
 class Outcome:
     """One skinning: the files written (format -> bytes, the first one asked for first), the
-    report, the weights (to write other formats from later) and every format the asset can take."""
+    report, the weights (to write other formats from later) and every format the asset can take
+    (with "volume" last when the debug volume was written: it cannot be written later)."""
 
     files: dict[str, bytes]
-    report: dict[str, Any]
+    report: Report
     weights: list[PartWeights]
     formats: tuple[str, ...]
 
@@ -77,11 +80,17 @@ def skin_files(
         if name not in formats.OUTPUT_FORMATS:
             raise UnsupportedFormat(f"output format must be one of {', '.join(formats.OUTPUT_FORMATS)}, got {name!r}")
         formats.check_output(asset, name)
-    result = pipeline.skin(asset, params, progress, limits)
+    result = pipeline.skin(asset, params, progress, limits, keep_volume=params.debug_volume)
     if progress is not None:
         progress("write", 1.0)  # the stage a client sees while the output is written
     written = time.perf_counter()
     files = {name: formats.write(asset, result.weights, name) for name in wanted}
+    if result.volume is not None:  # written now: no later download can make it without skinning again
+        v = result.volume
+        files[VOLUME.name] = volume.encode(
+            v.solid, v.seeds, v.index, v.fields, v.grid.origin, v.grid.voxel_size, list(asset.skeleton.names)
+        )
+        available = (*available, VOLUME.name)
     report = result.report
     if "smd" in available and params.max_influences > formats.smd.MAX_LINKS:
         # A note on that format, and a warning only when it is the one asked for: the cap means
