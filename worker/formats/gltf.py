@@ -19,13 +19,12 @@ import numpy as np
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import buffers, gltf_compressed, gltf_schema
-from worker.formats.gltf_compressed import MESHOPT
 from worker.limits import Limits
 
 GLB_MAGIC = b"glTF"
 _CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
-_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
-_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_COMPONENT = gltf_schema.COMPONENT_DTYPES
+_WIDTH = gltf_schema.ELEMENT_WIDTHS
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
 _ARRAY_BUFFER = 34962
 VRM_EXTENSIONS = ("VRM", "VRMC_vrm", "VRMC_springBone", "VRMC_node_constraint", "VRMC_materials_mtoon")
@@ -691,7 +690,10 @@ def check(data: bytes, resources: Mapping[str, bytes] | None = None, limits: Lim
     views = document.json.get("bufferViews", [])
     for index, accessor in enumerate(document.json.get("accessors", [])):
         # A compressed view's bytes exist once decoded: its size was checked against its block.
-        if "bufferView" in accessor and gltf_compressed.extension_block(views[accessor["bufferView"]], MESHOPT) is None:
+        if (
+            "bufferView" in accessor
+            and gltf_compressed.extension_block(views[accessor["bufferView"]], gltf_compressed.MESHOPT) is None
+        ):
             _accessor_window(blob, document.json, index)
     return document
 
@@ -1005,8 +1007,11 @@ def _draco_again(document: Document) -> bool:
         primitive = doc["meshes"][m]["primitives"][p]
         attributes = primitive["attributes"]
         used = [*attributes.values(), primitive["indices"]]
+        dense = all("bufferView" in doc["accessors"][i] and "sparse" not in doc["accessors"][i] for i in used)
+        if shared & set(used) or not dense:
+            return False
         positions = _stored_values(document, attributes["POSITION"])
-        if shared & set(used) or any("sparse" in doc["accessors"][i] for i in used) or positions.dtype != np.float32:
+        if positions.dtype != np.float32:
             return False
         others = [name for name in attributes if name != "POSITION"]
         faces = read_accessor(document, primitive["indices"]).reshape(-1, 3).astype(np.uint32)

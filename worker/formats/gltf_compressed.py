@@ -1,5 +1,6 @@
 """Compressed glTF: EXT_meshopt_compression bufferViews and KHR_draco_mesh_compression primitives
-decoded into plain accessors, so the reader and the writer see an ordinary document.
+decoded into plain accessors, so the reader and the writer see an ordinary document, and
+encoded again for the writer (`draco_encode`, `meshopt_encode`, `compact`).
 
 Decoding is the only step whose output size is not the file's size: every decoded size is taken
 from the JSON (meshopt's count and stride, the accessor counts Draco must reproduce) and checked
@@ -17,7 +18,7 @@ import meshopt
 import numpy as np
 
 from worker.errors import InvalidAsset, LimitExceeded
-from worker.formats import buffers
+from worker.formats import buffers, gltf_schema
 from worker.limits import Limits
 
 MESHOPT = "EXT_meshopt_compression"
@@ -32,8 +33,6 @@ _DRACO_MAGIC = b"DRACO"
 _DRACO_HEADER_BYTES = 11
 """Magic, version (2), encoder type, method and flags (2): what precedes the connectivity counts."""
 _DRACO_TRIANGULAR_MESH, _DRACO_SEQUENTIAL, _DRACO_EDGEBREAKER, _DRACO_METADATA_FLAG = 1, 0, 1, 0x8000
-_COMPONENT_DTYPE = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
-_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 
 
 def extension_block(item: dict[str, Any], name: str) -> Any:
@@ -144,7 +143,11 @@ def _bytes_at(blob: bytearray, start: int, length: int, what: str) -> bytes:
 
 
 def _accessor_bytes(accessor: dict[str, Any]) -> int:
-    return accessor["count"] * _WIDTH[accessor["type"]] * np.dtype(_COMPONENT_DTYPE[accessor["componentType"]]).itemsize
+    return (
+        accessor["count"]
+        * gltf_schema.ELEMENT_WIDTHS[accessor["type"]]
+        * np.dtype(gltf_schema.COMPONENT_DTYPES[accessor["componentType"]]).itemsize
+    )
 
 
 def draco_primitives(doc: dict[str, Any]) -> list[tuple[int, int, dict[str, Any]]]:
@@ -277,14 +280,14 @@ def _store(doc: dict[str, Any], blob: bytearray, index: int, values: np.ndarray,
     accessor = doc["accessors"][index]
     if "bufferView" in accessor:
         return
-    width = _WIDTH[accessor["type"]]
+    width = gltf_schema.ELEMENT_WIDTHS[accessor["type"]]
     rows = values.reshape(len(values), -1) if values.ndim > 1 else values.reshape(-1, 1)
     if rows.shape != (accessor["count"], width):
         raise InvalidAsset(
             f"{where}'s Draco data decodes {what} as {rows.shape[0]} x {rows.shape[1]} values; "
             f"its accessor {index} expects {accessor['count']} x {width}"
         )
-    stored = np.ascontiguousarray(rows.astype(_COMPONENT_DTYPE[accessor["componentType"]]))
+    stored = np.ascontiguousarray(rows.astype(gltf_schema.COMPONENT_DTYPES[accessor["componentType"]]))
     payload = stored.tobytes()
     # The bounds a writer gives are those of its data before quantization; plain data must lie
     # within its accessor's bounds, so they become those of the decoded values.

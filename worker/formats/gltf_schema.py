@@ -8,14 +8,19 @@ extensions and extras pass through to the output untouched.
 
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from worker.errors import InvalidAsset, first_error
 
 Index = Annotated[int, Field(ge=0)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-COMPONENT_TYPES = (5120, 5121, 5122, 5123, 5125, 5126)
-ELEMENT_TYPES = ("SCALAR", "VEC2", "VEC3", "VEC4", "MAT2", "MAT3", "MAT4")
+COMPONENT_DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+"""glTF componentType -> the numpy type of one component."""
+ELEMENT_WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+"""glTF accessor type -> components per element."""
+COMPONENT_TYPES = tuple(COMPONENT_DTYPES)
+ELEMENT_TYPES = tuple(ELEMENT_WIDTHS)
 
 
 class _Object(BaseModel):
