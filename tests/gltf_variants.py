@@ -140,9 +140,13 @@ def meshopt_compressed(data: bytes) -> bytes:
     return join(doc, bytes(compressed))
 
 
-def draco_compressed(data: bytes) -> bytes:
+def draco_compressed(data: bytes, edgebreaker: bool = False) -> bytes:
     """Every triangle primitive compressed with KHR_draco_mesh_compression (required), its
-    accessors left without data as the extension asks; joints and weights as generic attributes."""
+    accessors left without data as the extension asks; joints and weights as generic attributes.
+
+    By default the sequential encoding keeps the vertices in order; `edgebreaker` is what
+    exporters write: vertices reordered and merged, so the accessors take the decoded counts.
+    """
     doc, blob = unpacked(data)
     document = gltf.Document(doc, bytearray(blob))
     out = bytearray(blob)
@@ -151,16 +155,24 @@ def draco_compressed(data: bytes) -> bytes:
             attributes = primitive["attributes"]
             raw = {name: _raw(document, index) for name, index in attributes.items()}
             faces = gltf.read_accessor(document, primitive["indices"]).reshape(-1, 3).astype(np.uint32)
-            generic = {k: raw[name] for k, name in enumerate(n for n in raw if n not in ("POSITION", "NORMAL"))}
+            others = [name for name in raw if name != "POSITION"]
             encoded = DracoPy.encode(
                 raw["POSITION"],
                 faces,
-                normals=None if "NORMAL" not in raw else raw["NORMAL"].astype(np.float64),
-                generic_attributes=generic,
-                preserve_order=True,
+                generic_attributes={k: raw[name] for k, name in enumerate(others)},
+                preserve_order=not edgebreaker,
                 quantization_bits=DRACO_POSITION_BITS,
             )
-            ids = _draco_ids(encoded, list(raw), generic)
+            decoded = DracoPy.decode(encoded)
+            position = next(a for a in decoded.attributes if a["attribute_type"] != 4)
+            ids = {"POSITION": position["unique_id"]} | {name: k for k, name in enumerate(others)}
+            for index in attributes.values():
+                doc["accessors"][index]["count"] = len(decoded.points)
+            doc["accessors"][primitive["indices"]]["count"] = decoded.faces.size
+            doc["accessors"][attributes["POSITION"]] |= {
+                "min": decoded.points.min(axis=0).tolist(),
+                "max": decoded.points.max(axis=0).tolist(),
+            }
             out += b"\0" * (-len(out) % 4)
             doc["bufferViews"].append({"buffer": 0, "byteOffset": len(out), "byteLength": len(encoded)})
             out += encoded
@@ -177,19 +189,6 @@ def _raw(document: gltf.Document, index: int) -> np.ndarray:
     dtype = gltf._COMPONENT[accessor["componentType"]]
     packed = _elements(document.json, bytes(document.blob), index)
     return np.frombuffer(packed, dtype).reshape(accessor["count"], -1).copy()
-
-
-def _draco_ids(encoded: bytes, names: list[str], generic: dict[int, np.ndarray]) -> dict[str, int]:
-    """Each glTF attribute's Draco unique id, found by decoding: POSITION and NORMAL by type,
-    generic attributes by their values."""
-    decoded = DracoPy.decode(encoded)
-    by_type = {a["attribute_type"]: a["unique_id"] for a in decoded.attributes if a["attribute_type"] in (0, 1)}
-    ids = {"POSITION": by_type[0]} | ({"NORMAL": by_type[1]} if "NORMAL" in names else {})
-    others = [n for n in names if n not in ids]
-    for k, values in generic.items():
-        match = next(a for a in decoded.attributes if a["attribute_type"] == 4 and np.array_equal(a["data"], values))
-        ids[others[k]] = match["unique_id"]
-    return ids
 
 
 def quantized(data: bytes) -> bytes:

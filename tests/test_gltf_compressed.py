@@ -107,6 +107,23 @@ def test_a_meshopt_file_is_written_meshopt_compressed_with_its_new_weights(cesiu
     assert all(np.array_equal(a, b) for a, b in zip(dense_weights(written), plain_weights, strict=True))
 
 
+def test_an_edgebreaker_draco_file_as_exporters_write_it_reads_skins_and_validates(cesium_man, validator):
+    data = gltf_variants.draco_compressed(cesium_man, edgebreaker=True)
+    assert gltf_compressed.draco_header_counts(_draco_stream(data))[0] is None  # edgebreaker
+    validator(data)
+    asset = formats.read_asset("edgebreaker.glb", data)
+    outcome = skin_files(("edgebreaker.glb", data), FAST)
+    validator(outcome.data)
+    weights = dense_weights(outcome.data)[0]
+    assert len(weights) == len(asset.parts[0].vertices) and np.allclose(weights.sum(axis=1), 1.0, atol=1e-4)
+
+
+def _draco_stream(data: bytes) -> bytes:
+    doc, blob = gltf_variants.split_raw(data)
+    view = doc["bufferViews"][_draco_block(doc)["bufferView"]]
+    return blob[view["byteOffset"] : view["byteOffset"] + view["byteLength"]]
+
+
 def test_compressed_vertices_match_the_plain_ones(cesium_man):
     plain = formats.read_asset("plain.glb", cesium_man).parts[0].vertices
     meshopt = formats.read_asset("m.glb", gltf_variants.meshopt_compressed(cesium_man)).parts[0].vertices
