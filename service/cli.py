@@ -43,10 +43,15 @@ class ProgressBar:
 
 
 def _resources(path: Path) -> dict[str, bytes]:
-    """Files beside a .gltf that it may refer to (buffers, images)."""
+    """URI -> bytes of the files a .gltf refers to (buffers, images), found by the rules the
+    service applies: relative paths inside its folder only, a missing one named."""
+    from heatskin.client import referenced_files
+    from service import uploads
+
     if path.suffix.lower() != ".gltf":
         return {}
-    return {p.name: p.read_bytes() for p in path.parent.iterdir() if p.is_file() and p != path}
+    files = [(name, file.read_bytes()) for name, file in referenced_files(path)]
+    return uploads.match_resources((path.name, path.read_bytes()), files)
 
 
 def _params(args: argparse.Namespace) -> SkinParams:

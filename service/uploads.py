@@ -89,10 +89,11 @@ def match_resources(mesh: tuple[str, bytes], files: Iterable[tuple[str, bytes]])
     uris = gltf.external_uris(mesh[1]) if _is_gltf(*mesh) else []
     missing = [uri for uri in uris if _uri_path(uri) not in by_path]
     if missing:
-        verb = "was" if len(missing) == 1 else "were"
+        verb = "is" if len(missing) == 1 else "are"
         raise Unprocessable(
-            f"{mesh[0]} refers to {', '.join(repr(u) for u in missing)}, which {verb} "
-            f"not uploaded: send each as a '{RESOURCE_FIELD}' file part named as the glTF writes it, or one .zip"
+            f"{mesh[0]} refers to {', '.join(repr(u) for u in missing)}, which {verb} missing: send each "
+            f"as a '{RESOURCE_FIELD}' file part named as the glTF writes it, or all in one .zip "
+            "(heatskin skin and submit read them from the .gltf's folder)"
         )
     return {uri: by_path[_uri_path(uri)] for uri in uris}
 

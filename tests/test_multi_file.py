@@ -81,7 +81,7 @@ def test_resources_match_the_uris_as_the_gltf_writes_them():
 def test_a_missing_file_is_named_before_queueing():
     text, files = gltf_with_files()
     del files[IMAGE_URI]
-    with pytest.raises(Unprocessable, match=r"'textures/skin\.png', which was not uploaded"):
+    with pytest.raises(Unprocessable, match=r"'textures/skin\.png', which is missing"):
         uploads.match_resources(("man.gltf", text), files.items())
 
 
@@ -206,6 +206,26 @@ def test_the_client_sends_the_files_a_gltf_refers_to_alone_and_in_a_folder_batch
     assert sorted(entry["input"] for entry in batch.manifest) == ["man.gltf", "simple.glb"]
     assert {entry["status"] for entry in batch.manifest} == {"succeeded"}
     validator((tmp_path / "out" / "man.skinned.glb").read_bytes())
+
+
+def test_heatskin_skin_reads_a_gltf_s_files_from_its_folder(tmp_path, validator):
+    text, files = gltf_with_files()
+    (tmp_path / "textures").mkdir()
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    (tmp_path / "man.gltf").write_bytes(text)
+    run = subprocess.run(
+        [sys.executable, "-m", "service.cli", "skin", str(tmp_path / "man.gltf"), "--resolution", "32", "-q"],
+        capture_output=True,
+        text=True,
+    )
+    assert run.returncode == 0, run.stderr
+    validator((tmp_path / "man.skinned.glb").read_bytes())
+    (tmp_path / IMAGE_URI).unlink()
+    missing = subprocess.run(
+        [sys.executable, "-m", "service.cli", "skin", str(tmp_path / "man.gltf"), "-q"], capture_output=True, text=True
+    )
+    assert missing.returncode == 2 and "'textures/skin.png', which is missing" in missing.stderr
 
 
 # --- VRM --------------------------------------------------------------------------------
