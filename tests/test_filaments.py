@@ -1,7 +1,8 @@
 import numpy as np
 
 from tests import synthetic
-from worker import filaments
+from worker import filaments, pipeline
+from worker.params import SkinParams
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -63,3 +64,50 @@ def test_ground_and_control_bones_are_those_with_nothing_inside_above_them():
     heads = np.array([(10.0, 10, 1), (10.0, 10, 10), (10.0, 10, 18), (10.0, 1, 3), (10.0, 2, 2)])
     parents = np.array([-1, 0, 1, 0, 3])  # root on the floor, hips, a prop above the head, an IK target and its end
     assert filaments.ground_controls(heads, parents, solid).tolist() == [True, False, False, True, True]
+
+
+def test_a_hub_bone_gives_its_torso_to_the_bone_that_runs_up_it_not_to_the_gun_on_top():
+    meshes, skel = synthetic.robot()
+    segments, owner = filaments.bone_segments(skel, skel.deform)
+    body = segments[owner == skel.names.index("Body")]
+    assert not np.isclose(body[:, 1], skel.heads[skel.names.index("Gun")]).all(axis=1).any()
+    assert len(body) == 3  # to the head and the two legs
+    asset = synthetic.as_asset(meshes, skel)
+    torso = pipeline.skin(asset, SkinParams(resolution=64)).weights[0]
+    strongest = torso.joints[np.arange(len(torso.joints)), torso.weights.argmax(axis=1)]
+    upper = asset.parts[0].vertices[:, 2] > 0.8
+    assert (strongest[upper] == skel.names.index("Head")).mean() > 0.95
+
+
+def test_a_hand_keeps_its_segments_to_fingers_side_by_side():
+    fingers = [(f"finger{i}", 0, (1.0, 0.02 * i, 0.0)) for i in range(4)]
+    skel = synthetic.skeleton([("hand", -1, (0.0, 0, 0)), *fingers, ("thumb", 0, (0.2, -0.05, 0))])
+    _, owner = filaments.bone_segments(skel, skel.deform)
+    assert (owner == 0).sum() == 5
+
+
+def test_a_bone_in_the_empty_middle_of_a_hollow_base_binds_to_the_base_not_to_the_pad_above_it():
+    x, y, z = np.meshgrid(np.arange(40), np.arange(40), np.arange(44), indexing="ij")
+    radius = np.hypot(x + 0.5 - 20, y + 0.5 - 20)
+    solid = (radius <= 16) & (z >= 34) & (z < 40)  # the top pad, above where its bone starts
+    solid |= (radius >= 14) & (radius <= 16) & (z >= 2) & (z < 34)  # the base, a ring open at the bottom
+    segments = np.array([[(20.0, 20, 1), (20.0, 20, 32)], [(20.0, 20, 32), (20.0, 20, 42)]])  # root, top
+    seeds, attached = filaments.seed_voxels(segments, np.array([0, 1]), solid)
+    assert attached.tolist() == [0]
+    root = np.argwhere(seeds == 0)
+    assert len(root) > 100 and root[:, 2].max() < 34
+    assert (seeds[solid & (z >= 34)] != 0).all()
+
+
+def test_a_leaf_that_ends_in_the_air_away_from_the_body_is_a_control():
+    solid = np.zeros((30, 30, 30), dtype=bool)
+    solid[5:25, 12:18, 12:18] = True  # a snake's body along x
+    segments = np.array(
+        [
+            [(6.0, 15, 15), (24.0, 15, 15)],  # the root, inside
+            [(10.0, 2, 15), (10.0, 2, 25)],  # its pole target, 10 voxels off the body
+            [(20.0, 10, 15), (20.0, 10, 25)],  # a wing, 2 voxels off the body
+        ]
+    )
+    leaves = np.array([False, True, True])
+    assert filaments.stray_leaves(segments, np.arange(3), leaves, solid).tolist() == [False, True, False]

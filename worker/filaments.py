@@ -4,6 +4,7 @@ import numpy as np
 from scipy import ndimage
 
 from worker.asset import Skeleton
+from worker.geometry import distance_to_segments, expand_runs
 
 LEAF_LENGTH_RATIO = 1.0
 """A true leaf's segment, as a fraction of its parent's segment length."""
@@ -11,6 +12,8 @@ SAMPLES_PER_VOXEL = 4
 """Points per voxel length when rasterizing a segment."""
 ATTACH_SLACK_VOXELS = 1.0
 """An outside bone binds to solid voxels up to this much farther than its nearest one."""
+ATTACH_CHUNK = 2**22
+"""Voxel x segment distances computed at a time when attaching an outside bone (96 MiB)."""
 LEAF_REACH = 4.0
 """How far beyond its head a leaf looks for its body part, in multiples of its parent's length
 (a head bone is often a fifth of the head's height)."""
@@ -27,6 +30,8 @@ NEEDED_SHARE = 0.12
 than to every other bone, and NEEDED_GAP_VOXELS or more from them. Measured at resolution 128: the
 tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and pole target the
 artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
+STRAY_SAMPLES = 33
+"""Points along a leaf's segment that tell whether it lies wholly outside the solid (stray_leaves)."""
 POINT_BONE_VOXELS = 0.5
 """A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
 END_SITE_SAMPLES = 64
@@ -34,6 +39,11 @@ END_SITE_SAMPLES = 64
 END_SITE_MIN_VOXELS = 2.0
 """An end site nearer than this to its bone's head (a 1 cm stub) tells less than aiming the bone as
 a leaf does."""
+SHADOW_SAMPLES = 16
+SHADOW_RATIO = 0.25
+SHADOW_COS = 0.9
+SHADOW_COVER = 0.5
+"""When a segment to one of several children is a sibling's (see shadowed_segments)."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
@@ -97,19 +107,61 @@ def bone_segments(
     """
     heads, parents = skeleton.heads, skeleton.parents
     ignored = np.zeros(len(parents), dtype=bool) if ignored is None else ignored
-    segments, owner = [], []
+    segments, owner, child = [], [], []
     for joint in np.flatnonzero(sources):
         children = np.flatnonzero((parents == joint) & ~ignored)
         if len(children):
-            tails = heads[children]
+            tails, ends = heads[children], children
         elif parents[joint] >= 0:
-            tails = heads[joint] + LEAF_LENGTH_RATIO * (heads[joint] - heads[parents[joint]])[None]
+            tails, ends = heads[joint] + LEAF_LENGTH_RATIO * (heads[joint] - heads[parents[joint]])[None], [-1]
         else:
-            tails = heads[joint][None]
-        for tail in tails:
+            tails, ends = heads[joint][None], [-1]
+        for tail, end in zip(tails, ends, strict=True):
             segments.append((heads[joint], tail))
             owner.append(joint)
-    return np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3), np.asarray(owner, dtype=np.int64)
+            child.append(end)
+    segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3)
+    owner = np.asarray(owner, dtype=np.int64)
+    keep = ~shadowed_segments(segments, owner, np.asarray(child, dtype=np.int64))
+    return segments[keep], owner[keep]
+
+
+def shadowed_segments(segments: np.ndarray, owner: np.ndarray, child: np.ndarray) -> np.ndarray:
+    """Segments from a joint with several children to one of them that run along a sibling's bone.
+
+    A robot's body bone has children all over its torso (a head, legs, an eye, a gun on top); the
+    segment to the gun runs up through the torso beside the head bone's own segment, and would take
+    the torso from it. A segment to a child is the sibling's when a segment of that sibling runs
+    the same way (or back along it: |cos| SHADOW_COS or more), is at least SHADOW_COVER of its
+    length, and lies on average within SHADOW_RATIO of its length from SHADOW_SAMPLES points
+    along it.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, any one unit
+    owner : (S,) int64
+    child : (S,) int64, the child each segment runs to, -1 for a leaf's
+
+    Returns
+    -------
+    (S,) bool
+    """
+    shadowed = np.zeros(len(segments), dtype=bool)
+    counts = np.bincount(owner, minlength=owner.max(initial=-1) + 1)
+    steps = (np.arange(SHADOW_SAMPLES) + 0.5)[:, None] / SHADOW_SAMPLES
+    along = segments[:, 1] - segments[:, 0]
+    length = np.linalg.norm(along, axis=1)
+    for i in np.flatnonzero((counts[owner] > 1) & (child >= 0) & (length > 0)):
+        siblings = child[(owner == owner[i]) & (child != child[i])]
+        others = np.flatnonzero(np.isin(owner, siblings) & (length >= SHADOW_COVER * length[i]))
+        cos = np.abs(along[others] @ along[i]) / (length[others] * length[i])
+        others = others[cos >= SHADOW_COS]
+        if not len(others):
+            continue
+        points = segments[i, 0] + steps * along[i]
+        near = distance_to_segments(points[:, None], segments[others, 0], segments[others, 1])
+        shadowed[i] = (near.mean(axis=0) < SHADOW_RATIO * length[i]).any()
+    return shadowed
 
 
 def _in_solid(points: np.ndarray, solid: np.ndarray) -> np.ndarray:
@@ -142,6 +194,36 @@ def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -
     for joint in np.flatnonzero(parents >= 0):
         ground[joint] &= ground[parents[joint]]
     return ground
+
+
+def stray_leaves(segments: np.ndarray, owner: np.ndarray, leaves: np.ndarray, solid: np.ndarray) -> np.ndarray:
+    """Leaves whose every segment keeps more than NEEDED_GAP_VOXELS from the solid: controls such
+    as a snake's pole target, hanging in the air from a root inside its body.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    owner : (S,) int64
+    leaves : (J,) bool, joints with no child that takes weight
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    (J,) bool
+    """
+    stray = np.zeros(len(leaves), dtype=bool)
+    steps = np.linspace(0, 1, STRAY_SAMPLES)[:, None]
+    for joint in np.intersect1d(np.flatnonzero(leaves), owner):
+        mine = clip_to_grid(segments[owner == joint], solid.shape)
+        points = np.concatenate([a + steps * (b - a) for a, b in mine])
+        if _in_solid(points, solid).any():
+            continue
+        # Only the solid in the box around the segments, grown by the gap, can be that near.
+        low = np.clip(np.floor(points.min(axis=0) - NEEDED_GAP_VOXELS).astype(np.int64), 0, solid.shape)
+        high = np.clip(np.ceil(points.max(axis=0) + NEEDED_GAP_VOXELS).astype(np.int64) + 1, 0, solid.shape)
+        near = np.argwhere(solid[low[0] : high[0], low[1] : high[1], low[2] : high[2]]) + low + 0.5
+        stray[joint] = not len(near) or all(distance_to_segments(near, a, b).min() > NEEDED_GAP_VOXELS for a, b in mine)
+    return stray
 
 
 def needed_controls(
@@ -183,10 +265,10 @@ def needed_controls(
     points = np.stack(sample, axis=1) + 0.5
     kept = np.full(len(points), np.inf)
     for chunk in np.array_split(np.flatnonzero(stays), max(1, stays.sum() // 64)):
-        kept = np.minimum(kept, _distance_to_segments(points[:, None], segments[chunk, 0], segments[chunk, 1]).min(1))
+        kept = np.minimum(kept, distance_to_segments(points[:, None], segments[chunk, 0], segments[chunk, 1]).min(1))
     for joint in np.unique(owner[~stays]):
         mine = owner == joint
-        near = _distance_to_segments(points[:, None], segments[mine, 0], segments[mine, 1]).min(axis=1)
+        near = distance_to_segments(points[:, None], segments[mine, 0], segments[mine, 1]).min(axis=1)
         alone = (kept > NEEDED_RATIO * near) & (kept > NEEDED_GAP_VOXELS)
         needed[joint] |= alone.mean() > NEEDED_SHARE
     return needed
@@ -208,14 +290,6 @@ def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray, gap: np.ndarra
     distance = gap[cells[:, 0], cells[:, 1], cells[:, 2]]
     inside = _in_solid(points, solid).mean()
     return bool(inside >= ALONG_INSIDE_SHARE and distance.mean() <= ALONG_GAP_SHARE * max(solid.shape))
-
-
-def _distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Distances from points to segments a-b, broadcast over the leading axes: (..., 3) -> (...)."""
-    ab = b - a
-    length2 = (ab * ab).sum(axis=-1)
-    t = np.clip(((points - a) * ab).sum(axis=-1) / np.where(length2 > 0, length2, 1), 0, 1)
-    return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
 
 
 def _solid_samples_around(centre: np.ndarray, reach: float, solid: np.ndarray) -> np.ndarray:
@@ -241,7 +315,7 @@ def _body_part_beyond(head: np.ndarray, reach: float, others: np.ndarray, solid:
     points = _solid_samples_around(head, reach, solid)
     if not len(others):
         return points
-    nearest_other = _distance_to_segments(points[:, None], others[:, 0], others[:, 1]).min(axis=1)
+    nearest_other = distance_to_segments(points[:, None], others[:, 0], others[:, 1]).min(axis=1)
     return points[np.linalg.norm(points - head, axis=1) <= nearest_other + 1e-6]
 
 
@@ -310,7 +384,7 @@ def aim_leaves(
         reach = max(LEAF_REACH * length, 2.0)
         others = np.flatnonzero(np.arange(len(segments)) != i)
         # A segment farther than 2 * reach from the head is farther than reach from every point.
-        others = others[_distance_to_segments(head, segments[others, 0], segments[others, 1]) <= 2 * reach]
+        others = others[distance_to_segments(head, segments[others, 0], segments[others, 1]) <= 2 * reach]
         points = _body_part_beyond(head, reach, segments[others], solid)
         if len(points):  # sampled again, finer, over just the extent of the part
             points = _body_part_beyond(
@@ -349,11 +423,45 @@ def clip_to_grid(segments: np.ndarray, shape: tuple[int, int, int]) -> np.ndarra
     return np.where(crosses[:, None, None], clipped, np.clip(segments, 0, np.asarray(shape)))
 
 
+def _attach_cells(
+    solid_cells: np.ndarray, segments: np.ndarray, claimed_gap: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The solid voxels a bone wholly outside the solid binds to: those within ATTACH_SLACK_VOXELS
+    of its nearest, among the voxels that much nearer to it than to the filament of any bone
+    inside the solid (among all, where none is).
+
+    A bouncer's root runs up the empty middle of its hollow base to the top pad; the solid nearest
+    to it is the pad, which the top bone's filament runs into, and the base it carries lies
+    farther away.
+
+    Parameters
+    ----------
+    solid_cells : (N, 3) int64, every solid voxel
+    segments : (K, 2, 3) float64, voxel units, the bone's
+    claimed_gap : (N,) float64, voxel units, each solid voxel's distance to the nearest voxel that
+        the filament of a bone with some of it inside the solid runs through
+
+    Returns
+    -------
+    cells : (A, 3) int64
+    nearest : (A,) int64, the segment nearest to each
+    """
+    gap = np.empty(len(solid_cells))
+    nearest = np.empty(len(solid_cells), dtype=np.int64)
+    for chunk in np.array_split(np.arange(len(solid_cells)), max(1, len(solid_cells) * len(segments) // ATTACH_CHUNK)):
+        distance = distance_to_segments(solid_cells[chunk, None] + 0.5, segments[:, 0], segments[:, 1])
+        gap[chunk], nearest[chunk] = distance.min(axis=1), distance.argmin(axis=1)
+    own = gap + ATTACH_SLACK_VOXELS < claimed_gap  # nearer by a voxel at least: the grid rounds both
+    pool = own if own.any() else np.ones(len(gap), dtype=bool)
+    close = pool & (gap <= gap[pool].min() + ATTACH_SLACK_VOXELS)
+    return solid_cells[close], nearest[close]
+
+
 def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rasterize segments (in voxel units) into the solid; each voxel goes to the nearest bone.
 
     The part of a segment outside the solid is dropped. A joint none of whose segments touch
-    the solid is bound to the solid voxels nearest to it.
+    the solid is bound to the solid voxels nearest to it (see `_attach_cells`).
 
     Parameters
     ----------
@@ -372,8 +480,8 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
     segments = clip_to_grid(segments, solid.shape)
     lengths = np.linalg.norm(segments[:, 1] - segments[:, 0], axis=1)
     counts = np.maximum(np.ceil(lengths * SAMPLES_PER_VOXEL).astype(np.int64), 1) + 1
-    seg = np.repeat(np.arange(len(segments)), counts)
-    t = (np.arange(len(seg)) - np.repeat(np.cumsum(counts) - counts, counts)) / np.repeat(counts - 1, counts).clip(1)
+    seg, step = expand_runs(counts)
+    t = step / (counts[seg] - 1).clip(1)
     points = segments[seg, 0] + t[:, None] * (segments[seg, 1] - segments[seg, 0])
     cells = np.clip(np.floor(points).astype(np.int64), 0, shape - 1)
     inside = solid[cells[:, 0], cells[:, 1], cells[:, 2]]
@@ -381,22 +489,26 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
     outside_joints = np.setdiff1d(owner, owner[seg[inside]])
     attached = []
     if len(outside_joints):
-        nearest = ndimage.distance_transform_edt(~solid, return_distances=False, return_indices=True)
+        unclaimed = np.ones(solid.shape, dtype=bool)
+        unclaimed[tuple(cells[~np.isin(owner[seg], outside_joints)].T)] = False  # inside the solid or not
+        solid_cells = np.argwhere(solid)
+        claimed_gap = (
+            ndimage.distance_transform_edt(unclaimed)[tuple(solid_cells.T)]
+            if not unclaimed.all()
+            else np.full(len(solid_cells), np.inf)
+        )
         for joint in outside_joints:
-            mine = owner[seg] == joint
-            hits = nearest[:, cells[mine, 0], cells[mine, 1], cells[mine, 2]].T
-            gap = np.linalg.norm(hits + 0.5 - points[mine], axis=1)
-            close = gap <= gap.min() + ATTACH_SLACK_VOXELS
-            cells = np.concatenate([cells, hits[close]])
-            points = np.concatenate([points, hits[close] + 0.5])
-            seg = np.concatenate([seg, seg[mine][close]])
-            inside = np.concatenate([inside, np.ones(close.sum(), dtype=bool)])
+            mine = np.flatnonzero(owner == joint)
+            hits, nearest = _attach_cells(solid_cells, segments[mine], claimed_gap)
+            cells = np.concatenate([cells, hits])
+            seg = np.concatenate([seg, mine[nearest]])
+            inside = np.concatenate([inside, np.ones(len(hits), dtype=bool)])
             attached.append(joint)
 
     cells, seg = cells[inside], seg[inside]
     # Rounded so that a voxel as near to two segments (beside the joint they share) goes to the
     # first, whatever the rounding of the model's scale.
-    distance = np.round(_distance_to_segments(cells + 0.5, segments[seg, 0], segments[seg, 1]), 9)
+    distance = np.round(distance_to_segments(cells + 0.5, segments[seg, 0], segments[seg, 1]), 9)
     flat = np.ravel_multi_index(cells.T, solid.shape)
     order = np.lexsort((distance, flat))
     first = np.unique(flat[order], return_index=True)[1]
