@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from worker import registry
 from worker.errors import HeatskinError, first_error
-from worker.formats import skeleton_json
+from worker.formats import result_suffix, skeleton_json
 from worker.local import skin_files
 from worker.params import SkinParams
 
@@ -43,10 +43,15 @@ class ProgressBar:
 
 
 def _resources(path: Path) -> dict[str, bytes]:
-    """Files beside a .gltf that it may refer to (buffers, images)."""
+    """URI -> bytes of the files a .gltf refers to (buffers, images), found by the rules the
+    service applies: relative paths inside its folder only, a missing one named."""
+    from heatskin.client import referenced_files
+    from service import uploads
+
     if path.suffix.lower() != ".gltf":
         return {}
-    return {p.name: p.read_bytes() for p in path.parent.iterdir() if p.is_file() and p != path}
+    files = [(name, file.read_bytes()) for name, file in referenced_files(path)]
+    return uploads.match_resources((path.name, path.read_bytes()), files)
 
 
 def _params(args: argparse.Namespace) -> SkinParams:
@@ -84,7 +89,8 @@ def cmd_skin(args: argparse.Namespace) -> int:
         _resources(mesh_path),
         ProgressBar(args.quiet),
     )
-    output = Path(args.output) if args.output else mesh_path.with_name(f"{mesh_path.stem}.skinned.{outcome.fmt}")
+    written_as = result_suffix(mesh_path.name, outcome.fmt)
+    output = Path(args.output) if args.output else mesh_path.with_name(f"{mesh_path.stem}.skinned.{written_as}")
     output.write_bytes(outcome.data)
     if args.report:
         Path(args.report).write_text(json.dumps(outcome.report, indent=2))

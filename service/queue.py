@@ -99,6 +99,7 @@ def enqueue(redis: Redis, settings: Settings, record: JobRecord, pipeline: Pipel
         job_id=record.id,
         store=settings.store_url,
         inputs=record.inputs,
+        resources=record.resources,
         params=record.params,
         limits=settings.limits,
     )

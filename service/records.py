@@ -23,6 +23,8 @@ class JobRecord(BaseModel):
     created_at: float
     inputs: dict[str, str]
     """Upload role ("mesh", "skeleton") -> the file's name as uploaded."""
+    resources: list[str] = []
+    """URIs of the files a .gltf refers to (`worker.storage.resource_key` holds the n-th)."""
     params: SkinParams
     content_hash: str
     batch_id: str | None = None

@@ -343,6 +343,20 @@ def glb_hot_offsets(data: bytes) -> tuple[int, ...]:
     return (0, 4, 8, 12, 16, json_end, json_end + 4, json_end + 8, json_end + 12)
 
 
+def compressed_hot_offsets(data: bytes) -> tuple[int, ...]:
+    """The GLB's hot offsets plus the first bytes of each Draco and meshopt stream: headers, counts
+    and the first blocks the decoders read."""
+    document, _ = split_glb(data)
+    bin_start = 20 + struct.unpack_from("<I", data, 12)[0] + 8
+    starts = [v.get("byteOffset", 0) for v in document.get("bufferViews", []) if v.get("buffer") == 0]
+    starts += [
+        v["extensions"]["EXT_meshopt_compression"]["byteOffset"]
+        for v in document.get("bufferViews", [])
+        if "EXT_meshopt_compression" in v.get("extensions", {})
+    ]
+    return glb_hot_offsets(data) + tuple(bin_start + s + k for s in starts for k in (0, 1, 5, 8, 11, 12, 16, 24))
+
+
 @st.composite
 def mutated_glb_json(draw: st.DrawFn, data: bytes) -> bytes:
     document, blob = split_glb(data)
@@ -443,6 +457,17 @@ def fbx_seeds() -> list[Seed]:
     return seeds
 
 
+def compressed_glb_seeds() -> list[Seed]:
+    """The rigged cylinder compressed with Draco and with meshopt."""
+    from tests import gltf_variants
+
+    data = (MODELS_DIR / "RiggedSimple.glb").read_bytes()
+    return [
+        ("draco.glb", gltf_variants.draco_compressed(data)),
+        ("meshopt.glb", gltf_variants.meshopt_compressed(data)),
+    ]
+
+
 def zip_seed() -> Seed:
     """A batch upload: a mesh, its JSON skeleton, and a GLB."""
     buffer = io.BytesIO()
@@ -538,6 +563,12 @@ TARGETS = {
     for target in (
         Target("glb-json", glb_seeds, mutated_glb_json, read_mesh),
         Target("glb-binary", glb_seeds, lambda d: mutated_bytes(d, glb_hot_offsets(d)), read_mesh),
+        Target(
+            "glb-compressed",
+            compressed_glb_seeds,
+            lambda d: mutated_glb_json(d) | mutated_bytes(d, compressed_hot_offsets(d)),
+            read_mesh,
+        ),
         Target("obj", lambda: mesh_seeds("obj"), mutated_text, read_mesh),
         Target("ply", lambda: mesh_seeds("ply"), _text_or_bytes, read_mesh),
         Target("stl", lambda: mesh_seeds("stl"), lambda d: mutated_bytes(d, (80, 84, 96)) | mutated_text(d), read_mesh),
@@ -549,7 +580,7 @@ TARGETS = {
         Target("zip", lambda: [zip_seed()], lambda d: mutated_bytes(d, (14, 18, 22, 26, 28)), read_batch),
         Target(
             "skin",
-            lambda: [*glb_seeds()[:2], skeleton_json_seed()],
+            lambda: [*glb_seeds()[:2], *compressed_glb_seeds(), skeleton_json_seed()],
             lambda d: mutated_glb_json(d) if d[:4] == b"glTF" else _json_text(d),
             skin_job,
             SKIN_TIMEOUT_S,

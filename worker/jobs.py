@@ -21,7 +21,7 @@ from worker.limits import Limits
 from worker.local import pack_weights, skin_files
 from worker.params import SkinParams
 from worker.report import Report
-from worker.storage import open_store, result_key, upload_key, weights_key
+from worker.storage import BlobStore, open_store, resource_key, result_key, upload_key, weights_key
 
 ADDRESS_SPACE_FACTOR = 1.5
 """Address space a job may reserve per MiB of its memory limit: the estimate is no exact science."""
@@ -41,6 +41,8 @@ class JobPayload(BaseModel):
     """Where the blobs are, as open_store takes it: ``s3://bucket/prefix`` or a local blob directory."""
     inputs: dict[str, str]
     """Upload role ("mesh", "skeleton") -> the file's name as uploaded."""
+    resources: list[str] = []
+    """URIs of the files a .gltf refers to, as it writes them; the n-th is stored at `resource_key(job_id, n)`."""
     params: SkinParams
     limits: Limits
 
@@ -87,6 +89,11 @@ def _cap_address_space(limits: Limits) -> None:
             resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
 
 
+def stored_resources(store: BlobStore, job_id: str, uris: list[str]) -> dict[str, bytes]:
+    """URI -> bytes of the files a job's .gltf refers to, as the service stored them."""
+    return {uri: store.get(resource_key(job_id, index)) for index, uri in enumerate(uris)}
+
+
 def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
     """Skin the job's uploads and store the result; a bad asset is an outcome with its error."""
     store = open_store(payload.store)
@@ -95,7 +102,12 @@ def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
         progress("load", 0.0)
         inputs = {role: (name, store.get(upload_key(payload.job_id, role))) for role, name in payload.inputs.items()}
         skinned = skin_files(
-            inputs["mesh"], payload.params, skeleton=inputs.get("skeleton"), progress=progress, limits=payload.limits
+            inputs["mesh"],
+            payload.params,
+            skeleton=inputs.get("skeleton"),
+            resources=stored_resources(store, payload.job_id, payload.resources),
+            progress=progress,
+            limits=payload.limits,
         )
         for fmt, data in skinned.files.items():  # its own format, and the debug volume when asked
             store.put(result_key(payload.job_id, fmt), data)

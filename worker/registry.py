@@ -35,7 +35,9 @@ class OutputFormat:
 
 
 INPUTS = (
-    InputFormat("gltf", "glTF 2.0 (binary or JSON)", (".glb", ".gltf"), ("mesh",), True, "glb"),
+    InputFormat(
+        "gltf", "glTF 2.0 (binary or JSON, also compressed; VRM)", (".glb", ".gltf", ".vrm"), ("mesh",), True, "glb"
+    ),
     InputFormat("fbx", "Autodesk FBX (binary or ASCII, 6.1 and 7.x)", (".fbx",), ("mesh",), True, "fbx"),
     InputFormat("smd", "Valve SMD (reference)", (".smd",), ("mesh", "skeleton"), True, "smd"),
     InputFormat("obj", "Wavefront OBJ", (".obj",), ("mesh",), False, "glb"),

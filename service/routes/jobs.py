@@ -12,7 +12,7 @@ from redis import Redis
 from redis.exceptions import RedisError
 from starlette.datastructures import UploadFile
 
-from service import queue, records
+from service import queue, records, uploads
 from service.deps import AUTHENTICATED, ClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.filenames import clean_upload_name, content_disposition
@@ -21,6 +21,8 @@ from service.records import TERMINAL, JobRecord
 from service.settings import Settings
 from service.submit import create_job, describe, idempotent, parse_params
 from worker import registry
+from worker.formats import result_suffix
+from worker.jobs import stored_resources
 from worker.local import unpack_weights, write_later
 from worker.params import SkinParams
 from worker.storage import Blob, BlobMissing, BlobStore, result_key, upload_key, weights_key
@@ -54,13 +56,17 @@ def _create(
     settings: Settings,
     mesh_file: tuple[str, bytes],
     skeleton_file: tuple[str, bytes] | None,
+    resource_files: list[tuple[str, bytes]],
     params: SkinParams,
     owner: str | None,
     client: str,
     idempotency_key: str | None,
 ) -> JobRecord:
     """Store and queue the job, and remember it under the idempotency key."""
-    record = create_job(redis, store, settings, mesh_file, skeleton_file, params, owner=owner)
+    upload = uploads.gather(mesh_file, skeleton_file, resource_files, settings.max_upload_bytes)
+    record = create_job(
+        redis, store, settings, upload.mesh, upload.skeleton, params, owner=owner, resources=upload.resources
+    )
     idempotent(redis, client, idempotency_key, record.id)
     return record
 
@@ -77,7 +83,8 @@ UPLOAD_BODY = {
                         "mesh": {
                             "type": "string",
                             "format": "binary",
-                            "description": " ".join(registry.extensions_for("mesh")),
+                            "description": f"{' '.join(registry.extensions_for('mesh'))}, "
+                            "or a .zip of a .gltf and its files",
                         },
                         "skeleton": {
                             "type": "string",
@@ -85,6 +92,11 @@ UPLOAD_BODY = {
                             "description": " ".join(registry.extensions_for("skeleton")),
                         },
                         "params": {"type": "string", "description": "SkinParams as a JSON object (see /v1/params)"},
+                        "resources": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "the files a .gltf refers to, each named as its URI (scene.bin)",
+                        },
                     },
                 }
             },
@@ -118,9 +130,11 @@ async def submit(
     if content_type.startswith("multipart/form-data"):
         form = await request.form(max_part_size=settings.max_upload_bytes)
         mesh, skeleton = form.get("mesh"), form.get("skeleton")
-        unknown = set(form.keys()) - {"mesh", "skeleton", "params"}
+        unknown = set(form.keys()) - {"mesh", "skeleton", "params", uploads.RESOURCE_FIELD}
         if unknown:
-            raise BadRequest(f"unknown form fields: {', '.join(sorted(unknown))} (expected mesh, skeleton, params)")
+            raise BadRequest(
+                f"unknown form fields: {', '.join(sorted(unknown))} (expected mesh, skeleton, params, resources)"
+            )
         if not isinstance(mesh, UploadFile):
             raise BadRequest("the form has no 'mesh' file")
         mesh_file = (clean_upload_name(mesh.filename, "upload"), await mesh.read())
@@ -129,14 +143,29 @@ async def submit(
             if isinstance(skeleton, UploadFile)
             else None
         )
+        resource_files = await uploads.read_parts(form)
         params = parse_params(form.get("params") if isinstance(form.get("params"), str) else None)
     else:
         if not filename:
             raise BadRequest("send multipart/form-data with a 'mesh' file, or a raw body with ?filename=NAME")
-        mesh_file, skeleton_file = (clean_upload_name(filename, "upload"), await request.body()), None
+        mesh_file, skeleton_file, resource_files = (
+            (clean_upload_name(filename, "upload"), await request.body()),
+            None,
+            [],
+        )
         params = parse_params(params_query)
     record = await asyncio.to_thread(
-        _create, redis, store, settings, mesh_file, skeleton_file, params, owner, client, idempotency_key
+        _create,
+        redis,
+        store,
+        settings,
+        mesh_file,
+        skeleton_file,
+        resource_files,
+        params,
+        owner,
+        client,
+        idempotency_key,
     )
     return _accepted(record)
 
@@ -197,12 +226,13 @@ def result(
     if time.time() > finished + settings.result_ttl_s or not store.exists(weights_key(job_id)):
         raise Gone("the result has expired and was removed; submit the file again")
     stem = PurePath(record.inputs["mesh"]).stem
+    suffix = result_suffix(record.inputs["mesh"], fmt)
     blob = _result_file(store, settings, record, fmt)
     return StreamingResponse(
         blob.chunks,
         media_type=registry.output_format(fmt).media_type,
         headers={
-            "Content-Disposition": content_disposition(f"{stem}.skinned.{fmt}"),
+            "Content-Disposition": content_disposition(f"{stem}.skinned.{suffix}"),
             "Content-Length": str(blob.size),
         },
     )
@@ -216,10 +246,16 @@ def _result_file(store: BlobStore, settings: Settings, record: JobRecord, fmt: s
         return store.open_read(key)
     if not all(store.exists(upload_key(record.id, role)) for role in record.inputs):
         raise Gone("the result has expired and was removed; submit the file again")
-    uploads = {role: (name, store.get(upload_key(record.id, role))) for role, name in record.inputs.items()}
+    stored = {role: (name, store.get(upload_key(record.id, role))) for role, name in record.inputs.items()}
     weights = unpack_weights(store.get(weights_key(record.id)))
     data = write_later(
-        uploads["mesh"], record.params, weights, fmt, skeleton=uploads.get("skeleton"), limits=settings.limits
+        stored["mesh"],
+        record.params,
+        weights,
+        fmt,
+        skeleton=stored.get("skeleton"),
+        resources=stored_resources(store, record.id, record.resources),
+        limits=settings.limits,
     )
     store.put(key, data)
     return Blob(len(data), iter((data,)))

@@ -19,17 +19,30 @@ from scipy.spatial.transform import Rotation
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
-from worker.formats import buffers, gltf_schema
+from worker.formats import buffers, gltf_compressed, gltf_schema
 from worker.limits import Limits
 
 GLB_MAGIC = b"glTF"
 _CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
-_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
-_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_COMPONENT = gltf_schema.COMPONENT_DTYPES
+_WIDTH = gltf_schema.ELEMENT_WIDTHS
 _TRIANGLES, _TRIANGLE_STRIP, _TRIANGLE_FAN = 4, 5, 6
 _ARRAY_BUFFER = 34962
-KNOWN_REQUIRED_EXTENSIONS = ("KHR_materials_unlit", "KHR_texture_transform", "KHR_materials_emissive_strength")
-"""Required extensions that change nothing the reader reads (materials and textures pass through)."""
+VRM_EXTENSIONS = ("VRM", "VRMC_vrm", "VRMC_springBone", "VRMC_node_constraint", "VRMC_materials_mtoon")
+"""VRM 0.x and 1.0: humanoid bone names, look-at, spring bones and toon materials, all read by the
+avatar's runtime, none by the reader; the writer keeps them as they are."""
+KNOWN_REQUIRED_EXTENSIONS = (
+    "KHR_materials_unlit",
+    "KHR_texture_transform",
+    "KHR_materials_emissive_strength",
+    "KHR_mesh_quantization",
+    gltf_compressed.MESHOPT,
+    gltf_compressed.DRACO,
+    *VRM_EXTENSIONS,
+)
+"""Required extensions the reader knows: materials and textures pass through, quantized attributes
+are normalized or plain integers that `read_accessor` widens, compressed data is decoded
+(`gltf_compressed`) before anything is read, and VRM's blocks pass through."""
 _KEPT_WEIGHT_SET = re.compile(r"JOINTS_([0-3])")
 """Old weight sets a re-skin keeps in place (zeroed when unused): the first four, never more."""
 SYNTHESIZED_FLOOR_BYTES = 2**20
@@ -43,6 +56,8 @@ class Document:
     json: dict[str, Any]
     blob: bytearray
     warnings: list[str] = field(default_factory=list)
+    decoded: gltf_compressed.Decoded = field(default_factory=gltf_compressed.Decoded)
+    """What was decompressed on reading, which the writer compresses again."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +86,15 @@ def _decode_uri(uri: str, resources: Mapping[str, bytes]) -> bytes:
     return resources[uri]
 
 
+def external_uris(data: bytes) -> list[str]:
+    """The URIs of the files a .gltf or .glb refers to (buffers, then images; no data: URIs), each
+    once, as the document writes them. Only the JSON is read."""
+    doc = _split_glb(data)[0] if data[:4] == GLB_MAGIC else buffers.load_json(data, "the glTF JSON")
+    structure = gltf_schema.check(doc)
+    uris = [buffer.uri for buffer in structure.buffers] + [image.uri for image in structure.images]
+    return list(dict.fromkeys(uri for uri in uris if uri is not None and not uri.startswith("data:")))
+
+
 def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> Document:
     """Parse .glb or .gltf bytes into a Document with a single merged buffer.
 
@@ -90,30 +114,39 @@ def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> 
     structure = gltf_schema.check(doc)
     if not structure.asset.version.startswith("2"):
         raise InvalidAsset(f"not a glTF 2.0 document: asset.version is {structure.asset.version!r}")
-    blobs = []
+    blobs, empty = [], set()
     for i, buffer in enumerate(structure.buffers):
         if buffer.uri is not None:
             blobs.append(_decode_uri(buffer.uri, resources))
         elif i == 0 and chunks is not None:
             blobs.append(chunks)
+        elif gltf_compressed.is_meshopt_fallback(doc["buffers"][i]):
+            blobs.append(b"")  # stands in for compressed views only, checked below
+            empty.add(i)
+            continue
         else:
             raise InvalidAsset(f"glTF buffer {i} has no data")
         if len(blobs[-1]) < buffer.byteLength:
             raise InvalidAsset(f"glTF buffer {i} claims {buffer.byteLength} bytes but holds {len(blobs[-1])}")
+    sources = []
     for i, view in enumerate(structure.bufferViews):
         if view.byteOffset + view.byteLength > structure.buffers[view.buffer].byteLength:
             raise InvalidAsset(
                 f"glTF bufferView {i} spans bytes {view.byteOffset} to {view.byteOffset + view.byteLength} "
                 f"of buffer {view.buffer}, which has {structure.buffers[view.buffer].byteLength}"
             )
+        sources.append(_compressed_source(doc["bufferViews"][i], i, structure, empty))
     merged, starts = bytearray(), []
     for blob in blobs:
         merged += b"\0" * (-len(merged) % 16)
         starts.append(len(merged))
         merged += blob
-    for view in doc.get("bufferViews", []):
+    for view, source in zip(doc.get("bufferViews", []), sources, strict=True):
         view["byteOffset"] = view.get("byteOffset", 0) + starts[view["buffer"]]
         view["buffer"] = 0
+        if source is not None:
+            source |= {"byteOffset": source["byteOffset"] + starts[source["buffer"]], "buffer": 0}
+            view["extensions"][gltf_compressed.MESHOPT] = source
     if doc.get("buffers"):
         doc["buffers"] = [{k: v for k, v in doc["buffers"][0].items() if k != "uri"} | {"byteLength": len(merged)}]
     document = Document(doc, merged)
@@ -126,6 +159,29 @@ def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> 
         elif uri and not uri.startswith("data:"):
             document.warnings.append(f"image {uri!r} was not provided; the output still refers to it")
     return document
+
+
+def _compressed_source(
+    view: dict[str, Any], index: int, structure: gltf_schema.Document, empty: set[int]
+) -> dict[str, Any] | None:
+    """The meshopt block of bufferView `index`, proven to lie in a buffer with data; None for a
+    plain view, which may not lie in a meshopt fallback buffer that has none."""
+    source = gltf_compressed.meshopt_source(view, index)
+    if source is None:
+        if view["buffer"] in empty:
+            raise InvalidAsset(f"glTF bufferView {index} lies in buffer {view['buffer']}, which holds no data")
+        return None
+    if source["buffer"] >= len(structure.buffers) or source["buffer"] in empty:
+        raise InvalidAsset(
+            f"glTF bufferView {index}'s compressed data is in buffer {source['buffer']!r}, which has none"
+        )
+    end = source["byteOffset"] + source["byteLength"]
+    if end > structure.buffers[source["buffer"]].byteLength:
+        raise InvalidAsset(
+            f"glTF bufferView {index}'s compressed data spans bytes {source['byteOffset']} to {end} of buffer "
+            f"{source['buffer']}, which has {structure.buffers[source['buffer']].byteLength}"
+        )
+    return source
 
 
 def _split_glb(data: bytes) -> tuple[dict[str, Any], bytes | None]:
@@ -236,8 +292,7 @@ def read_accessor(document: Document, index: int) -> np.ndarray:
     dtype = np.dtype(_COMPONENT[acc["componentType"]])
     width, count = _WIDTH[acc["type"]], acc["count"]
     if "bufferView" in acc:
-        rows = _accessor_window(buffers.byte_array(document.blob), document.json, index)
-        out = np.ascontiguousarray(rows).view(dtype).reshape(count, width)
+        out = _stored_values(document, index)
     else:
         expanded = count * _element_size(acc)
         if expanded > max(len(document.blob), SYNTHESIZED_FLOOR_BYTES):
@@ -251,6 +306,15 @@ def read_accessor(document: Document, index: int) -> np.ndarray:
     if acc.get("normalized") and dtype.kind in "iu":
         return np.maximum(out / np.iinfo(dtype).max, -1.0)
     return out
+
+
+def _stored_values(document: Document, index: int) -> np.ndarray:
+    """(count, width) values of accessor `index`'s bufferView, in its stored component type: a copy,
+    so that the blob may grow while they are held."""
+    accessor = document.json["accessors"][index]
+    rows = _accessor_window(buffers.byte_array(document.blob), document.json, index)
+    dtype = np.dtype(_COMPONENT[accessor["componentType"]])
+    return np.array(rows).view(dtype).reshape(accessor["count"], _WIDTH[accessor["type"]])
 
 
 def _apply_sparse(document: Document, index: int, dense: np.ndarray) -> np.ndarray:
@@ -618,9 +682,15 @@ def check(data: bytes, resources: Mapping[str, bytes] | None = None, limits: Lim
             "export it without that compression or extension"
         )
     check_size(document, limits or Limits())
+    gltf_compressed.draco_primitives(document.json)
     blob = buffers.byte_array(document.blob)
+    views = document.json.get("bufferViews", [])
     for index, accessor in enumerate(document.json.get("accessors", [])):
-        if "bufferView" in accessor:
+        # A compressed view's bytes exist once decoded: its size was checked against its block.
+        if (
+            "bufferView" in accessor
+            and gltf_compressed.extension_block(views[accessor["bufferView"]], gltf_compressed.MESHOPT) is None
+        ):
             _accessor_window(blob, document.json, index)
     return document
 
@@ -640,6 +710,7 @@ def read(
     """
     limits = limits or Limits()
     document = check(data, resources, limits)
+    document.decoded = gltf_compressed.decompress(document.json, document.blob, limits)
     tree = _hierarchy(document.json)
     has_skin = any("mesh" in n and "skin" in n for n in document.json.get("nodes", []))
     if has_skin and skeleton is not None:
@@ -833,7 +904,7 @@ def _repack_strided_non_vertex_data(document: Document) -> None:
 def write(asset: Asset, weights: list[PartWeights]) -> bytes:
     """The input document as GLB, with new skin weights and, if it had none, a new skin."""
     source, binding = asset.document
-    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob))
+    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob), decoded=source.decoded)
     _repack_strided_non_vertex_data(document)
     doc = document.json
     nodes = doc["nodes"]
@@ -872,4 +943,87 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
         for name in [a for a in attributes if a.startswith(("JOINTS_", "WEIGHTS_"))]:
             del attributes[name]
         attributes.update(written[key])
+    if _draco_again(document) | _meshopt_again(document):
+        compacted = gltf_compressed.compact(doc, document.blob)
+        if compacted is not None:
+            document.blob = compacted
     return pack_glb(document)
+
+
+def _view_rows(document: Document, index: int, stride: int) -> np.ndarray:
+    """(rows, stride) uint8 copy of bufferView `index`'s bytes (a copy, so that the blob may grow)."""
+    view = document.json["bufferViews"][index]
+    count = view["byteLength"] // stride
+    where = f"glTF bufferView {index}"
+    blob = buffers.byte_array(document.blob)
+    return np.array(buffers.strided_window(blob, view.get("byteOffset", 0), count, stride, stride, where))
+
+
+def _meshopt_again(document: Document) -> bool:
+    """Compress the views that came meshopt-compressed again (their bytes as written now, new
+    weights included), behind a fallback buffer with no data; True when any was."""
+    views = document.decoded.meshopt
+    if not views:
+        return False
+    doc = document.json
+    fallback_bytes = 0
+    for item in views:
+        view = doc["bufferViews"][item.view]
+        stream = gltf_compressed.meshopt_encode(_view_rows(document, item.view, item.stride), item.mode)
+        document.blob += b"\0" * (-len(document.blob) % 4)
+        block = {
+            "buffer": 0,
+            "byteOffset": len(document.blob),
+            "byteLength": len(stream),
+            "byteStride": item.stride,
+            "count": view["byteLength"] // item.stride,
+            "mode": item.mode,
+        }
+        document.blob += stream
+        view.setdefault("extensions", {})[gltf_compressed.MESHOPT] = block
+        view |= {"buffer": 1, "byteOffset": fallback_bytes}
+        fallback_bytes += view["byteLength"] + (-view["byteLength"] % 4)
+    doc["buffers"][0]["byteLength"] = len(document.blob)
+    doc["buffers"][1:] = [{"byteLength": fallback_bytes, "extensions": {gltf_compressed.MESHOPT: {"fallback": True}}}]
+    for key in ("extensionsUsed", "extensionsRequired"):
+        doc[key] = sorted({*doc.get(key, []), gltf_compressed.MESHOPT})
+    return True
+
+
+def _draco_again(document: Document) -> bool:
+    """Compress the primitives that came Draco-compressed again, new weights included; True when
+    they were. Where that is not safe (an accessor another part reads, integer positions, an
+    encoding that does not decode to the same mesh) all stay plain."""
+    doc = document.json
+    primitives = document.decoded.draco
+    if not primitives:
+        return False
+    shared = gltf_compressed.accessors_used_outside(doc, set(primitives))
+    planned = []
+    for m, p in primitives:
+        primitive = doc["meshes"][m]["primitives"][p]
+        attributes = primitive["attributes"]
+        used = [*attributes.values(), primitive["indices"]]
+        dense = all("bufferView" in doc["accessors"][i] and "sparse" not in doc["accessors"][i] for i in used)
+        if shared & set(used) or not dense:
+            return False
+        positions = _stored_values(document, attributes["POSITION"])
+        if positions.dtype != np.float32:
+            return False
+        others = [name for name in attributes if name != "POSITION"]
+        faces = read_accessor(document, primitive["indices"]).reshape(-1, 3).astype(np.uint32)
+        encoded = gltf_compressed.draco_encode(
+            positions, faces, [_stored_values(document, attributes[n]) for n in others]
+        )
+        if encoded is None:
+            return False
+        planned.append((primitive, encoded[0], dict(zip(["POSITION", *others], encoded[1], strict=True)), used))
+    for primitive, stream, ids, used in planned:
+        block = {"bufferView": _append(document, stream), "attributes": ids}
+        primitive.setdefault("extensions", {})[gltf_compressed.DRACO] = block
+        for index in used:
+            doc["accessors"][index].pop("bufferView", None)
+            doc["accessors"][index].pop("byteOffset", None)
+    for key in ("extensionsUsed", "extensionsRequired"):
+        doc[key] = sorted({*doc.get(key, []), gltf_compressed.DRACO})
+    return True
