@@ -1,9 +1,12 @@
 """The one in-memory model every reader produces and every writer consumes."""
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # each reader's own back references, which only its writer opens
+    from worker.formats import fbx, gltf, smd
 
 
 @dataclass(frozen=True)
@@ -50,8 +53,9 @@ class MeshPart:
         Joints this part may be bound to (a glTF skin lists its own joints); None means all.
     normals : (V, 3) float64 or None
     uvs : (V, 2) float64 or None
-    source : Any
-        Where the writer puts the weights back (a glTF primitive, an SMD triangle block).
+    source : gltf.PrimitiveRef, tuple of smd.Corner, int or None
+        Where the writer puts the weights back: a glTF primitive, an SMD's triangle corners, an
+        FBX part's index.
     name : str
     """
 
@@ -60,7 +64,7 @@ class MeshPart:
     joint_mask: np.ndarray | None = None
     normals: np.ndarray | None = None
     uvs: np.ndarray | None = None
-    source: Any = None
+    source: "gltf.PrimitiveRef | tuple[smd.Corner, ...] | int | None" = None
     name: str = ""
 
 
@@ -75,7 +79,7 @@ class Asset:
     parts: tuple[MeshPart, ...]
     skeleton: Skeleton
     kind: str
-    document: Any = None
+    document: "gltf.Source | fbx.Source | None" = None
     warnings: tuple[str, ...] = field(default=())
 
 

@@ -12,7 +12,7 @@ import re
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -70,6 +70,22 @@ class Binding:
 
     joint_nodes: tuple[int, ...]
     created: bool
+
+
+class Source(NamedTuple):
+    """What the writer needs of the input besides the asset: `Asset.document` of a glTF."""
+
+    document: Document
+    binding: Binding
+
+
+class PrimitiveRef(NamedTuple):
+    """Where a mesh part came from: `MeshPart.source` of a glTF part."""
+
+    node: int
+    """The node that instances the mesh (its skin is the part's)."""
+    mesh: int
+    primitive: int
 
 
 # --- container --------------------------------------------------------------------------
@@ -462,7 +478,7 @@ def _mesh_parts(
                 joint_mask=joint_mask,
                 normals=None if normals is None else normals @ normal_matrix,
                 uvs=_vertex_attribute(document, attributes, "TEXCOORD_0", 2, len(positions), where),
-                source=(mesh_node, node["mesh"], p),
+                source=PrimitiveRef(mesh_node, node["mesh"], p),
                 name=f"{mesh.get('name', node['mesh'])}/{p}",
             )
         )
@@ -564,7 +580,7 @@ def _skinned(document: Document, tree: Hierarchy) -> Asset:
         mask[[position[j] for j in skins[s]["joints"]]] = True
         parts += _mesh_parts(document, i, to_model[s], mask)
     return Asset(
-        tuple(parts), skeleton, "gltf", (document, Binding(tuple(order), created=False)), tuple(document.warnings)
+        tuple(parts), skeleton, "gltf", Source(document, Binding(tuple(order), created=False)), tuple(document.warnings)
     )
 
 
@@ -636,7 +652,7 @@ def _unskinned(
             seen_meshes.add(node["mesh"])
             parts += _mesh_parts(document, i, tree.world[i], None)
     return Asset(
-        tuple(parts), skeleton, "gltf", (document, Binding(joint_nodes, created=True)), tuple(document.warnings)
+        tuple(parts), skeleton, "gltf", Source(document, Binding(joint_nodes, created=True)), tuple(document.warnings)
     )
 
 
@@ -903,8 +919,8 @@ def _repack_strided_non_vertex_data(document: Document) -> None:
 
 def write(asset: Asset, weights: list[PartWeights]) -> bytes:
     """The input document as GLB, with new skin weights and, if it had none, a new skin."""
-    source, binding = asset.document
-    document = Document(json.loads(json.dumps(source.json)), bytearray(source.blob), decoded=source.decoded)
+    original, binding = asset.document
+    document = Document(json.loads(json.dumps(original.json)), bytearray(original.blob), decoded=original.decoded)
     _repack_strided_non_vertex_data(document)
     doc = document.json
     nodes = doc["nodes"]
@@ -914,7 +930,7 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
     world = _hierarchy(doc).world
     if binding.created:
         deforming = [j for j in range(len(asset.skeleton)) if asset.skeleton.deform[j]]
-        for mesh_node in sorted({part.source[0] for part in asset.parts}):
+        for mesh_node in sorted({part.source.node for part in asset.parts}):
             ibm = np.linalg.inv(asset.skeleton.bind[deforming]) @ world[mesh_node]
             matrices = ibm.transpose(0, 2, 1).reshape(-1, 16).astype(np.float32)
             doc.setdefault("skins", []).append(
@@ -925,7 +941,7 @@ def write(asset: Asset, weights: list[PartWeights]) -> bytes:
             )
             nodes[mesh_node]["skin"] = len(doc["skins"]) - 1
     written: dict[tuple[int, int, int], dict[str, int]] = {}
-    overwritable = _overwritable_weights(document, {(part.source[1], part.source[2]) for part in asset.parts})
+    overwritable = _overwritable_weights(document, {(part.source.mesh, part.source.primitive) for part in asset.parts})
     for part, part_weights in zip(asset.parts, weights, strict=True):
         mesh_node, mesh, p = part.source
         skin = doc["skins"][nodes[mesh_node]["skin"]]
