@@ -95,3 +95,16 @@ def serving(data_dir: Path, port: int, workers: int = 1, env: dict[str, str] | N
     finally:
         process.send_signal(signal.SIGINT)
         assert process.wait(timeout=40) == 0
+
+
+def add_api_key(data_dir: Path, name: str = "studio") -> str:
+    """A new API key from `heatskin keys add`, which finds a running server's embedded Redis
+    through its data dir."""
+    added = subprocess.run(
+        [sys.executable, "-m", "service.cli", "keys", "add", name],
+        capture_output=True,
+        text=True,
+        env={"HEATSKIN_DATA_DIR": str(data_dir), "PATH": "/usr/bin:/bin"},
+        check=True,
+    )
+    return added.stdout.strip()

@@ -14,7 +14,7 @@ import pytest
 
 from heatskin import Client
 from tests import synthetic
-from tests.conftest import ROOT, serving, shared_model
+from tests.conftest import ROOT, add_api_key, serving, shared_model
 from worker.params import SkinParams
 
 BLENDER_PYTHON = ROOT / ".venv-blender" / "bin" / "python"
@@ -62,16 +62,8 @@ def test_submit_batch_sends_a_folder(server, data_dir, shared_models, tmp_path, 
     folder.mkdir()
     for stem in ("SimpleSkin", "RiggedSimple"):
         shutil.copy(shared_model(shared_models, stem), folder / f"{stem}.glb")
-    # `heatskin keys add` finds the running server's embedded Redis through the data dir.
-    added = subprocess.run(
-        [sys.executable, "-m", "service.cli", "keys", "add", "studio"],
-        capture_output=True,
-        text=True,
-        env={"HEATSKIN_DATA_DIR": str(data_dir), "PATH": "/usr/bin:/bin"},
-        check=True,
-    )
     out = tmp_path / "out"
-    run = _submit(str(folder), "--batch", "--server", server, "--api-key", added.stdout.strip(), "-o", str(out), "-q")
+    run = _submit(str(folder), "--batch", "--server", server, "--api-key", add_api_key(data_dir), "-o", str(out), "-q")
     assert run.returncode == 0, run.stderr
     manifest = json.loads((out / "manifest.json").read_text())
     assert sorted(m["status"] for m in manifest) == ["succeeded", "succeeded"]

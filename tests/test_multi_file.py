@@ -16,7 +16,7 @@ from heatskin import Client
 from heatskin.client import referenced_files
 from service import keys, uploads
 from service.errors import BadRequest, Unprocessable
-from tests.conftest import serving
+from tests.conftest import add_api_key, serving
 from tests.test_service import service, wait
 from worker import formats
 from worker.formats import gltf
@@ -195,14 +195,7 @@ def test_the_client_sends_the_files_a_gltf_refers_to_alone_and_in_a_folder_batch
         written = Client(base).skin(folder / "man.gltf", output=tmp_path, params={"resolution": 32})
         assert Path(written).name == "man.skinned.glb"
         validator(Path(written).read_bytes())
-        added = subprocess.run(
-            [sys.executable, "-m", "service.cli", "keys", "add", "studio"],
-            capture_output=True,
-            text=True,
-            env={"HEATSKIN_DATA_DIR": str(data_dir), "PATH": "/usr/bin:/bin"},
-            check=True,
-        )
-        batch = Client(base, api_key=added.stdout.strip()).skin_folder(folder, tmp_path / "out", {"resolution": 32})
+        batch = Client(base, api_key=add_api_key(data_dir)).skin_folder(folder, tmp_path / "out", {"resolution": 32})
     assert sorted(entry["input"] for entry in batch.manifest) == ["man.gltf", "simple.glb"]
     assert {entry["status"] for entry in batch.manifest} == {"succeeded"}
     validator((tmp_path / "out" / "man.skinned.glb").read_bytes())
