@@ -24,7 +24,7 @@ import os
 import re
 import time
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePath
 from typing import Any
@@ -38,8 +38,6 @@ POLL_INTERVAL_S = 0.5
 TIMEOUT_S = 60.0
 NO_WORKER_AFTER_S = 5.0
 """How long a job may sit queued before the client asks the server whether any worker is alive."""
-MODEL_SUFFIXES = frozenset((".glb", ".gltf", ".obj", ".ply", ".stl", ".off", ".smd", ".bvh", ".json"))
-"""The files a folder batch sends (meshes and skeletons); anything else is skipped and reported."""
 SHOWN_FIELDS = ("status", "stage", "progress", "queue_position", "counts")
 
 Progress = Callable[[dict[str, Any]], None]
@@ -158,11 +156,36 @@ def output_target(target: Path | str) -> tuple[Path, bool]:
     return path, is_folder
 
 
-def folder_inputs(folder: Path) -> tuple[list[Path], list[Path]]:
-    """A folder's files split into (models to send, files skipped: hidden or not a model)."""
+def folder_inputs(folder: Path, suffixes: Collection[str]) -> tuple[list[Path], list[Path]]:
+    """A folder's files split into (models to send: those with one of `suffixes`, files skipped:
+    hidden or not a model)."""
     files = sorted(p for p in folder.iterdir() if p.is_file())
-    models = [p for p in files if not p.name.startswith(".") and p.suffix.lower() in MODEL_SUFFIXES]
+    models = [p for p in files if not p.name.startswith(".") and p.suffix.lower() in suffixes]
     return models, [p for p in files if p not in models]
+
+
+def referenced_files(mesh: Path) -> list[tuple[str, Path]]:
+    """(relative path, file) of each file beside a .gltf that it refers to (buffers, images).
+
+    Only paths inside the .gltf's folder are followed: a file that names `../secret` or
+    `file:///etc/passwd` sends nothing (and the server says what is missing).
+    """
+    if mesh.suffix.lower() != ".gltf":
+        return []
+    try:
+        doc = json.loads(mesh.read_bytes())
+        uris = [item.get("uri") for key in ("buffers", "images") for item in doc.get(key, [])]
+    except (ValueError, AttributeError, TypeError):
+        return []  # the server names what is wrong with the file
+    found = []
+    for uri in dict.fromkeys(u for u in uris if isinstance(u, str) and not u.startswith("data:")):
+        parts = [part for part in unquote(uri).replace("\\", "/").split("/") if part not in ("", ".")]
+        if not parts or ".." in parts or ":" in uri or uri.startswith("/"):
+            continue
+        path = mesh.parent.joinpath(*parts)
+        if path.is_file():
+            found.append(("/".join(parts), path))
+    return found
 
 
 def skipped_entry(path: Path) -> dict[str, Any]:
@@ -205,10 +228,11 @@ class Client:
         return response
 
     def submit(self, mesh: Path | str, skeleton: Path | str | None = None, params: dict[str, Any] | None = None) -> str:
-        """Upload a mesh (and skeleton); returns the job id."""
-        files = {"mesh": (Path(mesh).name, Path(mesh).read_bytes())}
+        """Upload a mesh (and skeleton, and the files a .gltf refers to); returns the job id."""
+        files = [("mesh", (Path(mesh).name, Path(mesh).read_bytes()))]
         if skeleton is not None:
-            files["skeleton"] = (Path(skeleton).name, Path(skeleton).read_bytes())
+            files.append(("skeleton", (Path(skeleton).name, Path(skeleton).read_bytes())))
+        files += [("resources", (name, path.read_bytes())) for name, path in referenced_files(Path(mesh))]
         response = self._call("POST", "/v1/jobs", files=files, data={"params": json.dumps(params or {})})
         return response.json()["id"]
 
@@ -219,6 +243,11 @@ class Client:
     def batch_status(self, batch_id: str) -> dict[str, Any]:
         """The batch's counts by status and each job's status, plus an overall "status"."""
         return batch_state(self._call("GET", f"/v1/batches/{batch_id}").json())
+
+    def model_suffixes(self) -> set[str]:
+        """The file suffixes the server reads, meshes and skeletons (its format registry)."""
+        registry = self._call("GET", "/v1/formats").json()
+        return {*registry["mesh_extensions"], *registry["skeleton_extensions"]}
 
     def workers(self) -> int:
         """How many workers the server has alive (its /healthz)."""
@@ -309,12 +338,15 @@ class Client:
 
         Returns the batch id and the files skipped as not models (hidden files, other extensions).
         """
-        models, skipped = folder_inputs(Path(folder))
+        models, skipped = folder_inputs(Path(folder), self.model_suffixes())
         if not models:
             raise FileNotFoundError(errno.ENOENT, "no model files in the folder", str(folder))
         files = [("mesh", (p.name, p.read_bytes())) for p in models]
+        # A batch knows its files by name: a .gltf's .bin and images go with it, flat.
+        referenced = {path for p in models for _, path in referenced_files(p)} - set(models)
+        files += [("mesh", (path.name, path.read_bytes())) for path in sorted(referenced)]
         response = self._call("POST", "/v1/batches", files=files, data={"params": json.dumps(params or {})})
-        return response.json()["id"], skipped
+        return response.json()["id"], [p for p in skipped if p not in referenced]
 
     def wait_batch(
         self, batch_id: str, progress: Progress | None = None, timeout_s: float | None = None

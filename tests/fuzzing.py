@@ -26,6 +26,7 @@ import select
 import signal
 import struct
 import sys
+import tempfile
 import time
 import traceback
 import zipfile
@@ -40,7 +41,7 @@ from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
 from bench.models import MODELS_DIR
-from tests import synthetic
+from tests import fbx_samples, synthetic
 from worker import formats, pipeline
 from worker.asset import PartWeights
 from worker.errors import HeatskinError
@@ -342,6 +343,20 @@ def glb_hot_offsets(data: bytes) -> tuple[int, ...]:
     return (0, 4, 8, 12, 16, json_end, json_end + 4, json_end + 8, json_end + 12)
 
 
+def compressed_hot_offsets(data: bytes) -> tuple[int, ...]:
+    """The GLB's hot offsets plus the first bytes of each Draco and meshopt stream: headers, counts
+    and the first blocks the decoders read."""
+    document, _ = split_glb(data)
+    bin_start = 20 + struct.unpack_from("<I", data, 12)[0] + 8
+    starts = [v.get("byteOffset", 0) for v in document.get("bufferViews", []) if v.get("buffer") == 0]
+    starts += [
+        v["extensions"]["EXT_meshopt_compression"]["byteOffset"]
+        for v in document.get("bufferViews", [])
+        if "EXT_meshopt_compression" in v.get("extensions", {})
+    ]
+    return glb_hot_offsets(data) + tuple(bin_start + s + k for s in starts for k in (0, 1, 5, 8, 11, 12, 16, 24))
+
+
 @st.composite
 def mutated_glb_json(draw: st.DrawFn, data: bytes) -> bytes:
     document, blob = split_glb(data)
@@ -430,6 +445,29 @@ def glb_seeds() -> list[Seed]:
     return [(name, (MODELS_DIR / name).read_bytes()) for name in ("SimpleSkin.glb", "RiggedSimple.glb", "Fox.glb")]
 
 
+@functools.cache
+def fbx_seeds() -> list[Seed]:
+    """The ASCII 7.4 and 6.1 boxes, and SimpleSkin as binary FBX when Blender is here to make it."""
+    seeds = [("box74.fbx", fbx_samples.BOX_74.encode()), ("box61.fbx", fbx_samples.BOX_61.encode())]
+    if fbx_samples.BLENDER_PYTHON.exists():
+        with tempfile.TemporaryDirectory(prefix="fuzz-fbx-") as folder:
+            made = fbx_samples.blender_fbx("make", str(MODELS_DIR / "SimpleSkin.glb"), folder)
+            if made.returncode == 0:
+                seeds.append(("simple.fbx", (Path(folder) / "skinned.fbx").read_bytes()))
+    return seeds
+
+
+def compressed_glb_seeds() -> list[Seed]:
+    """The rigged cylinder compressed with Draco and with meshopt."""
+    from tests import gltf_variants
+
+    data = (MODELS_DIR / "RiggedSimple.glb").read_bytes()
+    return [
+        ("draco.glb", gltf_variants.draco_compressed(data)),
+        ("meshopt.glb", gltf_variants.meshopt_compressed(data)),
+    ]
+
+
 def zip_seed() -> Seed:
     """A batch upload: a mesh, its JSON skeleton, and a GLB."""
     buffer = io.BytesIO()
@@ -484,9 +522,11 @@ def read_batch(name: str, data: bytes) -> None:
 
 
 def skin_job(name: str, data: bytes) -> None:
-    """A whole job at resolution 32: read, check the caps, skin, write every format.
+    """A whole job at resolution 32: read, check the caps, skin, write every format but FBX.
 
-    A glTF is skinned on its own; a JSON skeleton with the synthetic figure's mesh as OBJ.
+    A glTF is skinned on its own; a JSON skeleton with the synthetic figure's mesh as OBJ. FBX is
+    written by Blender from a glb this target already writes: seconds a mutant, and nothing the
+    mutation reaches that the glb does not.
     """
     if name.endswith(".json"):
         asset = formats.read_asset("figure.obj", _figure_obj(), (name, data), limits=SKIN_LIMITS)
@@ -494,7 +534,8 @@ def skin_job(name: str, data: bytes) -> None:
         asset = formats.read_asset(name, data, limits=SKIN_LIMITS)
     result = pipeline.skin(asset, SKIN_PARAMS, limits=SKIN_LIMITS)
     for fmt in formats.output_formats(asset):
-        formats.write(asset, result.weights, fmt)
+        if fmt != "fbx":
+            formats.write(asset, result.weights, fmt)
 
 
 @dataclass(frozen=True)
@@ -522,6 +563,12 @@ TARGETS = {
     for target in (
         Target("glb-json", glb_seeds, mutated_glb_json, read_mesh),
         Target("glb-binary", glb_seeds, lambda d: mutated_bytes(d, glb_hot_offsets(d)), read_mesh),
+        Target(
+            "glb-compressed",
+            compressed_glb_seeds,
+            lambda d: mutated_glb_json(d) | mutated_bytes(d, compressed_hot_offsets(d)),
+            read_mesh,
+        ),
         Target("obj", lambda: mesh_seeds("obj"), mutated_text, read_mesh),
         Target("ply", lambda: mesh_seeds("ply"), _text_or_bytes, read_mesh),
         Target("stl", lambda: mesh_seeds("stl"), lambda d: mutated_bytes(d, (80, 84, 96)) | mutated_text(d), read_mesh),
@@ -529,10 +576,11 @@ TARGETS = {
         Target("bvh", lambda: [bvh_seed()], mutated_text, read_skeleton),
         Target("smd", lambda: [smd_seed()], mutated_text, read_mesh),
         Target("skeleton-json", lambda: [skeleton_json_seed()], _json_text, read_skeleton),
+        Target("fbx", fbx_seeds, _text_or_bytes, read_mesh),
         Target("zip", lambda: [zip_seed()], lambda d: mutated_bytes(d, (14, 18, 22, 26, 28)), read_batch),
         Target(
             "skin",
-            lambda: [*glb_seeds()[:2], skeleton_json_seed()],
+            lambda: [*glb_seeds()[:2], *compressed_glb_seeds(), skeleton_json_seed()],
             lambda d: mutated_glb_json(d) if d[:4] == b"glTF" else _json_text(d),
             skin_job,
             SKIN_TIMEOUT_S,

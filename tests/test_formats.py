@@ -12,7 +12,7 @@ from tests.conftest import shared_model
 from worker import formats
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import gltf, smd
-from worker.local import skin_files
+from worker.local import pack_weights, skin_files, unpack_weights, write_later
 from worker.params import SkinParams
 
 FAST = SkinParams(resolution=48)
@@ -90,6 +90,17 @@ def test_smd_round_trip_caps_links_at_three(shared_models):
         links = int(corner[9])
         assert 1 <= links <= 3
         assert abs(sum(float(w) for w in corner[11::2]) - 1) < 1e-4
+
+
+def test_smd_angles_are_the_rotation_of_any_bind_matrix():
+    for angles in np.random.default_rng(3).uniform(-1.5, 1.5, (50, 3)):
+        rotation = smd.euler_to_matrix(angles)
+        assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(rotation)), rotation)
+        assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(0.01 * rotation)), rotation)  # scale dropped
+        assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(-rotation)), rotation)  # a mirror's image
+    locked = smd.euler_to_matrix(np.array([0.3, np.pi / 2, 0.2]))
+    assert np.allclose(smd.euler_to_matrix(smd.matrix_to_euler(locked)), locked)
+    assert smd.matrix_to_euler(np.zeros((3, 3))).tolist() == [0, 0, 0]
 
 
 def test_obj_with_json_skeleton_becomes_a_skinned_glb(tmp_path, validator):
@@ -231,8 +242,19 @@ def test_more_than_four_influences_write_joints_1_and_stay_valid(shared_models, 
 
 def test_the_smd_cap_is_a_warning_only_when_smd_is_asked_for(shared_models):
     cesium = shared_model(shared_models, "CesiumMan")
-    every = skin_files((cesium.name, cesium.read_bytes()), FAST, formats.output_formats)
-    assert set(every.files) == {"glb", "json", "smd"} and every.fmt == "glb"
-    assert "smd" in every.report["format_notes"] and not any("SMD" in w for w in every.report["warnings"])
+    own = skin_files((cesium.name, cesium.read_bytes()), FAST)
+    fbx_too = ("fbx",) if formats.fbx.can_write() else ()  # on demand, by Blender
+    assert set(own.files) == {"glb"} and own.formats == ("glb", *fbx_too, "json", "smd")
+    assert "smd" in own.report["format_notes"] and not any("SMD" in w for w in own.report["warnings"])
     smd_only = skin_files((cesium.name, cesium.read_bytes()), FAST, "smd")
     assert any("capped at 3 in the SMD" in w for w in smd_only.report["warnings"])
+
+
+def test_only_the_asked_format_is_written_and_others_later_give_the_same_bytes(shared_models):
+    cesium = shared_model(shared_models, "CesiumMan")
+    files = (cesium.name, cesium.read_bytes())
+    every = skin_files(files, FAST, ("glb", "json", "smd"))
+    assert list(every.files) == ["glb", "json", "smd"]
+    kept = unpack_weights(pack_weights(every.weights))
+    for fmt in every.files:
+        assert write_later(files, FAST, kept, fmt) == every.files[fmt]

@@ -114,6 +114,7 @@ def test_the_strided_window_is_proven_inside_its_buffer_for_writing_too():
         (_set("nodes.0.children", [10**9]), "children"),
         (_set("nodes.0.children", "abc"), "children"),
         (_set("nodes.0.rotation", [0, 0, 1]), "rotation"),
+        (_set("nodes.3.rotation", [0, 0, 0, 0]), "rotation"),
         (_set("nodes.0.matrix", [1] * 15), "matrix"),
         (_set("nodes.0.scale", [1, "x", 1]), "scale"),
         (_set("skins.0.joints", [0, -1]), "joints"),
@@ -176,8 +177,8 @@ def test_overflowing_transforms_fail_with_a_reason():
 
 def test_an_unknown_required_extension_is_named_before_any_geometry():
     assert_refused(
-        mutated("CesiumMan", _set("extensionsRequired", ["KHR_draco_mesh_compression"])),
-        "KHR_draco_mesh_compression",
+        mutated("CesiumMan", _set("extensionsRequired", ["EXT_texture_webp", "KHR_draco_mesh_compression"])),
+        "extension EXT_texture_webp, which",
         UnsupportedFormat,
     )
 

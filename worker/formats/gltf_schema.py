@@ -8,14 +8,19 @@ extensions and extras pass through to the output untouched.
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from worker.errors import InvalidAsset, first_error
 
 Index = Annotated[int, Field(ge=0)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-COMPONENT_TYPES = (5120, 5121, 5122, 5123, 5125, 5126)
-ELEMENT_TYPES = ("SCALAR", "VEC2", "VEC3", "VEC4", "MAT2", "MAT3", "MAT4")
+COMPONENT_DTYPES = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16, 5125: np.uint32, 5126: np.float32}
+"""glTF componentType -> the numpy type of one component."""
+ELEMENT_WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+"""glTF accessor type -> components per element."""
+COMPONENT_TYPES = tuple(COMPONENT_DTYPES)
+ELEMENT_TYPES = tuple(ELEMENT_WIDTHS)
 
 
 class _Object(BaseModel):
@@ -84,6 +89,14 @@ class Node(_Object):
     rotation: Annotated[list[Finite], Field(min_length=4, max_length=4)] | None = None
     scale: Annotated[list[Finite], Field(min_length=3, max_length=3)] | None = None
     translation: Annotated[list[Finite], Field(min_length=3, max_length=3)] | None = None
+
+    @field_validator("rotation")
+    @classmethod
+    def _a_rotation(cls, value: list[float] | None) -> list[float] | None:
+        """A quaternion of length 0 is no rotation at all."""
+        if value is not None and not any(value):
+            raise ValueError(f"rotation {value} is no quaternion: its length must be above 0")
+        return value
 
 
 class Primitive(_Object):
