@@ -386,7 +386,7 @@ def entry() -> None:
     """The `heatskin` command: main(), then exit without the interpreter's teardown.
 
     Every file is written and closed and every child process stopped by the time main()
-    returns; unloading numpy, scipy and pyamg would only add 0.08 s to a 0.9 s `heatskin skin`.
+    returns; unloading numpy and scipy would only add 0.08 s to a 0.9 s `heatskin skin`.
     """
     code = main()
     sys.stdout.flush()

@@ -26,7 +26,7 @@ from worker.storage import BlobStore, open_store, resource_key, result_key, uplo
 ADDRESS_SPACE_FACTOR = 1.5
 """Address space a job may reserve per MiB of its memory limit: the estimate is no exact science."""
 ADDRESS_SPACE_BASE_MB = 2048
-"""Address space of the interpreter with numpy, scipy and pyamg loaded (0.5 GiB measured), with room."""
+"""Address space of the interpreter with numpy and scipy loaded (0.5 GiB measured), with room."""
 OUT_OF_MEMORY = "the job ran out of memory; ask for a lower resolution or send a smaller mesh"
 log = logging.getLogger("heatskin.worker")
 
@@ -67,7 +67,7 @@ class JobOutcome(BaseModel):
 
 def preload(store_url: str) -> None:
     """Import everything a job uses, in the worker before RQ forks a work horse for each job: the
-    horse inherits the modules and pays no imports (numpy, scipy, pyamg and trimesh take about
+    horse inherits the modules and pays no imports (numpy, scipy and trimesh take about
     0.5 s to import, more than the solve of a small character). The engine itself is imported
     with this module; trimesh only when a plain mesh arrives. Opening the store once does the
     same for an S3 store's boto3 (about 1 s to import and load the S3 model)."""
