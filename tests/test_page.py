@@ -14,6 +14,7 @@ from playwright.sync_api import Page, expect, sync_playwright
 
 from service import keys
 from tests.conftest import OUTPUT_DIR, serving, shared_model
+from worker.formats import fbx
 
 PORT = int(os.environ.get("HEATSKIN_PAGE_TEST_PORT", "18877"))
 KEYED_PORT = PORT + 1
@@ -120,6 +121,7 @@ def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     expect(page.locator("#understood")).to_contain_text("CesiumMan.glb")
     expect(page.locator("#understood")).to_contain_text("Ready")
     expect(page.locator("input[name=resolution]")).to_have_value("128")
+    page.fill("input[name=resolution]", "224")  # a solve long enough (seconds) to be seen running
     page.evaluate(RECORD_PROGRESS)
     page.click("#skin")
     expect(page.locator("#progress-box")).to_be_visible()
@@ -167,7 +169,8 @@ def test_upload_watch_inspect_pose_and_download(page, shared_models, validator):
     assert any("arm" in n for n in names) and len(names) < 19
     expect(page.locator("#stages")).to_contain_text("diffuse")
     expect(page.locator("#report-summary")).to_contain_text("3273 vertices")
-    expect(page.locator("#downloads button")).to_have_count(3)
+    every_format = ["GLB", *(["FBX"] if fbx.can_write() else []), "JSON", "SMD"]  # FBX is written by Blender
+    expect(page.locator("#downloads button")).to_have_text([f"Download {fmt}" for fmt in every_format])
     with page.expect_download() as download:
         page.get_by_role("button", name="Download GLB").click()
     assert download.value.suggested_filename == "CesiumMan.skinned.glb"
