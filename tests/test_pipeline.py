@@ -376,6 +376,16 @@ def test_arbitrary_blender_tails_do_not_change_the_weights_and_meaningful_ones_a
     assert "head.tail" not in report.get("ignored_end_sites", []) and (kept == plain).mean() > 0.98
 
 
+def test_a_tail_that_turns_back_up_its_limb_is_ignored():
+    """Blender's glTF importer points a leaf's tail along the joint's local Y, often back up the limb
+    (the Fox's hands and feet): inside the body and long, yet it would lay the foot along the shin."""
+    plain, _ = _dominant(*_figure_with_tails(lambda name, head: None))
+    back_up = np.array([0, 0, 0.3])
+    turned, report = _dominant(*_figure_with_tails(lambda name, head: head + back_up if name == "foot.L" else None))
+    assert "foot.L.tail" in report["ignored_end_sites"]
+    assert (turned == plain).mean() > 0.98
+
+
 def test_seams_hold_and_no_heat_crosses_a_gap(shared_models):
     """Checks that need no artist: split vertices get one weight, and no bone reaches across air."""
     asset = formats.read_asset("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())

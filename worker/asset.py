@@ -20,12 +20,16 @@ class Skeleton:
     deform : (J,) bool
         Whether the joint receives weight. End sites (``HeadTop_End``, BVH ``End Site``) are
         joints with ``deform=False``: they shape their parent's bone but take no weight.
+    tails : (J,) bool or None
+        End sites that are a bone's tail as an editor holds it (a JSON skeleton's ``tail``), which
+        an import may have made up; None when there are none. A file's own end nodes are not.
     """
 
     names: tuple[str, ...]
     parents: np.ndarray
     bind: np.ndarray
     deform: np.ndarray
+    tails: np.ndarray | None = None
 
     @property
     def heads(self) -> np.ndarray:

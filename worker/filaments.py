@@ -39,6 +39,21 @@ END_SITE_SAMPLES = 64
 END_SITE_MIN_VOXELS = 2.0
 """An end site nearer than this to its bone's head (a 1 cm stub) tells less than aiming the bone as
 a leaf does."""
+END_SITE_BACK_COS = -0.5
+"""A tail must not turn back on its chain: the cosine between its bone (head to end site) and
+the parent (parent's head to the bone's head) above this. Blender's glTF importer gives a leaf a
+tail along the joint's local Y axis, as long as its parent: back up the leg on the Fox's feet (cosine
+-0.92) and hands (-0.82). Artists' end sites continue the chain (fingers, heads: 0.99 to 1) or turn
+at a right angle (feet: -0.05 to 0.1)."""
+END_SITE_AIM_COS = 0.5
+END_SITE_AIM_MIN_VOXELS = 1.5
+"""Where the body part beyond a bone's head (as `aim_leaves` finds it) has its centroid at least
+END_SITE_AIM_MIN_VOXELS from the head, the tail must point within arccos(END_SITE_AIM_COS)
+(60 degrees) of it. Importers' tails point sideways out of CesiumMan's neck (cosine -0.09) and
+feet (0.01 to 0.04); artists' end sites point into heads and along shins (0.84 to 1) and along
+thumbs and fingers (0.74 to 0.95) at resolution 128. A part closer to the head than that shows no
+direction (the Knight's feet). The Fox's importer-made head tail (0.71 to 0.76) stays: no angle
+tells it from the Knight's thumbs."""
 SHADOW_SAMPLES = 16
 SHADOW_RATIO = 0.25
 SHADOW_COS = 0.9
@@ -48,14 +63,18 @@ AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 
 
-def misleading_end_sites(heads: np.ndarray, parents: np.ndarray, deform: np.ndarray, solid: np.ndarray) -> np.ndarray:
+def misleading_end_sites(
+    heads: np.ndarray, parents: np.ndarray, deform: np.ndarray, solid: np.ndarray, tails: np.ndarray | None = None
+) -> np.ndarray:
     """End sites (children that take no weight and have none) that would mislead their bone.
 
     An end site, such as a Blender bone's tail, ends its bone when it means something: the bone
     has no other child to run to, the segment to it lies mostly inside the body, and it is at least
     END_SITE_MIN_VOXELS long. After Blender's default glTF or FBX import tails are arbitrary (1 cm
-    stubs pointing up, a 5 m tail on the hips); those are ignored, and the bone runs to its other
-    children or is aimed as a leaf.
+    stubs pointing up, a 5 m tail on the hips, back up a limb, sideways out of a neck); those are
+    ignored, and the bone runs to its other children or is aimed as a leaf. A tail must also follow
+    the body (`_follows_the_body`); a file's own end nodes need not: the artists' turn back on
+    their chain (the zoo rat's back feet, cosine -0.93) and off their part (the crab's eyebrows).
 
     Parameters
     ----------
@@ -63,6 +82,8 @@ def misleading_end_sites(heads: np.ndarray, parents: np.ndarray, deform: np.ndar
     parents : (J,) int64
     deform : (J,) bool
     solid : (X, Y, Z) bool
+    tails : (J,) bool or None
+        End sites that are editors' tails (see `Skeleton.tails`).
 
     Returns
     -------
@@ -80,8 +101,33 @@ def misleading_end_sites(heads: np.ndarray, parents: np.ndarray, deform: np.ndar
         length = float(np.linalg.norm(tail - head))
         steps = np.linspace(0, 1, END_SITE_SAMPLES)[:, None]  # as many for a stub as for a tail at 1e7
         inside = _in_solid(head + steps * (tail - head), solid).mean() >= 0.5
-        misleading[site] = not (inside and length >= END_SITE_MIN_VOXELS)
+        misleading[site] = not (
+            inside
+            and length >= END_SITE_MIN_VOXELS
+            and (tails is None or not tails[site] or _follows_the_body(heads, parents, site, solid))
+        )
     return misleading
+
+
+def _follows_the_body(heads: np.ndarray, parents: np.ndarray, site: int, solid: np.ndarray) -> bool:
+    """Whether the end site's bone, from its head to heads[site], keeps its chain's way
+    (END_SITE_BACK_COS) and points into the body part beyond the head (END_SITE_AIM_COS): the
+    solid near the head that is no nearer to any link between the other joints."""
+    bone = parents[site]
+    head, along = heads[bone], heads[site] - heads[bone]
+    if parents[bone] >= 0:
+        before = head - heads[parents[bone]]
+        if float(along @ before) < END_SITE_BACK_COS * float(np.linalg.norm(along) * np.linalg.norm(before)):
+            return False
+    links = np.flatnonzero((parents >= 0) & (np.arange(len(parents)) != site))
+    others = np.stack([heads[parents[links]], heads[links]], axis=1)
+    before_length = float(np.linalg.norm(head - heads[parents[bone]])) if parents[bone] >= 0 else 0.0
+    reach = max(LEAF_REACH * max(before_length, float(np.linalg.norm(along))), 2.0)
+    points = _body_part_beyond(head, reach, others, solid)
+    towards = points.mean(axis=0) - head if len(points) else np.zeros(3)
+    if np.linalg.norm(towards) < END_SITE_AIM_MIN_VOXELS:
+        return True
+    return float(along @ towards) >= END_SITE_AIM_COS * float(np.linalg.norm(along) * np.linalg.norm(towards))
 
 
 def bone_segments(

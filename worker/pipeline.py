@@ -204,7 +204,7 @@ def skin(
 
     with stages.run("filaments"):
         heads = grid.to_voxel(skeleton.heads)
-        misleading = filaments.misleading_end_sites(heads, skeleton.parents, skeleton.deform, solid)
+        misleading = filaments.misleading_end_sites(heads, skeleton.parents, skeleton.deform, solid, skeleton.tails)
         parents = np.where(misleading, -1, skeleton.parents)  # the tree as the segments see it
         _, owner, in_voxels = _bone_segments(skeleton, sources, misleading, grid)
         leaves = ~np.isin(np.arange(len(skeleton)), parents[skeleton.deform])

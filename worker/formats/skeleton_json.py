@@ -108,4 +108,5 @@ def read(data: bytes) -> Skeleton:
     check_coordinates(positions, "skeleton JSON joint positions")
     bind = np.tile(np.eye(4), (len(names), 1, 1))
     bind[:, :3, 3] = positions
-    return Skeleton(tuple(names), np.array(parents, dtype=np.int64), bind, np.array(deform))
+    tails = np.arange(len(names)) >= len(order)
+    return Skeleton(tuple(names), np.array(parents, dtype=np.int64), bind, np.array(deform), tails)
