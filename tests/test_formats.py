@@ -8,7 +8,7 @@ import trimesh
 
 from bench.models import model_paths
 from tests import synthetic
-from tests.conftest import shared_model
+from tests.conftest import shared_model, validate_gltf
 from worker import formats
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import gltf, smd
@@ -16,6 +16,10 @@ from worker.local import pack_weights, skin_files, unpack_weights, write_later
 from worker.params import SkinParams
 
 FAST = SkinParams(resolution=48)
+ZOO_ROUND_TRIPS = 4
+"""The smallest zoo files (props with two or three bones, a skull) join the shared models' round
+trip: other exporters' layouts at a fraction of a second each."""
+ROUND_TRIP_MODELS = model_paths() + sorted(model_paths("zoo"), key=lambda p: p.stat().st_size)[:ZOO_ROUND_TRIPS]
 
 
 def _doc(data: bytes) -> gltf.Document:
@@ -26,11 +30,18 @@ def _accessor_bytes(document: gltf.Document, index: int) -> bytes:
     return gltf.read_accessor(document, index).tobytes()
 
 
-@pytest.mark.parametrize("path", model_paths(), ids=lambda p: p.stem)
-def test_shared_model_round_trip_keeps_everything_but_the_weights(path, validator):
+def _errors(report: dict) -> set[tuple[str, str]]:
+    return {(m["code"], m.get("pointer", "")) for m in report["messages"] if m["severity"] == 0}
+
+
+@pytest.mark.parametrize("path", ROUND_TRIP_MODELS, ids=lambda p: p.stem)
+def test_model_round_trip_keeps_everything_but_the_weights(path, tmp_path):
     original = path.read_bytes()
     out = skin_files((path.name, original), FAST)
-    report = validator(out.data)
+    report = validate_gltf(out.data, tmp_path)
+    # No error of our own: a zoo file may bring one (the Skull's skin names a skeleton node that
+    # is not its joints' common root), and it stays as it was.
+    assert _errors(report) <= _errors(validate_gltf(original, tmp_path))
     before, after = _doc(original), _doc(out.data)
     # The new weights take the old ones' place: nothing stale is left behind, nothing grows.
     assert len(after.json["accessors"]) == len(before.json["accessors"])
