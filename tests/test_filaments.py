@@ -111,3 +111,21 @@ def test_a_leaf_that_ends_in_the_air_away_from_the_body_is_a_control():
     )
     leaves = np.array([False, True, True])
     assert filaments.stray_leaves(segments, np.arange(3), leaves, solid).tolist() == [False, True, False]
+
+
+def test_only_a_tail_is_held_to_the_body_a_files_own_end_site_is_not():
+    """A bar along x with a limb from x=4 to x=20 whose end site turns back to x=12: as a JSON
+    skeleton's tail it is an importer's guess and ignored; as a file's end node (the zoo rat's back
+    feet turn back on their legs) the artist drew it so, and it stays."""
+    solid = np.zeros((24, 8, 8), dtype=bool)
+    solid[1:23, 2:6, 2:6] = True
+    heads = np.array([[4.0, 4, 4], [20, 4, 4], [12, 4, 4]])
+    parents, deform = np.array([-1, 0, 1]), np.array([True, True, False])
+    assert filaments.misleading_end_sites(heads, parents, deform, solid, np.array([False, False, True])).tolist() == [
+        False,
+        False,
+        True,
+    ]
+    assert not filaments.misleading_end_sites(heads, parents, deform, solid).any()
+    along = np.array([[4.0, 4, 4], [12, 4, 4], [20, 4, 4]])  # a tail that continues the limb stays
+    assert not filaments.misleading_end_sites(along, parents, deform, solid, np.array([False, False, True])).any()
