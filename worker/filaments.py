@@ -54,6 +54,9 @@ feet (0.01 to 0.04); artists' end sites point into heads and along shins (0.84 t
 thumbs and fingers (0.74 to 0.95) at resolution 128. A part closer to the head than that shows no
 direction (the Knight's feet). The Fox's importer-made head tail (0.71 to 0.76) stays: no angle
 tells it from the Knight's thumbs."""
+END_SITE_AIM_SAMPLES_PER_AXIS = 12
+"""Solid points per axis that find that part's direction: a coarse centroid is enough for an
+angle. The 32 that aim a leaf added 0.06 s at 128 to CesiumMan's 0.45 s from the add-on, 12 add 0.02 s."""
 SHADOW_SAMPLES = 16
 SHADOW_RATIO = 0.25
 SHADOW_COS = 0.9
@@ -123,7 +126,7 @@ def _follows_the_body(heads: np.ndarray, parents: np.ndarray, site: int, solid: 
     others = np.stack([heads[parents[links]], heads[links]], axis=1)
     before_length = float(np.linalg.norm(head - heads[parents[bone]])) if parents[bone] >= 0 else 0.0
     reach = max(LEAF_REACH * max(before_length, float(np.linalg.norm(along))), 2.0)
-    points = _body_part_beyond(head, reach, others, solid)
+    points = _body_part_beyond(head, reach, others, solid, END_SITE_AIM_SAMPLES_PER_AXIS)
     towards = points.mean(axis=0) - head if len(points) else np.zeros(3)
     if np.linalg.norm(towards) < END_SITE_AIM_MIN_VOXELS:
         return True
@@ -338,8 +341,10 @@ def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray, gap: np.ndarra
     return bool(inside >= ALONG_INSIDE_SHARE and distance.mean() <= ALONG_GAP_SHARE * max(solid.shape))
 
 
-def _solid_samples_around(centre: np.ndarray, reach: float, solid: np.ndarray) -> np.ndarray:
-    """Points of the solid within `reach` of `centre`, at most AIM_SAMPLES_PER_AXIS per axis.
+def _solid_samples_around(
+    centre: np.ndarray, reach: float, solid: np.ndarray, per_axis: int = AIM_SAMPLES_PER_AXIS
+) -> np.ndarray:
+    """Points of the solid within `reach` of `centre`, at most `per_axis` per axis.
 
     The points lie on a lattice through the centre itself, so that their spacing tilts no
     direction.
@@ -348,17 +353,19 @@ def _solid_samples_around(centre: np.ndarray, reach: float, solid: np.ndarray) -
     -------
     (N, 3) float64, voxel units
     """
-    step = max(1.0, 2 * reach / AIM_SAMPLES_PER_AXIS)
+    step = max(1.0, 2 * reach / per_axis)
     offsets = step * np.arange(-np.floor(reach / step), np.floor(reach / step) + 1)
     grid = np.stack(np.meshgrid(offsets, offsets, offsets, indexing="ij"), axis=-1).reshape(-1, 3)
     points = centre + grid[np.linalg.norm(grid, axis=1) <= reach]
     return points[_in_solid(points, solid)]
 
 
-def _body_part_beyond(head: np.ndarray, reach: float, others: np.ndarray, solid: np.ndarray) -> np.ndarray:
-    """Sampled points of the solid within `reach` of `head` that are no nearer to any of the
-    (K, 2, 3) `others` segments: (N, 3), voxel units."""
-    points = _solid_samples_around(head, reach, solid)
+def _body_part_beyond(
+    head: np.ndarray, reach: float, others: np.ndarray, solid: np.ndarray, per_axis: int = AIM_SAMPLES_PER_AXIS
+) -> np.ndarray:
+    """Sampled points of the solid within `reach` of `head` (at most `per_axis` per axis) that are
+    no nearer to any of the (K, 2, 3) `others` segments: (N, 3), voxel units."""
+    points = _solid_samples_around(head, reach, solid, per_axis)
     if not len(others):
         return points
     nearest_other = distance_to_segments(points[:, None], others[:, 0], others[:, 1]).min(axis=1)
