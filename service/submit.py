@@ -14,7 +14,7 @@ from service.settings import Settings
 from worker import formats, keyspace
 from worker.errors import first_error
 from worker.params import SkinParams
-from worker.storage import BlobStore, result_key, upload_key
+from worker.storage import BlobStore, resource_key, result_key, upload_key
 
 ANONYMOUS_OWNER = "anonymous"
 """Cache scope of jobs made without a key (those jobs are open to whoever holds their id)."""
@@ -29,12 +29,19 @@ def parse_params(text: str | None) -> SkinParams:
         raise Unprocessable(first_error(exc, root="params")) from exc
 
 
-def content_hash(mesh: tuple[str, bytes], skeleton: tuple[str, bytes] | None, params: SkinParams) -> str:
+def content_hash(
+    mesh: tuple[str, bytes],
+    skeleton: tuple[str, bytes] | None,
+    params: SkinParams,
+    resources: dict[str, bytes] | None = None,
+) -> str:
     digest = hashlib.sha256()
     for part in (mesh, skeleton):
         if part is not None:
             digest.update(part[1])
             digest.update(b"\0")
+    for uri, data in sorted((resources or {}).items()):
+        digest.update(hashlib.sha256(uri.encode()).digest() + hashlib.sha256(data).digest())
     digest.update(params.model_dump_json().encode())
     return digest.hexdigest()
 
@@ -48,14 +55,18 @@ def create_job(
     params: SkinParams,
     batch_id: str | None = None,
     owner: str | None = None,
+    resources: dict[str, bytes] | None = None,
 ) -> JobRecord:
     """Store and queue one skinning job (or copy a cached result); returns its record.
+
+    `resources` (URI -> bytes) are the files a .gltf refers to, stored beside the mesh.
 
     A job with an `owner` (an API key's owner id) is visible to that key only, and the content
     cache answers an owner only with its own results: otherwise a hit would tell one key that
     another had already processed that exact file.
     """
-    formats.check_upload(*mesh, role="mesh", limits=settings.limits)
+    resources = resources or {}
+    formats.check_upload(*mesh, role="mesh", limits=settings.limits, resources=resources)
     if skeleton is not None:
         formats.check_upload(*skeleton, role="skeleton", limits=settings.limits)
     settings.limits.check_resolution(params.resolution)
@@ -64,14 +75,17 @@ def create_job(
         id=queue.new_id(),
         created_at=time.time(),
         inputs={role: name for role, (name, _) in uploads.items()},
+        resources=list(resources),
         params=params,
         batch_id=batch_id,
         owner=owner,
-        content_hash=content_hash(mesh, skeleton, params),
+        content_hash=content_hash(mesh, skeleton, params, resources),
     )
     # Every job keeps its uploads, a cached one too: other formats are written from them on demand.
     for role, (_, data) in uploads.items():
         store.put(upload_key(record.id, role), data)
+    for index, data in enumerate(resources.values()):
+        store.put(resource_key(record.id, index), data)
     cache_key = keyspace.content_cache(owner or ANONYMOUS_OWNER, record.content_hash)
     cached_id = redis.get(cache_key)
     cached = records.load_job(redis, cached_id.decode()) if cached_id else None

@@ -35,19 +35,116 @@ def test_unreached_island_gets_no_heat():
     assert fields[index[5, 2, 0]].nnz == 0
 
 
+def _grid_operator(solid: np.ndarray, field: int, shift: float) -> diffuse.GridOperator:
+    """The graph Laplacian of a solid plus `shift` on the diagonal, as one field."""
+    index = np.full(solid.shape, -1, dtype=np.int32)
+    index[solid] = np.arange(solid.sum())
+    table = diffuse.neighbour_table(index)
+    return diffuse.GridOperator(
+        neighbours=table,
+        couplings=np.where(table >= 0, -1.0, 0.0),
+        diagonal=(table >= 0).sum(axis=1) + shift,
+        cells=np.column_stack([np.full(len(table), field), np.argwhere(solid)]).astype(np.int32),
+    )
+
+
+def _stacked(operators: list[diffuse.GridOperator]) -> diffuse.GridOperator:
+    offsets = np.cumsum([0] + [len(o.diagonal) for o in operators])
+    return diffuse.GridOperator(
+        neighbours=np.concatenate(
+            [np.where(o.neighbours >= 0, o.neighbours + f, -1) for o, f in zip(operators, offsets[:-1], strict=True)]
+        ),
+        couplings=np.concatenate([o.couplings for o in operators]),
+        diagonal=np.concatenate([o.diagonal for o in operators]),
+        cells=np.concatenate([o.cells for o in operators]),
+    )
+
+
 def test_multigrid_matches_a_direct_solve():
+    """Two fields on overlapping voxels, as the heat solve stacks them: the grid hierarchy must
+    keep their unknowns apart."""
     rng = np.random.default_rng(3)
-    solid = rng.random((30, 30, 30)) < 0.9
-    _, adjacency = diffuse.voxel_graph(solid)
-    laplacian = sp.diags(np.asarray(adjacency.sum(axis=1)).ravel() + 1e-2) - adjacency
-    rhs = rng.random(adjacency.shape[0])
-    assert adjacency.shape[0] > diffuse.DIRECT_SOLVE_MAX_UNKNOWNS, "must exercise the multigrid path"
-    expected = spla.spsolve(laplacian.tocsc(), rhs)
-    got = diffuse.solve(laplacian.tocsr(), rhs, 1e-8)
+    solids = [rng.random((30, 30, 30)) < 0.9, rng.random((30, 30, 30)) < 0.8]
+    operator = _stacked([_grid_operator(s, f, 1e-2) for f, s in enumerate(solids)])
+    rhs = rng.random(len(operator.diagonal))
+    assert len(rhs) > diffuse.DIRECT_SOLVE_MAX_UNKNOWNS, "must exercise the multigrid path"
+    expected = spla.spsolve(operator.to_csr().tocsc(), rhs)
+    got = diffuse.solve(operator, rhs, 1e-8)
     assert np.allclose(got, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
 
 
-def test_block_diagonal_matches_scipy():
-    rng = np.random.default_rng(1)
-    blocks = [sp.random(n, n, density=0.3, random_state=rng, format="csr") for n in (3, 1, 5)]
-    assert (diffuse.block_diagonal(blocks) != sp.block_diag(blocks, format="csr")).nnz == 0
+def test_coarsening_is_galerkin_over_2x2x2_blocks_of_one_field():
+    rng = np.random.default_rng(5)
+    solids = [rng.random((9, 8, 7)) < 0.7, rng.random((9, 8, 7)) < 0.6]
+    fine = _stacked([_grid_operator(s, f, 0.5) for f, s in enumerate(solids)])
+    parent, coarse = fine.coarsened()
+    n = len(coarse.diagonal)
+    prolongation = sp.csr_matrix((np.ones(len(parent)), (np.arange(len(parent)), parent)), shape=(len(parent), n))
+    galerkin = (prolongation.T @ fine.to_csr() @ prolongation).toarray()
+    assert np.allclose(coarse.to_csr().toarray(), galerkin)
+    block = np.column_stack([fine.cells[:, 0], fine.cells[:, 1:] // 2])
+    assert np.array_equal(coarse.cells[parent], block), "each aggregate is one field's 2x2x2 block"
+    assert len(np.unique(block, axis=0)) == n
+    colour = coarse.cells[:, 1:].sum(axis=1) % 2
+    assert np.all(np.diff(colour) >= 0), "red aggregates first"
+
+
+def _slow_block_system(solid, seeds, n_bones):
+    """The heat system as the first version built it: scipy slicing of one Laplacian per bone."""
+    index, adjacency = diffuse.voxel_graph(solid)
+    bone_of = np.full(adjacency.shape[0], -1, dtype=np.int64)
+    seed_rows = index[seeds >= 0]
+    bone_of[seed_rows] = seeds[seeds >= 0]
+    owner = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    near = diffuse.neighbourhoods(diffuse.neighbour_table(index), owner, n_bones)
+    coo = adjacency.tocoo()
+    touching = np.eye(n_bones, dtype=bool)
+    a, b = owner[coo.row], owner[coo.col]
+    touching[a[(a >= 0) & (b >= 0)], b[(a >= 0) & (b >= 0)]] = True
+    assert np.array_equal(near, touching)
+    laplacian = (sp.diags(np.diff(adjacency.indptr).astype(float)) - adjacency).tocsr()
+    blocks, rhs, voxels, bones = [], [], [], []
+    for bone in np.unique(bone_of[seed_rows]):
+        free = np.flatnonzero(np.isin(owner, np.flatnonzero(near[bone])) & (bone_of < 0))
+        rows = laplacian[free]
+        blocks.append(rows[:, free])
+        rhs.append(-(rows @ (bone_of == bone).astype(float)))
+        voxels.append(free)
+        bones.append(np.full(len(free), bone))
+    return sp.block_diag(blocks, format="csr"), np.concatenate(rhs), np.concatenate(voxels), np.concatenate(bones)
+
+
+def test_block_system_matches_a_slow_reference():
+    rng = np.random.default_rng(7)
+    solid = rng.random((20, 14, 12)) < 0.85
+    seeds = np.where(solid & (rng.random(solid.shape) < 0.01), rng.integers(0, 6, solid.shape), -1)
+    index = np.full(solid.shape, -1, dtype=np.int32)
+    index[solid] = np.arange(solid.sum())
+    table = diffuse.neighbour_table(index)
+    bone_of = np.full(len(table), -1, dtype=np.int64)
+    bone_of[index[seeds >= 0]] = seeds[seeds >= 0]
+    _, adjacency = diffuse.voxel_graph(solid)
+    owner = diffuse.nearest_bone(adjacency, index[seeds >= 0], seeds[seeds >= 0])
+    near = diffuse.neighbourhoods(table, owner, 6)
+    operator, rhs, voxel = diffuse.block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, near)
+    matrix, expected_rhs, expected_voxel, expected_bone = _slow_block_system(solid, seeds, 6)
+    assert len(np.unique(expected_bone)) > 3, "several fields"
+    order = np.lexsort((voxel, operator.cells[:, 0]))  # the reference runs bone by bone
+    assert np.array_equal(voxel[order], expected_voxel) and np.array_equal(operator.cells[order, 0], expected_bone)
+    assert np.array_equal(operator.cells[:, 1:], np.argwhere(solid)[voxel])
+    assert abs(operator.to_csr()[order][:, order] - matrix).max() == 0
+    assert np.array_equal(rhs[order], expected_rhs)
+
+
+def test_fields_of_one_voxel_each_are_solved_directly():
+    """Coarsening stalls at once when no 2x2x2 block holds two unknowns of one field."""
+    n = diffuse.DIRECT_SOLVE_MAX_UNKNOWNS + 5
+    rng = np.random.default_rng(9)
+    operator = diffuse.GridOperator(
+        neighbours=np.full((n, 6), -1, dtype=np.int32),
+        couplings=np.zeros((n, 6)),
+        diagonal=rng.random(n) + 1,
+        cells=np.column_stack([np.arange(n), rng.integers(0, 64, (n, 3))]).astype(np.int32),
+    )
+    rhs = rng.random(n)
+    assert np.allclose(diffuse.solve(operator, rhs, 1e-3), rhs / operator.diagonal)

@@ -254,7 +254,8 @@ def test_more_than_four_influences_write_joints_1_and_stay_valid(shared_models, 
 def test_the_smd_cap_is_a_warning_only_when_smd_is_asked_for(shared_models):
     cesium = shared_model(shared_models, "CesiumMan")
     own = skin_files((cesium.name, cesium.read_bytes()), FAST)
-    assert set(own.files) == {"glb"} and own.formats == ("glb", "json", "smd")
+    fbx_too = ("fbx",) if formats.fbx.can_write() else ()  # on demand, by Blender
+    assert set(own.files) == {"glb"} and own.formats == ("glb", *fbx_too, "json", "smd")
     assert "smd" in own.report["format_notes"] and not any("SMD" in w for w in own.report["warnings"])
     smd_only = skin_files((cesium.name, cesium.read_bytes()), FAST, "smd")
     assert any("capped at 3 in the SMD" in w for w in smd_only.report["warnings"])
@@ -266,5 +267,5 @@ def test_only_the_asked_format_is_written_and_others_later_give_the_same_bytes(s
     every = skin_files(files, FAST, ("glb", "json", "smd"))
     assert list(every.files) == ["glb", "json", "smd"]
     kept = unpack_weights(pack_weights(every.weights))
-    for fmt in every.formats:
+    for fmt in every.files:
         assert write_later(files, FAST, kept, fmt) == every.files[fmt]

@@ -7,25 +7,51 @@ reaches that bone first.
 
 A bone's heat is negligible beyond the bones around it, so each field is solved only on its
 neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it. All
-neighbourhoods go into one block-diagonal system, solved once with algebraic multigrid as the
-preconditioner of conjugate gradients.
+neighbourhoods go into one block-diagonal system, solved once by conjugate gradients
+preconditioned with a multigrid over the grid's own 2x2x2 blocks.
 """
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
-import pyamg
 import scipy.sparse as sp
 from scipy.sparse import csgraph
+from scipy.sparse.linalg import splu, spsolve
 
 DIRECT_SOLVE_MAX_UNKNOWNS = 20_000
 """Below this many unknowns a sparse direct solve is faster than building a multigrid."""
+COARSEST_UNKNOWNS = 500
+"""The hierarchy stops coarsening at this many unknowns, solved by sparse LU."""
 MAX_CG_ITERATIONS = 200
 """Cap on preconditioned CG iterations (multigrid usually needs under 20)."""
 SOLVE_DTYPE = np.float32
 """The solve is memory-bound and its tolerance far above float32 precision: single precision
 took 25% less time at 256^3 with the same residual."""
+
+
+def neighbour_table(index: np.ndarray) -> np.ndarray:
+    """Each solid voxel's six face neighbours, in the order their rows run.
+
+    Parameters
+    ----------
+    index : (X, Y, Z) int32, row of each solid voxel, -1 outside
+
+    Returns
+    -------
+    (N, 6) int32: rows of the -x, -y, -z, +z, +y, +x neighbours (rows grow with the flat position,
+    so each row of the table is sorted), -1 where the neighbour is outside the solid or the grid.
+    """
+    padded = np.pad(index, 1, constant_values=-1)
+    inner = (slice(1, -1),) * 3
+    solid = padded[inner] >= 0
+    table = np.empty((int(solid.sum()), 6), dtype=np.int32)
+    for column, (axis, step) in enumerate([(0, -1), (1, -1), (2, -1), (2, 1), (1, 1), (0, 1)]):
+        window = list(inner)
+        window[axis] = slice(1 + step, padded.shape[axis] - 1 + step)
+        table[:, column] = padded[tuple(window)][solid]
+    return table
 
 
 def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
@@ -43,22 +69,14 @@ def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
     """
     index = np.full(solid.shape, -1, dtype=np.int32)  # int32: a 512^3 grid would take 1 GiB in int64
     index[solid] = np.arange(int(solid.sum()))
-    rows, cols = [], []
-    for axis in range(3):
-        lower = [slice(None)] * 3
-        upper = [slice(None)] * 3
-        lower[axis], upper[axis] = slice(0, -1), slice(1, None)
-        a, b = index[tuple(lower)], index[tuple(upper)]
-        both = (a >= 0) & (b >= 0)
-        rows.append(a[both])
-        cols.append(b[both])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    n = len(index[solid])
-    adjacency = sp.coo_matrix(
-        (np.ones(2 * len(r), dtype=np.float64), (np.concatenate([r, c]), np.concatenate([c, r]))),
-        shape=(n, n),
-    ).tocsr()
-    return index, adjacency
+    return index, _adjacency(neighbour_table(index))
+
+
+def _adjacency(table: np.ndarray) -> sp.csr_matrix:
+    """(N, N) csr of ones from a (N, 6) neighbour table, built row by row (no detour through COO)."""
+    inside = table >= 0
+    indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
+    return sp.csr_matrix((np.ones(int(indptr[-1])), table[inside], indptr), shape=(len(table), len(table)))
 
 
 def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.ndarray) -> np.ndarray:
@@ -85,92 +103,324 @@ def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.
     return owner
 
 
-def neighbourhoods(adjacency: sp.csr_matrix, owner: np.ndarray, n_bones: int) -> np.ndarray:
+def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.ndarray:
     """Which bones' fields each bone's neighbourhood must hold.
+
+    Parameters
+    ----------
+    table : (N, 6) int32, from `neighbour_table`
+    owner : (N,) int64, from `nearest_bone`
+    n_bones : int
 
     Returns
     -------
     (B, B) bool: ``near[i, j]`` when cell j is cell i or touches it.
     """
-    coo = adjacency.tocoo()
-    a, b = owner[coo.row], owner[coo.col]
-    keep = (a >= 0) & (b >= 0)
     near = np.eye(n_bones, dtype=bool)
-    near[a[keep], b[keep]] = True
+    for column in range(3, 6):  # the +z, +y, +x columns hold every face once
+        b = np.append(owner, -1)[table[:, column]]  # the table's -1 reads the appended -1
+        keep = (owner >= 0) & (b >= 0) & (owner != b)
+        near[owner[keep], b[keep]] = True
+        near[b[keep], owner[keep]] = True
     return near
 
 
-def block_diagonal(blocks: list[sp.csr_matrix]) -> sp.csr_matrix:
-    """Stack square CSR blocks on the diagonal without scipy's detour through COO (1.4 s at 256^3)."""
-    starts = np.cumsum([0] + [b.shape[0] for b in blocks])
-    nnz = np.cumsum([0] + [b.nnz for b in blocks])
-    index_dtype = np.int32 if nnz[-1] < 2**31 else np.int64  # int64 indices would double the largest arrays
-    indptr = np.concatenate([[0]] + [(b.indptr[1:] + nnz[i]).astype(index_dtype) for i, b in enumerate(blocks)])
-    indices = np.concatenate([b.indices.astype(index_dtype) + index_dtype(starts[i]) for i, b in enumerate(blocks)])
-    data = np.concatenate([b.data for b in blocks])
-    return sp.csr_matrix((data, indices, indptr), shape=(starts[-1], starts[-1]))
+def _row_counts(mask: np.ndarray) -> np.ndarray:
+    """(n,) uint8: True entries per row of an (n, k <= 255) bool array, as a product of its bytes
+    (4x faster than summing along the rows)."""
+    return mask.view(np.uint8) @ np.ones(mask.shape[1], dtype=np.uint8)
 
 
-class _ResidualProgress(list):
-    """pyamg's residual history, reporting each CG iteration as the share of the way, in orders of
-    magnitude, from the first residual to the tolerance."""
+@dataclass(frozen=True)
+class GridOperator:
+    """A symmetric positive definite operator that couples each voxel of a field only with the
+    face neighbours in the same field: a 7-point stencil on irregular regions of the grid. The
+    stencil survives coarsening (two aggregates of 2x2x2 voxels touch only through a face), so
+    every level of the multigrid is one of these.
 
-    def __init__(self, tolerance: float, report: Callable[[float], None]) -> None:
-        super().__init__()
-        self.tolerance, self.report, self.best = tolerance, report, 0.0
+    Attributes
+    ----------
+    neighbours : (U, 6) int32
+        Unknown of the -x, -y, -z, +z, +y, +x neighbour, -1 where none is in the field.
+    couplings : (U, 6) float, 0 where there is no neighbour
+    diagonal : (U,) float, positive
+    cells : (U, 4) int32, field and x, y, z voxel of each unknown
+    """
 
-    def append(self, norm: float) -> None:
-        super().append(norm)
-        if self[0] > 0 and norm > 0:
-            self.best = max(self.best, min(1.0, math.log(norm / self[0]) / math.log(self.tolerance)))
-            self.report(self.best)
+    neighbours: np.ndarray
+    couplings: np.ndarray
+    diagonal: np.ndarray
+    cells: np.ndarray
+
+    def to_csr(self) -> sp.csr_matrix:
+        """(U, U) csr of the operator."""
+        inside = self.neighbours >= 0
+        rows = np.repeat(np.arange(len(self.diagonal)), _row_counts(inside))
+        shape = (len(self.diagonal),) * 2
+        off = sp.csr_matrix((self.couplings[inside], (rows, self.neighbours[inside])), shape=shape)
+        return (off + sp.diags(self.diagonal)).tocsr()
+
+    def permuted(self, order: np.ndarray) -> "GridOperator":
+        """The same operator with unknown `order[i]` renumbered i."""
+        position = np.full(len(order) + 1, -1, dtype=np.int32)  # the extra slot answers -1
+        position[order] = np.arange(len(order))
+        return GridOperator(
+            position[self.neighbours[order]], self.couplings[order], self.diagonal[order], self.cells[order]
+        )
+
+    def coarsened(self) -> tuple[np.ndarray, "GridOperator"]:
+        """Galerkin coarse operator (P^T A P) over aggregates of one field's voxels in one 2x2x2
+        block, numbered with the red ones (even x + y + z) first.
+
+        Returns
+        -------
+        parent : (U,) int32, aggregate of each unknown
+        coarse : GridOperator of the aggregates
+        """
+        coarse_cells = self.cells // np.array([1, 2, 2, 2], dtype=self.cells.dtype)
+        extent = coarse_cells.max(axis=0).astype(np.int64) + 1
+        key = coarse_cells[:, 1:].sum(axis=1, dtype=np.int64) % 2  # red aggregates sort first
+        for axis, size in zip(range(4), extent, strict=True):
+            key = key * size + coarse_cells[:, axis]
+        order = np.argsort(key)
+        new_block = np.diff(key[order], prepend=-1) != 0
+        parent = np.empty(len(key), dtype=np.int32)
+        parent[order] = np.cumsum(new_block) - 1
+        first = order[new_block]
+        n = len(first)
+        neighbours = np.full((n, 6), -1, dtype=np.int32)
+        couplings = np.zeros((n, 6), dtype=self.couplings.dtype)
+        parent_of = np.append(parent, -1)  # the table's -1 reads the appended -1
+        for k in range(3, 6):  # each face once, from its -x, -y or -z side: the operator is symmetric
+            across = parent_of[self.neighbours[:, k]]
+            crossing = np.flatnonzero((across >= 0) & (across != parent))
+            here, there, weight = parent[crossing], across[crossing], self.couplings[crossing, k]
+            neighbours[here, k], neighbours[there, 5 - k] = there, here  # one aggregate lies across each face
+            couplings[:, k] = np.bincount(here, weights=weight, minlength=n)
+            couplings[:, 5 - k] = np.bincount(there, weights=weight, minlength=n)
+        # P^T A P sums A's row sums over each aggregate (each row of P holds one 1), so the
+        # diagonal is what the aggregate's row sum leaves after its couplings.
+        row_sums = self.diagonal.astype(np.float64) + self.couplings.sum(axis=1, dtype=np.float64)
+        diagonal = np.bincount(parent, weights=row_sums, minlength=n) - couplings.sum(axis=1, dtype=np.float64)
+        diagonal = diagonal.astype(self.diagonal.dtype)
+        return parent, GridOperator(neighbours, couplings, diagonal, coarse_cells[first])
 
 
-def solve(
-    matrix: sp.csr_matrix, rhs: np.ndarray, tolerance: float, progress: Callable[[float], None] | None = None
-) -> np.ndarray:
-    """Solve the SPD system: direct when small, else CG preconditioned by smoothed aggregation.
+def block_system(
+    table: np.ndarray, coordinates: np.ndarray, bone_of: np.ndarray, owner: np.ndarray, near: np.ndarray
+) -> tuple[GridOperator, np.ndarray, np.ndarray]:
+    """One bone's field per block: the graph Laplacian on the bone's free neighbourhood.
+
+    Solid neighbours outside a field's neighbourhood, and other bones' filaments, count in a
+    voxel's degree and hold the field at 0; the bone's own filament holds it at 1 (the right-hand
+    side). Unknowns run red voxels (even x + y + z) first, as the multigrid's sweeps want them,
+    then bone by bone, then in voxel order.
 
     Parameters
     ----------
-    matrix : (U, U) csr, symmetric positive definite
+    table : (N, 6) int32, from `neighbour_table`
+    coordinates : (N, 3) int32, voxel of each solid row
+    bone_of : (N,) int64, bone of each filament voxel, -1 elsewhere
+    owner : (N,) int64, from `nearest_bone`
+    near : (B, B) bool, from `neighbourhoods`
+
+    Returns
+    -------
+    operator : GridOperator of U unknowns, SOLVE_DTYPE; its cells' field is the bone
+    rhs : (U,) SOLVE_DTYPE
+    voxel : (U,) int64, the solid row of each unknown
+    """
+    by_owner = np.argsort(owner, kind="stable")
+    cell_starts = np.searchsorted(owner[by_owner], np.arange(near.shape[0] + 1))
+    red = coordinates.sum(axis=1) % 2 == 0
+    bones = np.unique(bone_of[bone_of >= 0])
+    free_of_bone = []
+    for bone in bones:
+        cells = np.flatnonzero(near[bone])
+        region = np.sort(np.concatenate([by_owner[cell_starts[c] : cell_starts[c + 1]] for c in cells]))
+        free = region[bone_of[region] < 0]
+        free_of_bone.append((free[red[free]], free[~red[free]]))
+    # Every red unknown before every black one, as the multigrid's sweeps want them.
+    voxel = np.concatenate([f[colour] for colour in (0, 1) for f in free_of_bone])
+    bone = np.concatenate(
+        [
+            np.full(len(f[colour]), b, dtype=np.int32)
+            for colour in (0, 1)
+            for b, f in zip(bones, free_of_bone, strict=True)
+        ]
+    )
+    neighbours = np.empty((len(voxel), table.shape[1]), dtype=np.int32)
+    rhs = np.zeros(len(voxel), dtype=SOLVE_DTYPE)
+    local = np.full(len(table) + 1, -1, dtype=np.int32)  # the extra slot answers the table's -1
+    starts = np.cumsum([0] + [len(f[colour]) for colour in (0, 1) for f in free_of_bone])
+    seed_rows = np.flatnonzero(bone_of >= 0)
+    for i, (b, (red_free, black_free)) in enumerate(zip(bones, free_of_bone, strict=True)):
+        red_span = slice(starts[i], starts[i + 1])
+        black_span = slice(starts[len(bones) + i], starts[len(bones) + i + 1])
+        local[red_free] = np.arange(red_span.start, red_span.stop)
+        local[black_free] = np.arange(black_span.start, black_span.stop)
+        neighbours[red_span] = local[table[red_free]]
+        neighbours[black_span] = local[table[black_free]]
+        # The bone's own filament voxels feed each free face neighbour one unit of heat.
+        touched = local[table[seed_rows[bone_of[seed_rows] == b]]]
+        np.add.at(rhs, touched[touched >= 0], 1)
+        local[red_free] = -1
+        local[black_free] = -1
+    degree = _row_counts(table >= 0).astype(SOLVE_DTYPE)
+    operator = GridOperator(
+        neighbours=neighbours,
+        couplings=np.where(neighbours >= 0, SOLVE_DTYPE(-1), SOLVE_DTYPE(0)),
+        diagonal=degree[voxel],
+        cells=np.column_stack([bone, coordinates[voxel]]).astype(np.int32),
+    )
+    return operator, rhs, voxel
+
+
+class _Level:
+    """One level of the multigrid, its unknowns red (even x + y + z) first: a red voxel's face
+    neighbours are all black and a black one's all red, so a Gauss-Seidel sweep is two
+    half-size products, each colour from the other's latest values.
+
+    Attributes
+    ----------
+    red_rows : (R, U - R) csr, couplings of the red unknowns to the black
+    black_rows : (U - R, R) csr
+    parent : (U,) int32, aggregate of each unknown on the next level, of which there are n_coarse
+    """
+
+    def __init__(self, operator: GridOperator, parent: np.ndarray, n_coarse: int) -> None:
+        n, self.n_red = len(operator.diagonal), int(np.count_nonzero(operator.cells[:, 1:].sum(axis=1) % 2 == 0))
+        self.red_rows = self._rows(operator, slice(0, self.n_red), self.n_red, n - self.n_red)
+        self.black_rows = self._rows(operator, slice(self.n_red, n), 0, self.n_red)
+        self.diagonal, self.inverse_diagonal = operator.diagonal, 1 / operator.diagonal
+        self.parent, self.n_coarse = parent, n_coarse
+
+    @staticmethod
+    def _rows(operator: GridOperator, rows: slice, first_column: int, n_columns: int) -> sp.csr_matrix:
+        neighbours = operator.neighbours[rows]
+        inside = neighbours >= 0
+        indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
+        data = operator.couplings[rows][inside]
+        return sp.csr_matrix((data, neighbours[inside] - first_column, indptr), shape=(len(neighbours), n_columns))
+
+    def matvec(self, x: np.ndarray) -> np.ndarray:
+        n = self.n_red
+        return self.diagonal * x + np.concatenate([self.red_rows @ x[n:], self.black_rows @ x[:n]])
+
+    def sweep(self, x: np.ndarray, rhs: np.ndarray, red_first: bool) -> None:
+        n, inverse = self.n_red, self.inverse_diagonal
+        for red in (True, False) if red_first else (False, True):
+            if red:
+                x[:n] = (rhs[:n] - self.red_rows @ x[n:]) * inverse[:n]
+            else:
+                x[n:] = (rhs[n:] - self.black_rows @ x[:n]) * inverse[n:]
+
+    def restrict_residual(self, x: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+        """The coarse level's share of rhs - A x, right after a red-then-black sweep (which
+        leaves no residual on the black unknowns)."""
+        n = self.n_red
+        red = rhs[:n] - self.diagonal[:n] * x[:n] - self.red_rows @ x[n:]
+        return np.bincount(self.parent[:n], weights=red, minlength=self.n_coarse).astype(rhs.dtype)
+
+
+class _Multigrid:
+    """Geometric multigrid on a GridOperator: aggregates of 2x2x2 voxels, one forward red-black
+    Gauss-Seidel sweep before the coarse correction and one backward after (a symmetric cycle,
+    as CG needs), W-cycles, sparse LU on the coarsest level."""
+
+    def __init__(self, operator: GridOperator) -> None:
+        self.levels: list[_Level] = []
+        while len(operator.diagonal) > COARSEST_UNKNOWNS:
+            parent, coarse = operator.coarsened()
+            if len(coarse.diagonal) == len(operator.diagonal):  # no block holds two unknowns of a field
+                break
+            self.levels.append(_Level(operator, parent, len(coarse.diagonal)))
+            operator = coarse
+        self.coarsest = splu(operator.to_csr().tocsc().astype(np.float64))
+
+    def cycle(self, rhs: np.ndarray, depth: int = 0) -> np.ndarray:
+        """Approximate solution of level `depth`'s system from a zero start (a W-cycle)."""
+        if depth == len(self.levels):
+            return self.coarsest.solve(rhs.astype(np.float64)).astype(rhs.dtype)
+        level = self.levels[depth]
+        x = np.zeros_like(rhs)
+        level.sweep(x, rhs, red_first=True)
+        coarse_rhs = level.restrict_residual(x, rhs)
+        correction = self.cycle(coarse_rhs, depth + 1)
+        if depth + 1 < len(self.levels):  # a second pass on what the first left of the coarse residual
+            correction += self.cycle(coarse_rhs - self.levels[depth + 1].matvec(correction), depth + 1)
+        x += correction[level.parent]
+        level.sweep(x, rhs, red_first=False)
+        return x
+
+
+def _progress_share(first: float, norm: float, tolerance: float) -> float:
+    """Share of the way, in orders of magnitude, from the first residual to the tolerance."""
+    return min(1.0, math.log(norm / first) / math.log(tolerance)) if first > 0 and norm > 0 else 0.0
+
+
+def solve(
+    operator: GridOperator, rhs: np.ndarray, tolerance: float, progress: Callable[[float], None] | None = None
+) -> np.ndarray:
+    """Solve the SPD system: direct when small, else CG preconditioned by the grid multigrid.
+
+    Parameters
+    ----------
+    operator : GridOperator of U unknowns
     rhs : (U,) float
-    tolerance : float, relative residual
+    tolerance : float, residual relative to the rhs
     progress : called with the fraction of the solve done, after each CG iteration
 
     Returns
     -------
     (U,), the dtype of rhs
     """
-    if matrix.shape[0] <= DIRECT_SOLVE_MAX_UNKNOWNS:
-        return sp.linalg.spsolve(matrix.tocsc(), rhs)
-    # Measured on Soldier at 256^3 (2M unknowns), each choice against pyamg's defaults:
-    # - plain aggregation (no prolongation smoothing): 19 CG iterations against 6, but 0.5 s of
-    #   setup against 8 s;
-    # - no strength filter: every coupling of a voxel Laplacian is equally strong, so the
-    #   filter keeps them all and only costs time (1.3 s);
-    # - one forward Gauss-Seidel sweep before and one backward after: a symmetric V-cycle, as CG
-    #   needs, at half the smoothing work of symmetric sweeps;
-    # - a sparse LU on the small coarsest level beats the dense pseudo-inverse.
-    hierarchy = pyamg.smoothed_aggregation_solver(
-        matrix,
-        symmetry="symmetric",
-        strength=None,
-        smooth=None,
-        improve_candidates=None,
-        max_coarse=500,
-        coarse_solver="splu",
-        presmoother=("gauss_seidel", {"sweep": "forward"}),
-        postsmoother=("gauss_seidel", {"sweep": "backward"}),
-    )
-    # pyamg keeps coarse levels as BSR with 1x1 blocks, where its Gauss-Seidel and the
-    # transfers run at half the speed of CSR (V-cycle 0.23 s -> 0.16 s at 256^3).
-    for level in hierarchy.levels:
-        level.A = sp.csr_matrix(level.A)
-        if hasattr(level, "P"):
-            level.P, level.R = sp.csr_matrix(level.P), sp.csr_matrix(level.R)
-    residuals = _ResidualProgress(tolerance, progress) if progress else None
-    return hierarchy.solve(rhs, tol=tolerance, accel="cg", maxiter=MAX_CG_ITERATIONS, residuals=residuals)
+    if len(rhs) <= DIRECT_SOLVE_MAX_UNKNOWNS:
+        return spsolve(operator.to_csr().tocsc(), rhs).astype(rhs.dtype)
+    # Measured on Soldier against pyamg's smoothed aggregation solver with plain aggregation
+    # (19 CG iterations at 256^3, 4.0 s of CPU with its setup): the grid's own 2x2x2 aggregates
+    # interpolate a smooth field better than pyamg's stars, red-black sweeps smooth better than
+    # lexicographic ones and the hierarchy is built by bincounts, not sparse products. V-cycles
+    # took 13 iterations at 256^3 and 21 at 512^3 (2.5 and 37 s of CPU), W-cycles 8 and 10 (2.1
+    # and 26 s): each level holds a seventh of the one above, so a second visit is cheap.
+    # Smoothing the prolongation took 4 iterations but 9.6 s of setup at 256^3; over-correcting
+    # the coarse level no fewer iterations.
+    colour = operator.cells[:, 1:].sum(axis=1) % 2
+    in_order = bool(np.all(colour[:-1] <= colour[1:]))  # block_system numbers them red first
+    red_first = np.arange(len(rhs)) if in_order else np.argsort(colour, kind="stable")
+    multigrid = _Multigrid(operator if in_order else operator.permuted(red_first))
+    b = rhs[red_first]
+    # With no level above the coarsest (coarsening stalled at once) its direct solve is exact.
+    x = _conjugate_gradients(multigrid, b, tolerance, progress) if multigrid.levels else multigrid.cycle(b)
+    out = np.empty_like(x)
+    out[red_first] = x
+    return out
+
+
+def _conjugate_gradients(
+    multigrid: _Multigrid, b: np.ndarray, tolerance: float, progress: Callable[[float], None] | None
+) -> np.ndarray:
+    """CG on the finest level's system, preconditioned by one multigrid cycle per iteration."""
+    fine = multigrid.levels[0]
+    x, r = np.zeros_like(b), b.copy()
+    z = multigrid.cycle(r)
+    direction, rz = z.copy(), float(r @ z)
+    target, first = tolerance * float(np.linalg.norm(b)), float(np.linalg.norm(r))
+    for _ in range(MAX_CG_ITERATIONS):
+        product = fine.matvec(direction)
+        step = rz / float(direction @ product)
+        x += step * direction
+        r -= step * product
+        norm = float(np.linalg.norm(r))
+        if progress:
+            progress(_progress_share(first, norm, tolerance))
+        if norm <= target:
+            break
+        z = multigrid.cycle(r)
+        rz, previous = float(r @ z), rz
+        direction *= rz / previous
+        direction += z
+    return x
 
 
 def heat(
@@ -199,32 +449,22 @@ def heat(
     fields : (N, n_bones) csr float64
         Heat in [0, 1]; rows of voxels that no filament reaches are empty.
     """
-    index, adjacency = voxel_graph(solid)
-    n = adjacency.shape[0]
-    bone_of = np.full(n, -1, dtype=np.int64)
+    index = np.full(solid.shape, -1, dtype=np.int32)
+    index[solid] = np.arange(int(solid.sum()))
+    table = neighbour_table(index)
+    bone_of = np.full(len(table), -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
-    owner = nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
-    near = neighbourhoods(adjacency, owner, n_bones)
-    # Solid neighbours outside a field's neighbourhood count in the degree: held at 0 there.
-    laplacian = (sp.diags(np.diff(adjacency.indptr).astype(SOLVE_DTYPE)) - adjacency.astype(SOLVE_DTYPE)).tocsr()
-
-    blocks, rhs, unknown_voxel, unknown_bone = [], [], [], []
-    for bone in np.unique(bone_of[seed_rows]):
-        region = np.isin(owner, np.flatnonzero(near[bone]))
-        free = np.flatnonzero(region & (bone_of < 0))
-        rows = laplacian[free]
-        blocks.append(rows[:, free])
-        rhs.append(-(rows @ (bone_of == bone).astype(SOLVE_DTYPE)))
-        unknown_voxel.append(free)
-        unknown_bone.append(np.full(len(free), bone))
-    voxel, bone = np.concatenate(unknown_voxel), np.concatenate(unknown_bone)
-    values = solve(block_diagonal(blocks), np.concatenate(rhs), tolerance, progress) if len(voxel) else voxel
+    owner = nearest_bone(_adjacency(table), seed_rows, bone_of[seed_rows])  # not held through the solve
+    near = neighbourhoods(table, owner, n_bones)
+    operator, rhs, voxel = block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, near)
+    bone = operator.cells[:, 0]
+    values = solve(operator, rhs, tolerance, progress) if len(voxel) else rhs
 
     fixed = seed_rows
     rows = np.concatenate([voxel, fixed])
     cols = np.concatenate([bone, bone_of[fixed]])
     data = np.concatenate([np.clip(values, 0, 1), np.ones(len(fixed))])
-    fields = sp.csr_matrix((data, (rows, cols)), shape=(n, n_bones))
+    fields = sp.csr_matrix((data, (rows, cols)), shape=(len(table), n_bones))
     fields.eliminate_zeros()
     return index, fields

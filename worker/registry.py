@@ -35,7 +35,10 @@ class OutputFormat:
 
 
 INPUTS = (
-    InputFormat("gltf", "glTF 2.0 (binary or JSON)", (".glb", ".gltf"), ("mesh",), True, "glb"),
+    InputFormat(
+        "gltf", "glTF 2.0 (binary or JSON, also compressed; VRM)", (".glb", ".gltf", ".vrm"), ("mesh",), True, "glb"
+    ),
+    InputFormat("fbx", "Autodesk FBX (binary or ASCII, 6.1 and 7.x)", (".fbx",), ("mesh",), True, "fbx"),
     InputFormat("smd", "Valve SMD (reference)", (".smd",), ("mesh", "skeleton"), True, "smd"),
     InputFormat("obj", "Wavefront OBJ", (".obj",), ("mesh",), False, "glb"),
     InputFormat("ply", "Stanford PLY", (".ply",), ("mesh",), False, "glb"),
@@ -46,6 +49,7 @@ INPUTS = (
 )
 OUTPUTS = (
     OutputFormat("glb", "glTF binary, skinned", ".glb", "model/gltf-binary"),
+    OutputFormat("fbx", "Autodesk FBX, skinned (written by Blender)", ".fbx", "application/octet-stream"),
     OutputFormat("json", "weights as JSON (joint names and weights per vertex)", ".json", "application/json"),
     OutputFormat("smd", "Valve SMD reference, skinned", ".smd", "text/plain"),
 )

@@ -11,7 +11,7 @@ from pathlib import PurePath
 from worker import registry
 from worker.asset import Asset, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
-from worker.formats import bvh, gltf, mesh, skeleton_json, smd
+from worker.formats import bvh, fbx, gltf, mesh, skeleton_json, smd
 from worker.limits import Limits
 
 OUTPUT_FORMATS = registry.OUTPUT_NAMES
@@ -20,7 +20,7 @@ OUTPUT_FORMATS = registry.OUTPUT_NAMES
 def detect(filename: str, data: bytes) -> str:
     """Name the format of a file from its content (the extension only breaks ties).
 
-    Returns one of "gltf", "smd", "bvh", "skeleton_json", "obj", "ply", "stl", "off".
+    Returns one of "gltf", "fbx", "smd", "bvh", "skeleton_json", "obj", "ply", "stl", "off".
     """
     if not data:
         raise InvalidAsset(f"{filename or 'the file'} is empty")
@@ -29,6 +29,8 @@ def detect(filename: str, data: bytes) -> str:
     text = head.decode("utf-8", errors="ignore").lstrip().lower()
     if head[:4] == gltf.GLB_MAGIC:
         return "gltf"
+    if fbx.is_fbx(head):
+        return "fbx"
     if text.startswith("{"):
         return "gltf" if '"asset"' in text or suffix == "gltf" else "skeleton_json"
     if text.startswith("hierarchy"):
@@ -46,17 +48,30 @@ def detect(filename: str, data: bytes) -> str:
     raise UnsupportedFormat(f"{filename or 'the file'} is not a format Heatskin reads ({registry.summary()})")
 
 
-def check_upload(filename: str, data: bytes, role: str, limits: Limits | None = None) -> str:
+def check_upload(
+    filename: str, data: bytes, role: str, limits: Limits | None = None, resources: Mapping[str, bytes] | None = None
+) -> str:
     """Cheap checks an upload must pass before it is queued: a known format for its role, and
     for glTF a well-formed document within `limits` whose accessors all stay inside their data
-    (nothing is decoded). Returns the kind.
+    (nothing is decoded), its external files among `resources` (URI -> bytes). Returns the kind.
     """
     kind = detect(filename, data)
     if kind not in registry.kinds_for(role):
         raise UnsupportedFormat(f"{filename} looks like a {kind} file, which is not a {role} Heatskin reads")
     if kind == "gltf":
-        gltf.check(data, limits=limits)
+        gltf.check(data, resources, limits=limits)
     return kind
+
+
+VRM_SUFFIX = "vrm"
+"""A VRM avatar is a GLB; its result keeps the suffix avatar tools look for."""
+
+
+def result_suffix(mesh_name: str, fmt: str) -> str:
+    """The file suffix of a result in `fmt` for the upload `mesh_name` (a .vrm's GLB stays .vrm)."""
+    if fmt == "glb" and PurePath(mesh_name).suffix.lower() == f".{VRM_SUFFIX}":
+        return VRM_SUFFIX
+    return fmt
 
 
 def read_skeleton(filename: str, data: bytes, limits: Limits | None = None) -> Skeleton:
@@ -98,6 +113,8 @@ def read_asset(
         if skeleton is None:
             raise InvalidAsset(f"a .{kind} mesh has no skeleton: send a .bvh, .smd or .json skeleton with it")
         asset = gltf.read(mesh.to_glb(data, kind), skeleton=skeleton, limits=limits)
+    elif kind == "fbx":
+        asset = fbx.read(data, skeleton=skeleton, limits=limits)
     elif kind == "gltf":
         asset = gltf.read(data, resources, skeleton=skeleton, skeleton_root=skeleton_root, limits=limits)
     else:
@@ -114,14 +131,17 @@ def check_asset(asset: Asset, limits: Limits) -> None:
 
 
 def output_formats(asset: Asset) -> tuple[str, ...]:
-    """Formats this asset can be written in, its own kind first."""
+    """Formats this asset can be written in, its own kind first; FBX only where Blender is here to
+    write it."""
     own = registry.input_format(asset.kind).written_as or "glb"
-    others = tuple(name for name in OUTPUT_FORMATS if name != own)
-    if asset.kind == "smd":  # the glTF writer edits the document a glTF asset came in; an SMD has none
-        others = tuple(name for name in others if name != "glb")
+    dropped = set() if fbx.can_write() else {"fbx"}
+    if asset.kind == "smd":  # the glTF writer edits the document a glTF asset came in (and FBX is
+        # converted from that glb); an SMD has none
+        dropped |= {"glb", "fbx"}
     if len(asset.skeleton) > smd.MAX_BONES:
-        others = tuple(name for name in others if name != "smd")
-    return (own, *others)
+        dropped.add("smd")
+    ordered = (own, *(name for name in OUTPUT_FORMATS if name != own))
+    return tuple(name for name in ordered if name not in dropped)
 
 
 def to_json(asset: Asset, weights: list[PartWeights]) -> bytes:
@@ -155,8 +175,12 @@ def check_output(asset: Asset, fmt: str) -> None:
 
 
 def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
-    """The skinned asset in `fmt` ("glb", "smd" or "json")."""
+    """The skinned asset in `fmt` ("glb", "fbx", "smd" or "json")."""
     check_output(asset, fmt)
+    if asset.kind == "fbx" and fmt in ("fbx", "glb"):
+        return fbx.write(asset, weights, fmt)
+    if fmt == "fbx":
+        return fbx.from_glb(gltf.write(asset, weights))
     if fmt == "glb":
         return gltf.write(asset, weights)
     if fmt == "smd":
@@ -164,4 +188,13 @@ def write(asset: Asset, weights: list[PartWeights], fmt: str) -> bytes:
     return to_json(asset, weights)
 
 
-__all__ = ["OUTPUT_FORMATS", "check_output", "detect", "output_formats", "read_asset", "read_skeleton", "write"]
+__all__ = [
+    "OUTPUT_FORMATS",
+    "check_output",
+    "detect",
+    "output_formats",
+    "read_asset",
+    "read_skeleton",
+    "result_suffix",
+    "write",
+]
