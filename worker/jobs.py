@@ -14,6 +14,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict
 from rq import get_current_job
+from threadpoolctl import threadpool_limits
 
 from worker import keyspace
 from worker.errors import HeatskinError, LimitExceeded
@@ -27,6 +28,10 @@ ADDRESS_SPACE_FACTOR = 1.5
 """Address space a job may reserve per MiB of its memory limit: the estimate is no exact science."""
 ADDRESS_SPACE_BASE_MB = 2048
 """Address space of the interpreter with numpy and scipy loaded (0.5 GiB measured), with room."""
+BLAS_THREADS_PER_JOB = 1
+"""OpenBLAS threads a work horse runs: each worker runs one job at a time, a worker per core. With
+OpenBLAS's default of a thread per core, the studio character at 128 took 1.93 s in a forked horse
+against 1.68 s in process (2 cores, load 3-4); with one thread 1.19 and 1.17 s."""
 OUT_OF_MEMORY = "the job ran out of memory; ask for a lower resolution or send a smaller mesh"
 log = logging.getLogger("heatskin.worker")
 
@@ -70,8 +75,11 @@ def preload(store_url: str) -> None:
     horse inherits the modules and pays no imports (numpy, scipy and trimesh take about
     0.5 s to import, more than the solve of a small character). The engine itself is imported
     with this module; trimesh only when a plain mesh arrives. Opening the store once does the
-    same for an S3 store's boto3 (about 1 s to import and load the S3 model)."""
+    same for an S3 store's boto3 (about 1 s to import and load the S3 model). The horses inherit
+    the BLAS thread limit too."""
     import trimesh  # noqa: F401
+
+    threadpool_limits(BLAS_THREADS_PER_JOB)  # as a call, not a context: it holds for the process
 
     open_store(store_url)
 
