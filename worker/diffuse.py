@@ -185,8 +185,8 @@ class GridOperator:
         coarse : GridOperator of the aggregates
         """
         coarse_cells = self.cells >> np.array([0, 1, 1, 1], dtype=self.cells.dtype)  # halve x, y, z
-        columns = coarse_cells.T.astype(np.int64)  # contiguous columns: 3x faster than strided ones
-        key = (columns[1] + columns[2] + columns[3]) & 1  # red aggregates sort first
+        columns = np.ascontiguousarray(coarse_cells.T)  # contiguous columns: 3x faster than strided ones
+        key = ((columns[1] + columns[2] + columns[3]) & 1).astype(np.int64)  # red aggregates sort first
         for column in columns:
             key = key * (int(column.max()) + 1) + column
         order = np.argsort(key)
