@@ -29,9 +29,10 @@ ADDRESS_SPACE_FACTOR = 1.5
 ADDRESS_SPACE_BASE_MB = 2048
 """Address space of the interpreter with numpy and scipy loaded (0.5 GiB measured), with room."""
 BLAS_THREADS_PER_JOB = 1
-"""OpenBLAS threads a work horse runs: each worker runs one job at a time, a worker per core. With
-OpenBLAS's default of a thread per core, the studio character at 128 took 1.93 s in a forked horse
-against 1.68 s in process (2 cores, load 3-4); with one thread 1.19 and 1.17 s."""
+"""OpenBLAS threads a work horse runs: each worker runs one job at a time, a worker per core, so
+OpenBLAS's default of a thread per core oversubscribes the cores. On 2 cores at load 3-4 the studio
+character at 128 took 1.93 s in a forked horse with the default (1.68 s in process), 1.19 s with
+one thread (1.17 s); at load 2.7 the two were within noise (1.11 and 1.15 s forked)."""
 OUT_OF_MEMORY = "the job ran out of memory; ask for a lower resolution or send a smaller mesh"
 log = logging.getLogger("heatskin.worker")
 
