@@ -212,7 +212,9 @@ class GridOperator:
             couplings[neighbours[here, k], 5 - k] = couplings[here, k]
         # P^T A P sums A's row sums over each aggregate (each row of P holds one 1), so the
         # diagonal is what the aggregate's row sum leaves after its couplings.
-        row_sums = self.diagonal + self.couplings @ np.ones(6, dtype=self.couplings.dtype)  # gemv: 10x a sum
+        # einsum: twice as fast as a sum along the rows, and unlike a BLAS product it wakes no
+        # OpenBLAS threads, whose spinning slowed the CG after it by 20% on 2 busy cores
+        row_sums = self.diagonal + np.einsum("ij->i", self.couplings)
         diagonal = np.bincount(parent, weights=row_sums, minlength=n) - couplings.sum(axis=1, dtype=np.float64)
         diagonal = diagonal.astype(self.diagonal.dtype)
         return parent, GridOperator(neighbours, couplings, diagonal, coarse_cells[first])
