@@ -294,46 +294,67 @@ class _Level:
     neighbours are all black and a black one's all red, so a Gauss-Seidel sweep is two
     half-size products, each colour from the other's latest values.
 
+    The couplings are stored scaled by minus the inverse diagonal, so a colour's update is
+    ``x = rhs / diagonal + S @ x_other``: one product added to the scaled right-hand side, with
+    no division and no temporary per sweep.
+
     Attributes
     ----------
-    red_rows : (R, U - R) csr, couplings of the red unknowns to the black
-    black_rows : (U - R, R) csr
+    red_rows : (R, U - R) csr, -couplings of the red unknowns to the black / red diagonal
+    black_rows : (U - R, R) csr, the same for the black unknowns
+    diagonal, inverse_diagonal : (U,)
     parent : (U,) int32, aggregate of each unknown on the next level, of which there are n_coarse
     """
 
     def __init__(self, operator: GridOperator, parent: np.ndarray, n_coarse: int) -> None:
         n, self.n_red = len(operator.diagonal), int(np.count_nonzero(operator.colour == 0))
+        self.diagonal, self.inverse_diagonal = operator.diagonal, 1 / operator.diagonal
         self.red_rows = self._rows(operator, slice(0, self.n_red), self.n_red, n - self.n_red)
         self.black_rows = self._rows(operator, slice(self.n_red, n), 0, self.n_red)
-        self.diagonal, self.inverse_diagonal = operator.diagonal, 1 / operator.diagonal
         self.parent, self.n_coarse = parent, n_coarse
 
-    @staticmethod
-    def _rows(operator: GridOperator, rows: slice, first_column: int, n_columns: int) -> sp.csr_matrix:
+    def _rows(self, operator: GridOperator, rows: slice, first_column: int, n_columns: int) -> sp.csr_matrix:
         neighbours = operator.neighbours[rows]
         inside = neighbours >= 0
-        indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
-        data = operator.couplings[rows][inside]
+        counts = _row_counts(inside)
+        indptr = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
+        scale = np.repeat(-self.inverse_diagonal[rows], counts)
+        data = operator.couplings[rows][inside] * scale
         return sp.csr_matrix((data, neighbours[inside] - first_column, indptr), shape=(len(neighbours), n_columns))
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
         n = self.n_red
-        return self.diagonal * x + np.concatenate([self.red_rows @ x[n:], self.black_rows @ x[:n]])
+        product = np.concatenate([self.red_rows @ x[n:], self.black_rows @ x[:n]])
+        np.subtract(x, product, out=product)
+        product *= self.diagonal
+        return product
 
-    def sweep(self, x: np.ndarray, rhs: np.ndarray, red_first: bool) -> None:
-        n, inverse = self.n_red, self.inverse_diagonal
-        for red in (True, False) if red_first else (False, True):
-            if red:
-                x[:n] = (rhs[:n] - self.red_rows @ x[n:]) * inverse[:n]
-            else:
-                x[n:] = (rhs[n:] - self.black_rows @ x[:n]) * inverse[n:]
+    def cycle_start(self, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The forward sweep from a zero start, red then black (the red update reads only zeros,
+        so it is the scaled right-hand side itself), and the coarse level's share of the
+        residual it leaves: none on the black unknowns, and on the red ones the diagonal times
+        what the next red update would add.
 
-    def restrict_residual(self, x: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-        """The coarse level's share of rhs - A x, right after a red-then-black sweep (which
-        leaves no residual on the black unknowns)."""
+        Returns
+        -------
+        x : (U,), after the sweep
+        scaled : (U,), rhs / diagonal, for the backward sweep
+        coarse_rhs : (n_coarse,)
+        """
         n = self.n_red
-        red = rhs[:n] - self.diagonal[:n] * x[:n] - self.red_rows @ x[n:]
-        return np.bincount(self.parent[:n], weights=red, minlength=self.n_coarse).astype(rhs.dtype)
+        scaled = rhs * self.inverse_diagonal
+        x = scaled.copy()
+        np.add(scaled[n:], self.black_rows @ x[:n], out=x[n:])
+        red = self.red_rows @ x[n:]
+        red *= self.diagonal[:n]
+        coarse_rhs = np.bincount(self.parent[:n], weights=red, minlength=self.n_coarse).astype(rhs.dtype)
+        return x, scaled, coarse_rhs
+
+    def backward_sweep(self, x: np.ndarray, scaled: np.ndarray) -> None:
+        """Black then red, in place, as the forward sweep in reverse (so the cycle is symmetric)."""
+        n = self.n_red
+        np.add(scaled[n:], self.black_rows @ x[:n], out=x[n:])
+        np.add(scaled[:n], self.red_rows @ x[n:], out=x[:n])
 
 
 class _Multigrid:
@@ -356,14 +377,12 @@ class _Multigrid:
         if depth == len(self.levels):
             return self.coarsest.solve(rhs.astype(np.float64)).astype(rhs.dtype)
         level = self.levels[depth]
-        x = np.zeros_like(rhs)
-        level.sweep(x, rhs, red_first=True)
-        coarse_rhs = level.restrict_residual(x, rhs)
+        x, scaled, coarse_rhs = level.cycle_start(rhs)
         correction = self.cycle(coarse_rhs, depth + 1)
         if depth + 1 < len(self.levels):  # a second pass on what the first left of the coarse residual
             correction += self.cycle(coarse_rhs - self.levels[depth + 1].matvec(correction), depth + 1)
         x += correction[level.parent]
-        level.sweep(x, rhs, red_first=False)
+        level.backward_sweep(x, scaled)
         return x
 
 
