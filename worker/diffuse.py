@@ -186,9 +186,13 @@ class GridOperator:
         """
         coarse_cells = self.cells >> np.array([0, 1, 1, 1], dtype=self.cells.dtype)  # halve x, y, z
         columns = np.ascontiguousarray(coarse_cells.T)  # contiguous columns: 3x faster than strided ones
-        key = ((columns[1] + columns[2] + columns[3]) & 1).astype(np.int64)  # red aggregates sort first
-        for column in columns:
-            key = key * (int(column.max()) + 1) + column
+        extents = [int(column.max()) + 1 for column in columns]
+        # int32 keys where they fit (at 256^3 they do): half the memory, and argsort twice as fast
+        key_dtype = np.int32 if 2 * math.prod(extents) <= np.iinfo(np.int32).max else np.int64
+        key = ((columns[1] + columns[2] + columns[3]) & 1).astype(key_dtype)  # red aggregates sort first
+        for column, extent in zip(columns, extents, strict=True):
+            key *= extent
+            key += column
         order = np.argsort(key)
         sorted_key = key[order]
         new_block = np.empty(len(key), dtype=bool)
@@ -316,10 +320,10 @@ class _Level:
     def _rows(self, operator: GridOperator, rows: slice, first_column: int, n_columns: int) -> sp.csr_matrix:
         neighbours = operator.neighbours[rows]
         inside = neighbours >= 0
-        counts = _row_counts(inside)
-        indptr = np.concatenate([[0], np.cumsum(counts, dtype=np.int64)])
-        scale = np.repeat(-self.inverse_diagonal[rows], counts)
-        data = operator.couplings[rows][inside] * scale
+        indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
+        scaled = operator.couplings[rows] * self.inverse_diagonal[rows, None]
+        np.negative(scaled, out=scaled)
+        data = scaled[inside]
         return sp.csr_matrix((data, neighbours[inside] - first_column, indptr), shape=(len(neighbours), n_columns))
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
