@@ -1,4 +1,5 @@
 import numpy as np
+import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
@@ -73,10 +74,13 @@ def test_multigrid_matches_a_direct_solve():
     assert np.allclose(got, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
 
 
-def test_coarsening_is_galerkin_over_2x2x2_blocks_of_one_field():
+@pytest.mark.parametrize("far", [0, 1 << 28], ids=["int32 keys", "int64 keys"])
+def test_coarsening_is_galerkin_over_2x2x2_blocks_of_one_field(far: int):
+    """`far` moves the second field's voxels along x, so that aggregate keys outgrow int32."""
     rng = np.random.default_rng(5)
     solids = [rng.random((9, 8, 7)) < 0.7, rng.random((9, 8, 7)) < 0.6]
     fine = _stacked([_grid_operator(s, f, 0.5) for f, s in enumerate(solids)])
+    fine.cells[fine.cells[:, 0] == 1, 1] += far  # an even shift keeps every voxel's colour and block
     parent, coarse = fine.coarsened()
     n = len(coarse.diagonal)
     prolongation = sp.csr_matrix((np.ones(len(parent)), (np.arange(len(parent)), parent)), shape=(len(parent), n))
