@@ -299,8 +299,8 @@ class _Level:
     half-size products, each colour from the other's latest values.
 
     The couplings are stored scaled by minus the inverse diagonal, so a colour's update is
-    ``x = rhs / diagonal + S @ x_other``: one product added to the scaled right-hand side, with
-    no division and no temporary per sweep.
+    ``x = rhs / diagonal + S @ x_other``: one product added to the scaled right-hand side, in
+    place, with no division and one half-size temporary per colour.
 
     Attributes
     ----------
@@ -333,7 +333,7 @@ class _Level:
         product *= self.diagonal
         return product
 
-    def cycle_start(self, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def cycle_start(self, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The forward sweep from a zero start, red then black (the red update reads only zeros,
         so it is the scaled right-hand side itself), and the coarse level's share of the
         residual it leaves: none on the black unknowns, and on the red ones the diagonal times
@@ -342,23 +342,27 @@ class _Level:
         Returns
         -------
         x : (U,), after the sweep
-        scaled : (U,), rhs / diagonal, for the backward sweep
         coarse_rhs : (n_coarse,)
         """
         n = self.n_red
-        scaled = rhs * self.inverse_diagonal
-        x = scaled.copy()
-        np.add(scaled[n:], self.black_rows @ x[:n], out=x[n:])
+        x = rhs * self.inverse_diagonal
+        x[n:] += self.black_rows @ x[:n]
         red = self.red_rows @ x[n:]
         red *= self.diagonal[:n]
         coarse_rhs = np.bincount(self.parent[:n], weights=red, minlength=self.n_coarse).astype(rhs.dtype)
-        return x, scaled, coarse_rhs
+        return x, coarse_rhs
 
-    def backward_sweep(self, x: np.ndarray, scaled: np.ndarray) -> None:
-        """Black then red, in place, as the forward sweep in reverse (so the cycle is symmetric)."""
-        n = self.n_red
-        np.add(scaled[n:], self.black_rows @ x[:n], out=x[n:])
-        np.add(scaled[:n], self.red_rows @ x[n:], out=x[:n])
+    def backward_sweep(self, x: np.ndarray, rhs: np.ndarray) -> None:
+        """Black then red, in place, as the forward sweep in reverse (so the cycle is symmetric).
+        The scaled right-hand side is formed again, half by half, rather than held through the
+        coarse correction: one vector less at the peak."""
+        n, inverse = self.n_red, self.inverse_diagonal
+        product = self.black_rows @ x[:n]
+        np.multiply(rhs[n:], inverse[n:], out=x[n:])
+        x[n:] += product
+        product = self.red_rows @ x[n:]
+        np.multiply(rhs[:n], inverse[:n], out=x[:n])
+        x[:n] += product
 
 
 class _Multigrid:
@@ -381,12 +385,12 @@ class _Multigrid:
         if depth == len(self.levels):
             return self.coarsest.solve(rhs.astype(np.float64)).astype(rhs.dtype)
         level = self.levels[depth]
-        x, scaled, coarse_rhs = level.cycle_start(rhs)
+        x, coarse_rhs = level.cycle_start(rhs)
         correction = self.cycle(coarse_rhs, depth + 1)
         if depth + 1 < len(self.levels):  # a second pass on what the first left of the coarse residual
             correction += self.cycle(coarse_rhs - self.levels[depth + 1].matvec(correction), depth + 1)
         x += correction[level.parent]
-        level.backward_sweep(x, scaled)
+        level.backward_sweep(x, rhs)
         return x
 
 
