@@ -68,9 +68,15 @@ def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
         Row of each solid voxel, -1 outside.
     adjacency : (N, N) csr, symmetric, ones where two solid voxels share a face.
     """
+    index = voxel_index(solid)
+    return index, _adjacency(neighbour_table(index))
+
+
+def voxel_index(solid: np.ndarray) -> np.ndarray:
+    """(X, Y, Z) int32: the row of each solid voxel, in C order, -1 outside."""
     index = np.full(solid.shape, -1, dtype=np.int32)  # int32: a 512^3 grid would take 1 GiB in int64
     index[solid] = np.arange(int(solid.sum()))
-    return index, _adjacency(neighbour_table(index))
+    return index
 
 
 def _adjacency(table: np.ndarray) -> sp.csr_matrix:
@@ -118,9 +124,11 @@ def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.nda
     (B, B) bool: ``near[i, j]`` when cell j is cell i or touches it.
     """
     near = np.eye(n_bones, dtype=bool)
+    padded = np.append(owner, -1)  # the table's -1 reads the appended -1
+    owned = owner >= 0
     for column in range(3, 6):  # the +z, +y, +x columns hold every face once
-        b = np.append(owner, -1)[table[:, column]]  # the table's -1 reads the appended -1
-        keep = (owner >= 0) & (b >= 0) & (owner != b)
+        b = padded[table[:, column]]
+        keep = owned & (b >= 0) & (owner != b)
         near[owner[keep], b[keep]] = True
         near[b[keep], owner[keep]] = True
     return near
@@ -489,8 +497,7 @@ def heat(
     fields : (N, n_bones) csr float64
         Heat in [0, 1]; rows of voxels that no filament reaches are empty.
     """
-    index = np.full(solid.shape, -1, dtype=np.int32)
-    index[solid] = np.arange(int(solid.sum()))
+    index = voxel_index(solid)
     table = neighbour_table(index)
     bone_of = np.full(len(table), -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]

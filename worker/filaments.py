@@ -30,8 +30,8 @@ NEEDED_SHARE = 0.12
 than to every other bone, and NEEDED_GAP_VOXELS or more from them. Measured at resolution 128: the
 tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and pole target the
 artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
-STRAY_SAMPLES = 33
-"""Points along a leaf's segment that tell whether it lies wholly outside the solid (stray_leaves)."""
+SEGMENT_SAMPLES = 33
+"""Points along a segment at which it is tested against the solid (stray leaves, leaves along the body)."""
 POINT_BONE_VOXELS = 0.5
 """A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
 END_SITE_SAMPLES = 64
@@ -261,7 +261,7 @@ def stray_leaves(segments: np.ndarray, owner: np.ndarray, leaves: np.ndarray, so
     (J,) bool
     """
     stray = np.zeros(len(leaves), dtype=bool)
-    steps = np.linspace(0, 1, STRAY_SAMPLES)[:, None]
+    steps = np.linspace(0, 1, SEGMENT_SAMPLES)[:, None]
     for joint in np.intersect1d(np.flatnonzero(leaves), owner):
         mine = clip_to_grid(segments[owner == joint], solid.shape)
         points = np.concatenate([a + steps * (b - a) for a, b in mine])
@@ -333,7 +333,7 @@ def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray, gap: np.ndarra
     pole targets they left unweighted, 3.1 voxels or more with 0% to 26% inside, and the Adventurer's
     root, nearest at 3.1 voxels, 2% inside.
     """
-    steps = np.linspace(0, 1, 33)[:, None, None]
+    steps = np.linspace(0, 1, SEGMENT_SAMPLES)[:, None, None]
     points = (segments[None, :, 0] + steps * (segments[None, :, 1] - segments[None, :, 0])).reshape(-1, 3)
     cells = np.clip(np.floor(points).astype(np.int64), 0, np.array(solid.shape) - 1)
     distance = gap[cells[:, 0], cells[:, 1], cells[:, 2]]

@@ -118,8 +118,9 @@ def shell(triangles: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
     dominant = np.abs(normals).argmax(axis=1)
     for axis, (u, v) in enumerate(_AXIS_PAIRS):
         mine = np.flatnonzero((dominant == axis) & (np.abs(normals[:, axis]) > 0))
-        lo = np.floor(triangles[mine][:, :, [u, v]].min(axis=1) - _EPS).astype(np.int64)
-        hi = np.floor(triangles[mine][:, :, [u, v]].max(axis=1) + _EPS).astype(np.int64)
+        across = triangles[mine][:, :, [u, v]]
+        lo = np.floor(across.min(axis=1) - _EPS).astype(np.int64)
+        hi = np.floor(across.max(axis=1) + _EPS).astype(np.int64)
         for chunk in _chunks(_rectangle_cells(lo, hi)):
             _mark_shell(grid, triangles[mine[chunk]], normals[mine[chunk]], lo[chunk], hi[chunk], axis)
     return grid
