@@ -80,10 +80,17 @@ def voxel_index(solid: np.ndarray) -> np.ndarray:
 
 
 def _adjacency(table: np.ndarray) -> sp.csr_matrix:
-    """(N, N) csr of ones from a (N, 6) neighbour table, built row by row (no detour through COO)."""
-    inside = table >= 0
+    """(N, N) csr of ones from a (N, 6) neighbour table."""
+    return _csr_from_table(table, np.broadcast_to(1.0, table.shape), len(table))
+
+
+def _csr_from_table(neighbours: np.ndarray, values: np.ndarray, n_columns: int, first_column: int = 0) -> sp.csr_matrix:
+    """(n, n_columns) csr from an (n, k) neighbour table (-1: no neighbour) and its (n, k) values,
+    built row by row (no detour through COO); column c of the matrix is neighbour c + first_column."""
+    inside = neighbours >= 0
     indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
-    return sp.csr_matrix((np.ones(int(indptr[-1])), table[inside], indptr), shape=(len(table), len(table)))
+    columns = neighbours[inside] - first_column
+    return sp.csr_matrix((values[inside], columns, indptr), shape=(len(neighbours), n_columns))
 
 
 def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.ndarray) -> np.ndarray:
@@ -169,10 +176,7 @@ class GridOperator:
 
     def to_csr(self) -> sp.csr_matrix:
         """(U, U) csr of the operator."""
-        inside = self.neighbours >= 0
-        rows = np.repeat(np.arange(len(self.diagonal)), _row_counts(inside))
-        shape = (len(self.diagonal),) * 2
-        off = sp.csr_matrix((self.couplings[inside], (rows, self.neighbours[inside])), shape=shape)
+        off = _csr_from_table(self.neighbours, self.couplings, len(self.diagonal))
         return (off + sp.diags(self.diagonal)).tocsr()
 
     def permuted(self, order: np.ndarray) -> "GridOperator":
@@ -326,13 +330,9 @@ class _Level:
         self.parent, self.n_coarse = parent, n_coarse
 
     def _rows(self, operator: GridOperator, rows: slice, first_column: int, n_columns: int) -> sp.csr_matrix:
-        neighbours = operator.neighbours[rows]
-        inside = neighbours >= 0
-        indptr = np.concatenate([[0], np.cumsum(_row_counts(inside), dtype=np.int64)])
         scaled = operator.couplings[rows] * self.inverse_diagonal[rows, None]
         np.negative(scaled, out=scaled)
-        data = scaled[inside]
-        return sp.csr_matrix((data, neighbours[inside] - first_column, indptr), shape=(len(neighbours), n_columns))
+        return _csr_from_table(operator.neighbours[rows], scaled, n_columns, first_column)
 
     def matvec(self, x: np.ndarray) -> np.ndarray:
         n = self.n_red
