@@ -148,9 +148,7 @@ def view(redis: Redis, record: JobRecord) -> JobView:
     job = None if record.status else _fetch(redis, job_id)
     if job is None:
         if not record.status:
-            fields["error"] = JobError(
-                code="expired", message="this job is too old: its status and result were removed"
-            )
+            fields["error"] = JobError(code="expired", message=EXPIRED)
         return JobView(**fields)
     outcome = JobOutcome.model_validate(job.get_meta(refresh=True))
     fields.update(

@@ -133,12 +133,12 @@ def gather(
     max_upload_bytes: int,
 ) -> Upload:
     """The job's Upload from the form's files (blocking: a .zip is inflated here)."""
-    if len(files) > MAX_RESOURCES:
-        raise BadRequest(f"{len(files)} '{RESOURCE_FIELD}' files; at most {MAX_RESOURCES} are accepted")
     if mesh[0].lower().endswith(ZIP_SUFFIX):
         if files:
             raise BadRequest(f"send a .zip or '{RESOURCE_FIELD}' parts, not both")
         mesh, files = from_zip(*mesh, max_upload_bytes)
+    if len(files) > MAX_RESOURCES:
+        raise BadRequest(f"{len(files)} '{RESOURCE_FIELD}' files; at most {MAX_RESOURCES} are accepted")
     return Upload(mesh, skeleton, match_resources(mesh, files))
 
 

@@ -98,6 +98,11 @@ def _cap_address_space(limits: Limits) -> None:
             resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
 
 
+def stored_inputs(store: BlobStore, job_id: str, inputs: dict[str, str]) -> dict[str, tuple[str, bytes]]:
+    """Role -> (name as uploaded, bytes) of a job's uploads ("mesh", "skeleton"), as the service stored them."""
+    return {role: (name, store.get(upload_key(job_id, role))) for role, name in inputs.items()}
+
+
 def stored_resources(store: BlobStore, job_id: str, uris: list[str]) -> dict[str, bytes]:
     """URI -> bytes of the files a job's .gltf refers to, as the service stored them."""
     return {uri: store.get(resource_key(job_id, index)) for index, uri in enumerate(uris)}
@@ -109,7 +114,7 @@ def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
     try:
         _cap_address_space(payload.limits)
         progress("load", 0.0)
-        inputs = {role: (name, store.get(upload_key(payload.job_id, role))) for role, name in payload.inputs.items()}
+        inputs = stored_inputs(store, payload.job_id, payload.inputs)
         skinned = skin_files(
             inputs["mesh"],
             payload.params,

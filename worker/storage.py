@@ -131,6 +131,7 @@ class LocalStore:
 
     def copy_prefix(self, source: str, target: str) -> None:
         shutil.copytree(self._path(source), self._path(target), dirs_exist_ok=True)
+        os.utime(self._path(target))  # copytree keeps the source's time: the copy must age from now, as on S3
 
     def remove_older_than(self, prefix: str, age_s: float, keep: Callable[[str], bool] | None = None) -> list[str]:
         """Delete the entries directly under `prefix` last written more than `age_s` ago,

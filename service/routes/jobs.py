@@ -22,13 +22,14 @@ from service.settings import Settings
 from service.submit import create_job, describe, idempotent, parse_params
 from worker import registry
 from worker.formats import result_suffix
-from worker.jobs import stored_resources
+from worker.jobs import stored_inputs, stored_resources
 from worker.local import unpack_weights, write_later
 from worker.params import SkinParams
-from worker.storage import Blob, BlobMissing, BlobStore, result_key, upload_key, weights_key
+from worker.storage import Blob, BlobMissing, BlobStore, result_key, weights_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
+RESULT_GONE = "the result has expired and was removed; submit the file again"
 
 
 def _record(redis: RedisDep, job_id: str, owner: str | None) -> JobRecord:
@@ -223,8 +224,8 @@ def result(
     if fmt not in view.formats:
         raise Unprocessable(f"this asset cannot be written as {fmt}; it can be: {', '.join(view.formats)}")
     finished = view.finished_at or record.created_at
-    if time.time() > finished + settings.result_ttl_s or not store.exists(weights_key(job_id)):
-        raise Gone("the result has expired and was removed; submit the file again")
+    if time.time() > finished + settings.result_ttl_s:
+        raise Gone(RESULT_GONE)
     stem = PurePath(record.inputs["mesh"]).stem
     suffix = result_suffix(record.inputs["mesh"], fmt)
     blob = _result_file(store, settings, record, fmt)
@@ -244,17 +245,19 @@ def _result_file(store: BlobStore, settings: Settings, record: JobRecord, fmt: s
     key = result_key(record.id, fmt)
     with contextlib.suppress(BlobMissing):
         return store.open_read(key)
-    if not all(store.exists(upload_key(record.id, role)) for role in record.inputs):
-        raise Gone("the result has expired and was removed; submit the file again")
-    stored = {role: (name, store.get(upload_key(record.id, role))) for role, name in record.inputs.items()}
-    weights = unpack_weights(store.get(weights_key(record.id)))
+    try:  # a sweep may have removed any of them meanwhile
+        stored = stored_inputs(store, record.id, record.inputs)
+        weights = unpack_weights(store.get(weights_key(record.id)))
+        resources = stored_resources(store, record.id, record.resources)
+    except BlobMissing as exc:
+        raise Gone(RESULT_GONE) from exc
     data = write_later(
         stored["mesh"],
         record.params,
         weights,
         fmt,
         skeleton=stored.get("skeleton"),
-        resources=stored_resources(store, record.id, record.resources),
+        resources=resources,
         limits=settings.limits,
     )
     store.put(key, data)
