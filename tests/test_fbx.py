@@ -82,8 +82,20 @@ def test_ascii_fbx_skins_to_glb_without_blender(validator):
         BOX_74[: len(BOX_74) // 2].encode(),
         BOX_74.replace('C: "OO",3001,0', 'C: "OO",3001,4001').encode(),
         BOX_74.replace("a: -10,0,-10", "a: nan,0,-10").encode(),
+        BOX_74.replace(
+            '"A",0,20,0\n', '"A",0,20,0\n\t\t\tP: "Lcl Scaling", "Lcl Scaling", "", "A",0,0,0\n', 1
+        ).encode(),
     ],
-    ids=["binary-noise", "binary-huge-offsets", "ascii-huge-array", "index-past-end", "truncated", "cycle", "nan"],
+    ids=[
+        "binary-noise",
+        "binary-huge-offsets",
+        "ascii-huge-array",
+        "index-past-end",
+        "truncated",
+        "cycle",
+        "nan",
+        "zero-scale",
+    ],
 )
 def test_garbage_fbx_is_a_clear_invalid_asset_in_bounded_time(data):
     start = time.perf_counter()

@@ -46,3 +46,16 @@ def check_coordinates(values: np.ndarray, what: str) -> None:
         raise InvalidAsset(
             f"{what} holds a coordinate of {largest:.3g} model units; at most {MAX_COORDINATE:g} is read"
         )
+
+
+MAX_CONDITION = 1e12
+"""Condition number past which a matrix counts as singular (a zero scale, a degenerate transform)."""
+
+
+def check_invertible(matrices: np.ndarray, what: str) -> None:
+    """Raise InvalidAsset unless every one of the (..., n, n) `matrices` can be inverted: the
+    writers invert bind matrices, so a singular one must be refused where it is read."""
+    with np.errstate(all="ignore"):
+        conditioned = np.linalg.cond(matrices) < MAX_CONDITION
+    if not np.all(conditioned):
+        raise InvalidAsset(f"{what} cannot be inverted: it collapses space (a zero scale or a degenerate matrix)")

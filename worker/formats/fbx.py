@@ -26,7 +26,14 @@ import numpy as np
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
 from worker.formats import fbx_scene, gltf
-from worker.formats.ceilings import MAX_DEPTH, check_coordinates
+from worker.formats.ceilings import (
+    MAX_DEPTH,
+    MAX_FACES,
+    MAX_JOINTS,
+    MAX_VERTICES,
+    check_coordinates,
+    check_invertible,
+)
 from worker.limits import Limits
 
 BINARY_MAGIC = b"Kaydara FBX Binary  \x00"
@@ -117,6 +124,7 @@ def read(data: bytes, skeleton: Skeleton | None = None, limits: Limits | None = 
         raise InvalidAsset("this FBX has no bones: send a .bvh, .smd or .json skeleton with it")
     if skeleton is None:
         check_coordinates(arrays["joint_bind"], "FBX bind pose")
+        check_invertible(arrays["joint_bind"], "the FBX bind pose")
         skeleton = Skeleton(names, arrays["joint_parents"], arrays["joint_bind"], arrays["joint_deform"])
     parts = []
     for i, name in enumerate(meta["parts"]):
@@ -189,7 +197,9 @@ def plain_glb(asset: Asset, weights: list[PartWeights]) -> bytes:
 
     # zero-padded names keep the parts in order through trimesh's scene
     meshes = {f"part{i:06d}": trimesh.Trimesh(p.vertices, p.faces, process=False) for i, p in enumerate(asset.parts)}
-    plain = gltf.read(trimesh.Scene(meshes).export(file_type="glb"), skeleton=asset.skeleton)
+    # the asset passed the job's limits when it was read; this document only holds it again
+    ceilings = Limits(max_vertices=MAX_VERTICES, max_triangles=MAX_FACES, max_joints=MAX_JOINTS)
+    plain = gltf.read(trimesh.Scene(meshes).export(file_type="glb"), skeleton=asset.skeleton, limits=ceilings)
     return gltf.write(plain, weights)
 
 

@@ -20,6 +20,7 @@ from scipy.spatial.transform import Rotation
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import buffers, gltf_compressed, gltf_schema
+from worker.formats.ceilings import check_invertible
 from worker.limits import Limits
 
 GLB_MAGIC = b"glTF"
@@ -505,10 +506,7 @@ def _vertex_attribute(
 
 def _inverse(matrices: np.ndarray, what: str) -> np.ndarray:
     """Inverse of one or more square matrices; InvalidAsset names `what` when one is singular."""
-    with np.errstate(all="ignore"):
-        conditioned = np.linalg.cond(matrices) < 1e12
-    if not np.all(conditioned):
-        raise InvalidAsset(f"{what} cannot be inverted: it collapses space (a zero scale or a degenerate matrix)")
+    check_invertible(matrices, what)
     return np.linalg.inv(matrices)
 
 
