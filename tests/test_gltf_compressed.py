@@ -245,6 +245,15 @@ def test_draco_that_would_decode_past_the_memory_budget_is_refused_before_decodi
         formats.read_asset("bad.glb", edited(small_draco, huge), limits=Limits(max_job_memory_mb=256))
 
 
+def test_draco_shares_the_decoding_budget_with_what_meshopt_decoded(small_draco):
+    doc, blob = gltf_variants.split(small_draco)
+    limits = Limits(max_job_memory_mb=256)
+    assert gltf_compressed.decode_draco_primitives(json.loads(json.dumps(doc)), bytearray(blob), limits)
+    with pytest.raises(LimitExceeded, match="decompress"):
+        budget = gltf_compressed.decoded_budget_bytes(limits)
+        gltf_compressed.decode_draco_primitives(doc, bytearray(blob), limits, decoded_before=budget)
+
+
 def test_bad_meshopt_bytes_are_refused(small_meshopt):
     def scramble(doc, blob):
         source = _meshopt_views(doc)[0]

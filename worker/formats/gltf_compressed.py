@@ -177,8 +177,11 @@ def draco_primitives(doc: dict[str, Any]) -> list[tuple[int, int, dict[str, Any]
     return found
 
 
-def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits) -> list[tuple[int, int]]:
-    """Decode every Draco-compressed primitive of `doc` into plain accessors appended to `blob`.
+def decode_draco_primitives(
+    doc: dict[str, Any], blob: bytearray, limits: Limits, decoded_before: int = 0
+) -> list[tuple[int, int]]:
+    """Decode every Draco-compressed primitive of `doc` into plain accessors appended to `blob`,
+    within the decoding budget less the `decoded_before` bytes other decoders took.
 
     The accessors the primitive names keep their count, type and componentType: the decoded
     mesh must have exactly as many points and triangle corners, else the file is refused.
@@ -192,7 +195,7 @@ def decode_draco_primitives(doc: dict[str, Any], blob: bytearray, limits: Limits
         primitive = doc["meshes"][m]["primitives"][p]
         named = [primitive["attributes"][name] for name in block["attributes"]] + [primitive["indices"]]
         expected += sum(_accessor_bytes(accessors[i]) for i in set(named) if "bufferView" not in accessors[i])
-    _check_budget(expected, limits, "Draco meshes")
+    _check_budget(expected + decoded_before, limits, "Draco meshes")
     for m, p, block in found:
         primitive = doc["meshes"][m]["primitives"][p]
         where = f"glTF mesh {m} primitive {p}"
@@ -328,8 +331,9 @@ class Decoded:
 
 def decompress(doc: dict[str, Any], blob: bytearray, limits: Limits) -> Decoded:
     """Decode every compressed part of a merged document in place (meshopt views, then Draco)."""
+    compressed_size = len(blob)
     meshopt_views = decode_meshopt_views(doc, blob, limits)
-    draco = decode_draco_primitives(doc, blob, limits)
+    draco = decode_draco_primitives(doc, blob, limits, decoded_before=len(blob) - compressed_size)
     if doc.get("buffers"):
         doc["buffers"][0]["byteLength"] = len(blob)
     return Decoded(tuple(draco), tuple(meshopt_views))
