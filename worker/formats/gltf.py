@@ -269,10 +269,6 @@ def add_accessor(document: Document, array: np.ndarray, kind: str, target: int |
     return len(accessors) - 1
 
 
-def _element_size(accessor: dict[str, Any]) -> int:
-    return _WIDTH[accessor["type"]] * np.dtype(_COMPONENT[accessor["componentType"]]).itemsize
-
-
 def _accessor_window(flat: np.ndarray, doc: dict[str, Any], index: int) -> np.ndarray:
     """(count, element size) strided window of `flat` over accessor `index`'s bytes.
 
@@ -282,7 +278,7 @@ def _accessor_window(flat: np.ndarray, doc: dict[str, Any], index: int) -> np.nd
     """
     accessor = doc["accessors"][index]
     view = doc["bufferViews"][accessor["bufferView"]]
-    element = _element_size(accessor)
+    element = gltf_schema.element_bytes(accessor)
     view_start = view.get("byteOffset", 0)
     view_bytes = flat[view_start : view_start + view.get("byteLength", 0)]
     return buffers.strided_window(
@@ -311,7 +307,7 @@ def read_accessor(document: Document, index: int) -> np.ndarray:
     if "bufferView" in acc:
         out = _stored_values(document, index)
     else:
-        expanded = count * _element_size(acc)
+        expanded = count * gltf_schema.element_bytes(acc)
         if expanded > max(len(document.blob), SYNTHESIZED_FLOOR_BYTES):
             raise InvalidAsset(
                 f"glTF accessor {index} has no data of its own but would expand to {expanded:,} bytes, "
@@ -366,17 +362,24 @@ def _apply_sparse(document: Document, index: int, dense: np.ndarray) -> np.ndarr
 # --- scene graph ------------------------------------------------------------------------
 
 
-def _local_matrix(node: dict[str, Any]) -> np.ndarray:
-    if "matrix" in node:
-        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
-    quaternion = np.asarray(node.get("rotation", [0, 0, 0, 1]), dtype=np.float64)  # x, y, z, w as in scipy
-    # Scaled to its largest component (never 0, gltf_schema) so that scipy's normalization neither
-    # overflows nor underflows on a hostile 1e308 or 1e-320.
-    rotation = Rotation.from_quat(quaternion / np.abs(quaternion).max()).as_matrix()
-    matrix = np.eye(4)
-    matrix[:3, :3] = rotation * np.asarray(node.get("scale", [1, 1, 1]), dtype=np.float64)
-    matrix[:3, 3] = node.get("translation", [0, 0, 0])
-    return matrix
+def _local_matrices(nodes: list[dict[str, Any]]) -> np.ndarray:
+    """(N, 4, 4) node-to-parent matrices of `nodes`, their rotations converted in one call (scipy
+    takes 15 microseconds a call: 1.5 s for a scene of 100,000 nodes one at a time)."""
+    matrices = np.zeros((len(nodes), 4, 4))
+    if not nodes:
+        return matrices
+    quaternions = np.array([n.get("rotation", [0, 0, 0, 1]) for n in nodes], dtype=np.float64)  # x, y, z, w
+    # Scaled to their largest component (never 0, gltf_schema) so that scipy's normalization
+    # neither overflows nor underflows on a hostile 1e308 or 1e-320.
+    quaternions /= np.abs(quaternions).max(axis=1, keepdims=True)
+    scales = np.array([n.get("scale", [1, 1, 1]) for n in nodes], dtype=np.float64)
+    matrices[:, :3, :3] = Rotation.from_quat(quaternions).as_matrix() * scales[:, None, :]
+    matrices[:, :3, 3] = [n.get("translation", [0, 0, 0]) for n in nodes]
+    matrices[:, 3, 3] = 1
+    for i, node in enumerate(nodes):
+        if "matrix" in node:
+            matrices[i] = np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    return matrices
 
 
 @dataclass(frozen=True)
@@ -389,12 +392,14 @@ class Hierarchy:
     depth : (N,) int64, 0 for roots
     order : (N,) int64, every node after its parent (breadth first)
     world : (N, 4, 4) float64, node-to-scene matrices
+    local : (N, 4, 4) float64, node-to-parent matrices
     """
 
     parent: np.ndarray
     depth: np.ndarray
     order: np.ndarray
     world: np.ndarray
+    local: np.ndarray
 
 
 def _hierarchy(doc: dict[str, Any]) -> Hierarchy:
@@ -415,16 +420,16 @@ def _hierarchy(doc: dict[str, Any]) -> Hierarchy:
     depth = np.zeros(len(nodes), dtype=np.int64)
     world = np.zeros((len(nodes), 4, 4))
     with np.errstate(over="ignore", invalid="ignore"):  # overflow is refused below, once
+        local = _local_matrices(nodes)
         for i in order:
-            local = _local_matrix(nodes[i])
             if parent[i] >= 0:
                 depth[i] = depth[parent[i]] + 1
-                world[i] = world[parent[i]] @ local
+                world[i] = world[parent[i]] @ local[i]
             else:
-                world[i] = local
+                world[i] = local[i]
     if not np.isfinite(world).all():
         raise InvalidAsset("glTF node transforms overflow: a translation, rotation or scale is too large")
-    return Hierarchy(parent, depth, np.asarray(order, dtype=np.int64), world)
+    return Hierarchy(parent, depth, np.asarray(order, dtype=np.int64), world, local)
 
 
 def _transform(points: np.ndarray, matrix: np.ndarray) -> np.ndarray:
@@ -562,7 +567,7 @@ def _skinned(document: Document, tree: Hierarchy) -> Asset:
         if node in bind_of:
             bind[k] = bind_of[node]
         else:
-            bind[k] = bind[position[int(tree.parent[node])]] @ _local_matrix(nodes[node])
+            bind[k] = bind[position[int(tree.parent[node])]] @ tree.local[node]
     if not np.isfinite(bind).all():
         raise InvalidAsset("the glTF's bind pose overflows: a joint lies too far out to place")
     skeleton = Skeleton(
@@ -771,7 +776,7 @@ def _weight_accessors(
     out = {}
     for name, array in columns.items():
         old = document.json["accessors"][reuse[name]] if name in reuse else None
-        if old is not None and old["count"] == len(array) and _element_size(old) == array.itemsize * 4:
+        if old is not None and old["count"] == len(array) and gltf_schema.element_bytes(old) == array.itemsize * 4:
             out[name] = _overwrite_accessor(document, reuse[name], array)
         else:
             out[name] = add_accessor(document, array, "VEC4", _ARRAY_BUFFER)
@@ -861,7 +866,9 @@ def _overwritable_weights(document: Document, rewritten: set[tuple[int, int]]) -
     for i in candidates:
         view = doc["bufferViews"][accessors[i]["bufferView"]]
         aligned = (view.get("byteOffset", 0) + accessors[i].get("byteOffset", 0)) % 4 == 0
-        apart = (view.get("byteStride") or _element_size(accessors[i])) >= _element_size(accessors[i])
+        apart = (view.get("byteStride") or gltf_schema.element_bytes(accessors[i])) >= gltf_schema.element_bytes(
+            accessors[i]
+        )
         if aligned and apart and (_accessor_window(readers, doc, i) == 1).all():
             own.add(i)
     return own
@@ -902,7 +909,7 @@ def _repack_strided_non_vertex_data(document: Document) -> None:
     element_sizes: dict[int, set[int]] = {}
     for accessor in doc.get("accessors", []):
         if "bufferView" in accessor:
-            element_sizes.setdefault(accessor["bufferView"], set()).add(_element_size(accessor))
+            element_sizes.setdefault(accessor["bufferView"], set()).add(gltf_schema.element_bytes(accessor))
     for index in sorted(set(used)):
         accessor = doc["accessors"][index]
         view = views[accessor["bufferView"]] if "bufferView" in accessor else {}

@@ -142,14 +142,6 @@ def _bytes_at(blob: bytearray, start: int, length: int, what: str) -> bytes:
     return buffers.strided_window(buffers.byte_array(blob), start, 1, length, length, what).tobytes()
 
 
-def _accessor_bytes(accessor: dict[str, Any]) -> int:
-    return (
-        accessor["count"]
-        * gltf_schema.ELEMENT_WIDTHS[accessor["type"]]
-        * np.dtype(gltf_schema.COMPONENT_DTYPES[accessor["componentType"]]).itemsize
-    )
-
-
 def draco_primitives(doc: dict[str, Any]) -> list[tuple[int, int, dict[str, Any]]]:
     """(mesh, primitive, extension block) of every Draco-compressed primitive, the blocks checked.
 
@@ -194,7 +186,11 @@ def decode_draco_primitives(
     for m, p, block in found:
         primitive = doc["meshes"][m]["primitives"][p]
         named = [primitive["attributes"][name] for name in block["attributes"]] + [primitive["indices"]]
-        expected += sum(_accessor_bytes(accessors[i]) for i in set(named) if "bufferView" not in accessors[i])
+        expected += sum(
+            accessors[i]["count"] * gltf_schema.element_bytes(accessors[i])
+            for i in set(named)
+            if "bufferView" not in accessors[i]
+        )
     _check_budget(expected + decoded_before, limits, "Draco meshes")
     for m, p, block in found:
         primitive = doc["meshes"][m]["primitives"][p]

@@ -23,6 +23,11 @@ COMPONENT_TYPES = tuple(COMPONENT_DTYPES)
 ELEMENT_TYPES = tuple(ELEMENT_WIDTHS)
 
 
+def element_bytes(accessor: dict[str, Any]) -> int:
+    """Bytes of one element of a (validated) accessor: its width times its component's size."""
+    return ELEMENT_WIDTHS[accessor["type"]] * np.dtype(COMPONENT_DTYPES[accessor["componentType"]]).itemsize
+
+
 class _Object(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
 
