@@ -45,7 +45,7 @@ from tests import fbx_samples, synthetic
 from worker import formats, pipeline
 from worker.asset import PartWeights
 from worker.errors import HeatskinError
-from worker.formats import buffers
+from worker.formats import buffers, gltf
 from worker.limits import Limits
 from worker.params import SkinParams
 
@@ -507,6 +507,30 @@ def read_skeleton(name: str, data: bytes) -> None:
     formats.read_skeleton(name, data)
 
 
+def job_zip_seed() -> Seed:
+    """A job's .zip: a .gltf in a folder, its buffer beside it and an image in a subfolder."""
+    document = gltf.load_document((MODELS_DIR / "RiggedSimple.glb").read_bytes())
+    doc = document.json
+    doc["buffers"][0]["uri"] = "rigged%20simple.bin"
+    doc["images"] = [{"uri": "textures/skin.png"}]
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        archive.writestr("model/rigged.gltf", json.dumps(doc))
+        archive.writestr("model/rigged simple.bin", bytes(document.blob))
+        archive.writestr("model/textures/skin.png", b"\x89PNG\r\n\x1a\n")
+    return "rigged.zip", buffer.getvalue()
+
+
+def read_job_zip(name: str, data: bytes) -> None:
+    """What POST /v1/jobs does with a .zip as its mesh before queueing: unzip under the default
+    caps, find the one glTF, resolve its URIs among the other files, check it."""
+    from service import uploads
+    from service.settings import Settings
+
+    upload = uploads.gather((name, data), None, [], Settings().max_upload_bytes)
+    formats.check_upload(*upload.mesh, "mesh", resources=upload.resources)
+
+
 def read_batch(name: str, data: bytes) -> None:
     """What POST /v1/batches does with a .zip before queueing: unzip under the default caps, pair,
     check each file."""
@@ -578,6 +602,7 @@ TARGETS = {
         Target("skeleton-json", lambda: [skeleton_json_seed()], _json_text, read_skeleton),
         Target("fbx", fbx_seeds, _text_or_bytes, read_mesh),
         Target("zip", lambda: [zip_seed()], lambda d: mutated_bytes(d, (14, 18, 22, 26, 28)), read_batch),
+        Target("job-zip", lambda: [job_zip_seed()], lambda d: mutated_bytes(d, (14, 18, 22, 26, 28)), read_job_zip),
         Target(
             "skin",
             lambda: [*glb_seeds()[:2], *compressed_glb_seeds(), skeleton_json_seed()],

@@ -26,7 +26,7 @@ from worker.formats import buffers
 SEED = 20261216
 SHORT_RUN = {
     "glb-json": 250, "glb-binary": 200, "glb-compressed": 200, "obj": 80, "ply": 100, "stl": 100, "off": 100,
-    "bvh": 200, "smd": 100, "skeleton-json": 150, "zip": 100, "fbx": 60, "skin": 30,
+    "bvh": 200, "smd": 100, "skeleton-json": 150, "zip": 100, "job-zip": 100, "fbx": 60, "skin": 30,
 }  # fmt: skip
 """Mutants per target: about a minute in all on a slow 2-core machine."""
 TARGET_BUDGET_S = 45.0
