@@ -5,6 +5,12 @@ from typing import Any, TextIO
 BAR_WIDTH = 30
 
 
+def bar_line(label: str, fraction: float) -> str:
+    """ "label      [#########.....]  30.0%": a stage or status and how far it is."""
+    filled = int(BAR_WIDTH * fraction)
+    return f"{label:<10} [{'#' * filled}{'.' * (BAR_WIDTH - filled)}] {100 * fraction:5.1f}%"
+
+
 def progress_line(update: dict[str, Any]) -> str | None:
     """The line an update draws, or None for a job that failed or was canceled (its error says
     the rest, so no bar is left claiming progress)."""
@@ -23,8 +29,7 @@ def progress_line(update: dict[str, Any]) -> str | None:
         label, fraction = "done", 1.0
     else:
         return None
-    filled = int(BAR_WIDTH * fraction)
-    return f"{label:<10} [{'#' * filled}{'.' * (BAR_WIDTH - filled)}] {100 * fraction:5.1f}%"
+    return bar_line(label, fraction)
 
 
 class ConsoleProgress:

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
+from heatskin.progress import bar_line
 from worker import registry
 from worker.errors import HeatskinError, first_error
 from worker.formats import result_suffix, skeleton_json
@@ -27,16 +28,13 @@ if TYPE_CHECKING:
 class ProgressBar:
     """One line on stderr per stage, redrawn in place."""
 
-    WIDTH = 30
-
     def __init__(self, quiet: bool) -> None:
         self.quiet = quiet
 
     def __call__(self, stage: str, fraction: float) -> None:
         if self.quiet:
             return
-        filled = int(self.WIDTH * fraction)
-        sys.stderr.write(f"\r{stage:<10} [{'#' * filled}{'.' * (self.WIDTH - filled)}] {100 * fraction:5.1f}%")
+        sys.stderr.write("\r" + bar_line(stage, fraction))
         if fraction >= 1:
             sys.stderr.write("\n")
         sys.stderr.flush()
