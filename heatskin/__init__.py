@@ -6,17 +6,7 @@ path = client.skin("knight.glb")          # upload, wait, download knight.skinne
 Every error about the server or a job is a `HeatskinClientError` (see `heatskin.client`).
 """
 
-from heatskin.client import (
-    BatchFailed,
-    BatchResult,
-    Client,
-    HeatskinClientError,
-    JobFailed,
-    NoWorker,
-    RequestFailed,
-    ServerUnreachable,
-    Timeout,
-)
+from typing import Any
 
 __all__ = [
     "BatchFailed",
@@ -29,3 +19,13 @@ __all__ = [
     "ServerUnreachable",
     "Timeout",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    """The client's names, imported on first use: `heatskin skin` loads `heatskin.progress` and
+    never pays for httpx (0.1-0.2 s)."""
+    if name in __all__:
+        from heatskin import client
+
+        return getattr(client, name)
+    raise AttributeError(f"module 'heatskin' has no attribute {name!r}")

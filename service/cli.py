@@ -43,11 +43,11 @@ class ProgressBar:
 def _resources(path: Path) -> dict[str, bytes]:
     """URI -> bytes of the files a .gltf refers to (buffers, images), found by the rules the
     service applies: relative paths inside its folder only, a missing one named."""
-    from heatskin.client import referenced_files
-    from service import uploads
-
     if path.suffix.lower() != ".gltf":
         return {}
+    from heatskin.client import referenced_files  # here: httpx and starlette cost a .glb's run 0.1 s
+    from service import uploads
+
     files = [(name, file.read_bytes()) for name, file in referenced_files(path)]
     return uploads.match_resources((path.name, path.read_bytes()), files)
 

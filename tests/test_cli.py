@@ -24,6 +24,21 @@ def test_skin_writes_output_and_report(tmp_path, shared_models, validator):
     assert data["resolution"] == 48
 
 
+def test_skin_of_a_glb_imports_nothing_it_does_not_use(tmp_path, shared_models):
+    """A `heatskin skin` process pays for every import (0.5 s of CPU is most of a small file's run):
+    no server, queue, HTTP client, FBX reader or plain-mesh loader for a GLB."""
+    model = shared_model(shared_models, "RiggedSimple")
+    script = (
+        "import sys; from service.cli import main; "
+        f"main(['skin', {str(model)!r}, '-o', {str(tmp_path / 'out.glb')!r}, '--resolution', '32', '-q']); "
+        "print(' '.join(sorted(sys.modules)))"
+    )
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    loaded = {name.split(".")[0] for name in run.stdout.split()}
+    assert not loaded & {"httpx", "redis", "rq", "fastapi", "uvicorn", "starlette", "trimesh", "ufbx", "boto3"}
+
+
 def test_quiet_mesh_and_skeleton_to_json(tmp_path):
     meshes, skel = synthetic.two_legged_figure()
     mesh = tmp_path / "fig.stl"

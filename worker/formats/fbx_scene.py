@@ -21,7 +21,6 @@ import sys
 from typing import Any
 
 import numpy as np
-import ufbx
 
 EXIT_INVALID = 3
 """Exit status of a file ufbx refuses or that holds nothing to skin; stderr says why."""
@@ -160,6 +159,8 @@ def part_arrays(mesh: Any, node: Any, index: dict[int, int], keep: list[Any]) ->
 def read_scene(data: bytes, caps: dict[str, int]) -> bytes:
     """The FBX `data` as an ``.npz`` archive: ``meta`` (JSON text), the joint arrays, and per part
     ``part{i}_vertices``, ``part{i}_faces``, ``part{i}_mask``."""
+    import ufbx  # here, in the child: the reader imports this module for its path and exit codes only
+
     try:
         scene = ufbx.load_memory(
             data,
