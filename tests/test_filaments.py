@@ -1,4 +1,6 @@
 import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from tests import synthetic
 from worker import filaments, pipeline
@@ -129,3 +131,13 @@ def test_only_a_tail_is_held_to_the_body_a_files_own_end_site_is_not():
     assert not filaments.misleading_end_sites(heads, parents, deform, solid).any()
     along = np.array([[4.0, 4, 4], [12, 4, 4], [20, 4, 4]])  # a tail that continues the limb stays
     assert not filaments.misleading_end_sites(along, parents, deform, solid, np.array([False, False, True])).any()
+
+
+def test_the_surface_voxels_answer_the_distance_to_the_solid_as_a_distance_transform_does():
+    rng = np.random.default_rng(3)
+    solid = ndimage.binary_dilation(rng.random((30, 20, 25)) > 0.97, iterations=2)  # blobs, hollows, edges
+    surface = filaments._surface(solid)
+    assert surface.sum() < solid.sum()
+    cells = np.argwhere(np.ones(solid.shape, dtype=bool))
+    distance = np.where(solid.ravel(), 0.0, cKDTree(np.argwhere(surface)).query(cells)[0])
+    assert np.array_equal(distance, ndimage.distance_transform_edt(~solid).ravel())
