@@ -216,12 +216,13 @@ class GridOperator:
         n = len(first)
         neighbours = np.full((n, 6), -1, dtype=np.int32)
         couplings = np.zeros((n, 6), dtype=self.couplings.dtype)
-        parent_of = np.append(parent, -1)  # the table's -1 reads the appended -1
         for k in range(3, 6):  # each face once, from its -x, -y or -z side: the operator is symmetric
-            across = parent_of[self.neighbours[:, k]]
-            crossing = (across >= 0) & (across != parent)
-            neighbours[parent[crossing], k] = across[crossing]  # one aggregate lies across each face
-            couplings[:, k] = np.bincount(parent, weights=np.where(crossing, self.couplings[:, k], 0), minlength=n)
+            # Only an unknown at an odd coordinate along the face's axis (z for k = 3, y, x) has its
+            # neighbour on that side in the next block: the others' lies in their own aggregate.
+            crossing = np.flatnonzero((self.cells[:, 6 - k] & 1).astype(bool) & (self.neighbours[:, k] >= 0))
+            below = parent[crossing]
+            neighbours[below, k] = parent[self.neighbours[crossing, k]]  # one aggregate lies across each face
+            couplings[:, k] = np.bincount(below, weights=self.couplings[crossing, k], minlength=n)
             # The other side's coupling is the same face seen from across: mirror it on the coarse level.
             here = np.flatnonzero(neighbours[:, k] >= 0)
             neighbours[neighbours[here, k], 5 - k] = here
