@@ -265,10 +265,11 @@ def main() -> None:
     )
     parser.add_argument("--sharpness", type=float, default=SkinParams().sharpness)
     parser.add_argument("--min-weight", type=float, default=SkinParams().min_weight)
+    parser.add_argument("--tolerance", type=float, default=SkinParams().tolerance)
     parser.add_argument("--json", type=Path, default=Path("bench/results/quality.json"))
     parser.add_argument("models", nargs="*", help="model stems to run (default: all of the set)")
     args = parser.parse_args()
-    params = SkinParams(sharpness=args.sharpness, min_weight=args.min_weight)
+    params = SkinParams(sharpness=args.sharpness, min_weight=args.min_weight, tolerance=args.tolerance)
     sets = ["shared", "zoo"] if args.model_set == "all" else [args.model_set]
     results = {name: run_set(name, args.resolution, params, args.models) for name in sets}
     args.json.parent.mkdir(parents=True, exist_ok=True)
