@@ -2,8 +2,9 @@
 
 Starts `heatskin serve` on its embedded defaults (private Redis, 2 workers) in a temporary data
 dir, then measures: API overhead from upload to queued for the 2 MB Soldier.glb (median of N
-uploads, each with distinct params so the content cache cannot answer), end-to-end latency for
-each shared model with warm workers, and jobs per minute with 2 workers.
+uploads, each with distinct params so the content cache cannot answer), the time from upload to
+downloaded result for each shared model with warm workers against the engine's own time for it,
+and jobs per minute with 2 workers.
 """
 
 import argparse
@@ -38,22 +39,36 @@ STUDIO_MODEL = "platformer_game-Character_Gun"
 STUDIO_JOBS = 24
 
 
+def _one_job(client: httpx.Client, path: Path, params: dict) -> dict:
+    """One job of `path` from upload to downloaded result against the engine's own in-process time
+    for the same file and params (median of 3), split by where it goes."""
+    data = path.read_bytes()
+    engine = statistics.median(
+        skin_files((path.name, data), SkinParams(**params)).report["engine_seconds"] for _ in range(3)
+    )
+    start = time.perf_counter()
+    answer = client.post("/v1/jobs", files={"mesh": (path.name, data)}, data={"params": json.dumps(params)})
+    final = _wait(client, answer.json()["id"])
+    client.get(f"/v1/jobs/{final['id']}/result")
+    single = time.perf_counter() - start
+    return {
+        "engine_in_process_s": engine,
+        "upload_to_download_s": single,
+        "ratio_to_engine": single / engine,
+        "split": {
+            "queued_s": final["started_at"] - final["created_at"],
+            "in_worker_s": final["finished_at"] - final["started_at"],
+            "engine_in_worker_s": final["report"]["engine_seconds"],
+        },
+    }
+
+
 def _studio(client: httpx.Client) -> dict:
     """24 jobs of one character at resolution 128, and one job's time from upload to download
     against the engine's own in-process time for the same file, split by where it goes."""
     path = next(p for p in model_paths("zoo") if p.stem == STUDIO_MODEL)
     data = path.read_bytes()
-    engine = statistics.median(skin_files((path.name, data), SkinParams()).report["engine_seconds"] for _ in range(3))
-    start = time.perf_counter()
-    answer = client.post("/v1/jobs", files={"mesh": (path.name, data)}, data={"params": '{"min_weight": 0.0101}'})
-    final = _wait(client, answer.json()["id"])
-    client.get(f"/v1/jobs/{final['id']}/result")
-    single = time.perf_counter() - start
-    split = {
-        "queued_s": final["started_at"] - final["created_at"],
-        "in_worker_s": final["finished_at"] - final["started_at"],
-        "engine_in_worker_s": final["report"]["engine_seconds"],
-    }
+    one = _one_job(client, path, {"min_weight": 0.0101})
     start = time.perf_counter()
     ids = [
         client.post(
@@ -66,10 +81,7 @@ def _studio(client: httpx.Client) -> dict:
     elapsed = time.perf_counter() - start
     return {
         "model": path.stem,
-        "engine_in_process_s": engine,
-        "upload_to_download_s": single,
-        "ratio_to_engine": single / engine,
-        "split": split,
+        **one,
         "jobs": STUDIO_JOBS,
         "seconds": elapsed,
         "jobs_per_minute": 60 * STUDIO_JOBS / elapsed,
@@ -99,13 +111,7 @@ def main() -> None:
             "max": 1000 * max(overhead),
             "bytes": len(data),
         }
-        latency = {}
-        for path in model_paths():
-            start = time.perf_counter()
-            job = client.post("/v1/jobs", files={"mesh": (path.name, path.read_bytes())}).json()
-            final = _wait(client, job["id"])
-            latency[path.stem] = {"seconds": time.perf_counter() - start, "status": final["status"]}
-        results["end_to_end_s"] = latency
+        results["end_to_end"] = {path.stem: _one_job(client, path, {}) for path in model_paths()}
         results["studio"] = _studio(client)
         start = time.perf_counter()
         batch = [
@@ -129,8 +135,12 @@ def main() -> None:
         f"upload to queued, {results['upload_to_queued_ms']['bytes'] / 1e6:.1f} MB GLB: "
         f"median {results['upload_to_queued_ms']['median']:.1f} ms, max {results['upload_to_queued_ms']['max']:.1f} ms"
     )
-    for stem, row in results["end_to_end_s"].items():
-        print(f"end to end {stem:<16} {row['seconds']:6.2f} s  {row['status']}")
+    for stem, row in results["end_to_end"].items():
+        print(
+            f"upload to download {stem:<16} {row['upload_to_download_s']:6.2f} s = "
+            f"{row['ratio_to_engine']:.2f}x the engine in process ({row['engine_in_process_s']:.2f} s): "
+            + ", ".join(f"{k} {v:.3f}" for k, v in row["split"].items())
+        )
     studio = results["studio"]
     print(
         f"studio: {studio['jobs']} jobs of {studio['model']} at resolution 128 in {studio['seconds']:.1f} s = "
