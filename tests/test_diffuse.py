@@ -68,7 +68,7 @@ def test_multigrid_matches_a_direct_solve():
     solids = [rng.random((30, 30, 30)) < 0.9, rng.random((30, 30, 30)) < 0.8]
     operator = _stacked([_grid_operator(s, f, 1e-2) for f, s in enumerate(solids)])
     rhs = rng.random(len(operator.diagonal))
-    assert len(rhs) > diffuse.DIRECT_SOLVE_MAX_UNKNOWNS, "must exercise the multigrid path"
+    assert len(rhs) > 20 * diffuse.COARSEST_UNKNOWNS, "must exercise the multigrid's levels"
     expected = spla.spsolve(operator.to_csr().tocsc(), rhs)
     got = diffuse.solve(operator, rhs, 1e-8)
     assert np.allclose(got, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
@@ -142,7 +142,7 @@ def test_block_system_matches_a_slow_reference():
 
 def test_fields_of_one_voxel_each_are_solved_directly():
     """Coarsening stalls at once when no 2x2x2 block holds two unknowns of one field."""
-    n = diffuse.DIRECT_SOLVE_MAX_UNKNOWNS + 5
+    n = 20_005
     rng = np.random.default_rng(9)
     operator = diffuse.GridOperator(
         neighbours=np.full((n, 6), -1, dtype=np.int32),
