@@ -34,7 +34,12 @@ import httpx
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 TERMINAL = ("succeeded", "failed", "canceled")
+FIRST_POLL_S = 0.05
 POLL_INTERVAL_S = 0.5
+POLL_GROWTH = 1.5
+"""The client asks again after FIRST_POLL_S, then each time POLL_GROWTH times later, up to
+POLL_INTERVAL_S: a small job (0.2 s on the server) is seen done within a few hundredths of a
+second, where a fixed 0.5 s added 0.25 s on average; a long job costs a few requests more."""
 TIMEOUT_S = 60.0
 NO_WORKER_AFTER_S = 5.0
 """How long a job may sit queued before the client asks the server whether any worker is alive."""
@@ -270,7 +275,7 @@ class Client:
         and Timeout past `timeout_s` seconds.
         """
         started = time.monotonic()
-        queued_since, shown = None, None
+        queued_since, shown, interval = None, None, FIRST_POLL_S
         while True:
             state = fetch()
             view = {name: state.get(name) for name in SHOWN_FIELDS}
@@ -290,7 +295,8 @@ class Client:
                 queued_since = now  # a worker is alive: ask again only after as long
             if timeout_s is not None and now - started >= timeout_s:
                 raise Timeout(f"{what} is still {state['status']} after {timeout_s:g} s; it goes on on the server")
-            time.sleep(POLL_INTERVAL_S)
+            time.sleep(interval)
+            interval = min(POLL_INTERVAL_S, interval * POLL_GROWTH)
 
     def wait(self, job_id: str, progress: Progress | None = None, timeout_s: float | None = None) -> dict[str, Any]:
         """Poll the job until it ends; returns the final status.

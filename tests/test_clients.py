@@ -1,6 +1,7 @@
 """`heatskin submit`, the Python Client and the Blender add-on, against a running service."""
 
 import importlib.util
+import itertools
 import json
 import re
 import shutil
@@ -13,6 +14,7 @@ from types import ModuleType
 import pytest
 
 from heatskin import Client
+from heatskin import client as client_module
 from tests import synthetic
 from tests.conftest import ROOT, add_api_key, serving, shared_model
 from worker.params import SkinParams
@@ -79,6 +81,20 @@ def test_client_in_three_lines(server, shared_models, tmp_path):
     path = Client(server).skin(source, params={"resolution": 48}, progress=seen.append)
     assert path == tmp_path / "Simple.skinned.glb" and path.stat().st_size > 0
     assert seen and seen[-1]["status"] == "succeeded"
+
+
+def test_the_client_asks_soon_then_less_often(monkeypatch):
+    """A small job is seen done within a few hundredths of a second of its end; a long one costs
+    a request every POLL_INTERVAL_S, as before."""
+    states = iter([{"status": "running", "progress": i / 10} for i in range(9)] + [{"status": "succeeded"}])
+    slept: list[float] = []
+    monkeypatch.setattr(client_module.time, "sleep", slept.append)
+    final = Client("http://127.0.0.1:9")._follow("job x", lambda: next(states), None, None)
+    assert final["status"] == "succeeded" and len(slept) == 9
+    assert slept[0] == client_module.FIRST_POLL_S and slept[-1] == client_module.POLL_INTERVAL_S
+    assert all(
+        b == min(client_module.POLL_INTERVAL_S, a * client_module.POLL_GROWTH) for a, b in itertools.pairwise(slept)
+    )
 
 
 @pytest.fixture(scope="module")

@@ -29,6 +29,10 @@ from worker.storage import Blob, BlobMissing, BlobStore, result_key, weights_key
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"], dependencies=[AUTHENTICATED])
 EVENT_POLL_S = 0.5
+FIRST_EVENT_POLL_S = 0.05
+EVENT_POLL_GROWTH = 1.5
+"""The stream looks at the job after FIRST_EVENT_POLL_S, then EVENT_POLL_GROWTH times later each
+time, up to EVENT_POLL_S: a small job's end reaches the page within a few hundredths of a second."""
 RESULT_GONE = "the result has expired and was removed; submit the file again"
 
 
@@ -184,7 +188,7 @@ async def events(job_id: str, redis: RedisDep, owner: OwnerDep) -> StreamingResp
         return queue.view(redis, records.load_job(redis, job_id) or record)
 
     async def stream():
-        last = None
+        last, interval = None, FIRST_EVENT_POLL_S
         while True:
             try:
                 view = await asyncio.to_thread(current)
@@ -198,7 +202,8 @@ async def events(job_id: str, redis: RedisDep, owner: OwnerDep) -> StreamingResp
                 last = payload
             if view.status in TERMINAL:
                 return
-            await asyncio.sleep(EVENT_POLL_S)
+            await asyncio.sleep(interval)
+            interval = min(EVENT_POLL_S, interval * EVENT_POLL_GROWTH)
 
     return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
 
