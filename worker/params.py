@@ -63,7 +63,7 @@ class SkinParams(BaseModel):
         "span a joint keep blended weights, 'off' to blend everything.",
     )
     tolerance: float = Field(
-        1e-3,
+        3e-3,
         gt=0,
         le=1e-1,
         description="Relative residual at which the heat solve stops.",
