@@ -79,12 +79,7 @@ def _payload_agreement(folder: Path, stem: str, params: SkinParams) -> float:
     return _agreement(ours[:, [names.index(b) for b in bones]], truth)
 
 
-KNOWN_GAPS = {
-    "KnightCharacter": "the .glb's end nodes (Head_end, LowerLeg.L_end) come out of Blender's importer as Empties "
-    "away from them and 0.05 mm stub tails: 0.748 against 0.723, what the .glb gets without its end sites",
-    "Fox": "the head tail Blender's importer makes up, 40 degrees off the head, is kept (artists' thumbs point as far "
-    "off theirs): 0.878 against 0.853",
-}
+KNOWN_GAPS: dict[str, str] = {}
 """Models whose gap is over ADDON_AGREEMENT_GAP, and why (see README, Blender): strict, so a fix shows."""
 
 

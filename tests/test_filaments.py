@@ -133,6 +133,47 @@ def test_only_a_tail_is_held_to_the_body_a_files_own_end_site_is_not():
     assert not filaments.misleading_end_sites(along, parents, deform, solid, np.array([False, False, True])).any()
 
 
+def test_a_leafs_tail_as_long_as_its_parents_bone_is_an_importers_and_ignored():
+    """A neck up a block of body and a head whose tail points 40 degrees off up, into the body:
+    exactly as long as the neck's tail it is the length Blender's importer gives every leaf, and
+    ignored; any other length it is the rig's own, and stays."""
+    solid = np.zeros((40, 40, 40), dtype=bool)
+    solid[2:38, 2:38, 2:38] = True
+    off = 10 * np.array([np.sin(np.radians(40)), 0, np.cos(np.radians(40))])
+    parents, deform = np.array([-1, 0, 0, 1]), np.array([True, True, False, False])
+    tails = np.array([False, False, True, True])
+    for length, ignored in ((10.0, True), (8.0, False)):
+        heads = np.array([[20.0, 20, 5], [20, 20, 15], [20, 20, 15], [20, 20, 15] + off * length / 10])
+        assert filaments.misleading_end_sites(heads, parents, deform, solid, tails)[3] == ignored, length
+    assert not filaments.misleading_end_sites(heads, parents, deform, solid, np.zeros(4, dtype=bool))[3]
+
+
+def test_a_leaf_ends_at_the_head_of_a_bone_off_its_chain_that_starts_where_it_ends():
+    """A leg whose foot hangs from the root (IK feet): the shin, a leaf continuing the thigh past
+    the ankle, ends at the foot's head and is not aimed; the foot, a leaf with nothing ahead of it,
+    still is."""
+    solid = np.zeros((20, 30, 40), dtype=bool)
+    solid[8:12, 8:12, 2:30] = True  # the leg, up z
+    solid[8:12, 8:20, 2:6] = True  # the foot, forward along y
+    heads = np.array([[10.0, 10, 1], [10, 10, 28], [10, 10, 16], [10, 10, 4]])  # root, hip, knee, ankle
+    parents = np.array([-1, 0, 1, 0])
+    sources = np.array([False, True, True, True])
+    segments = np.array([[heads[1], heads[2]], [heads[2], [10, 11, 2]], [heads[3], [10, 10, 7]]])
+    owner = np.array([1, 2, 3])
+    aim = np.array([False, True, True])
+    moved, aimed = filaments.leaves_to_heads(segments, owner, aim, heads, parents, sources, solid)
+    assert np.allclose(moved[1], [heads[2], heads[3]])
+    assert aimed.tolist() == [False, False, True]
+    assert np.array_equal(moved[[0, 2]], segments[[0, 2]])
+    away = heads.copy()
+    away[3] += (0, 8, 6)  # a foot 49 degrees off the shin's way
+    assert filaments.leaves_to_heads(segments, owner, aim, away, parents, sources, solid)[1].tolist() == [
+        False,
+        True,
+        True,
+    ]
+
+
 def test_the_surface_voxels_answer_the_distance_to_the_solid_as_a_distance_transform_does():
     rng = np.random.default_rng(3)
     solid = ndimage.binary_dilation(rng.random((30, 20, 25)) > 0.97, iterations=2)  # blobs, hollows, edges

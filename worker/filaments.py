@@ -53,8 +53,14 @@ END_SITE_AIM_MIN_VOXELS from the head, the tail must point within arccos(END_SIT
 (60 degrees) of it. Importers' tails point sideways out of CesiumMan's neck (cosine -0.09) and
 feet (0.01 to 0.04); artists' end sites point into heads and along shins (0.84 to 1) and along
 thumbs and fingers (0.74 to 0.95) at resolution 128. A part closer to the head than that shows no
-direction (the Knight's feet). The Fox's importer-made head tail (0.71 to 0.76) stays: no angle
-tells it from the Knight's thumbs."""
+direction (the Knight's feet). No angle tells the Fox's importer-made head tail (0.71 to 0.76)
+from the Knight's thumbs; its length does (IMPORTED_LEAF_LENGTH_TOLERANCE)."""
+IMPORTED_LEAF_LENGTH_TOLERANCE = 1e-4
+"""A leaf's tail within this share of its parent's bone length is as long as it: Blender's glTF and FBX
+importers give a leaf bone the length of its parent and the joint's own axis, which points anywhere
+(40 degrees off the Fox's head, as far off as the Knight's thumbs are drawn). Float32 rounding
+leaves the six shared models' leaves within 4e-5 of their parents; a hand-drawn leaf that long is
+one cut from its parent (Subdivide), and continuing the parent, as an inferred leaf does, redraws it."""
 END_SITE_AIM_SAMPLES_PER_AXIS = 12
 """Solid points per axis that find that part's direction: a coarse centroid is enough for an
 angle. The 32 that aim a leaf added 0.06 s at 128 to CesiumMan's 0.45 s from the add-on, 12 add 0.02 s."""
@@ -65,6 +71,9 @@ SHADOW_COVER = 0.5
 """When a segment to one of several children is a sibling's (see shadowed_segments)."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
+LEAF_TO_HEAD_COS = 0.85
+"""A leaf ends at another chain's head that lies within arccos(LEAF_TO_HEAD_COS) (32 degrees) of its
+direction (see leaves_to_heads): the Knight's shins point 20 and 21 degrees from its ankles."""
 
 
 def misleading_end_sites(
@@ -77,7 +86,8 @@ def misleading_end_sites(
     END_SITE_MIN_VOXELS long. After Blender's default glTF or FBX import tails are arbitrary (1 cm
     stubs pointing up, a 5 m tail on the hips, back up a limb, sideways out of a neck); those are
     ignored, and the bone runs to its other children or is aimed as a leaf. A tail must also follow
-    the body (`_follows_the_body`); a file's own end nodes need not: the artists' turn back on
+    the body (`_follows_the_body`) and not be exactly as long as its parent's bone
+    (`_as_long_as_its_parent`); a file's own end nodes need not: the artists' turn back on
     their chain (the zoo rat's back feet, cosine -0.93) and off their part (the crab's eyebrows).
 
     Parameters
@@ -108,9 +118,29 @@ def misleading_end_sites(
         misleading[site] = not (
             inside
             and length >= END_SITE_MIN_VOXELS
-            and (tails is None or not tails[site] or _follows_the_body(heads, parents, site, solid))
+            and (
+                tails is None
+                or not tails[site]
+                or (
+                    _follows_the_body(heads, parents, site, solid)
+                    and not _as_long_as_its_parent(heads, parents, tails, site)
+                )
+            )
         )
     return misleading
+
+
+def _as_long_as_its_parent(heads: np.ndarray, parents: np.ndarray, tails: np.ndarray, site: int) -> bool:
+    """Whether the tail at `site` makes its bone as long as the parent's bone, head to tail
+    (IMPORTED_LEAF_LENGTH_TOLERANCE): an importer's default, which tells nothing an inferred leaf
+    does not."""
+    bone = parents[site]
+    parent_tail = np.flatnonzero((parents == parents[bone]) & tails) if parents[bone] >= 0 else []
+    if not len(parent_tail):
+        return False
+    length = float(np.linalg.norm(heads[site] - heads[bone]))
+    parent_length = float(np.linalg.norm(heads[parent_tail[0]] - heads[parents[bone]]))
+    return abs(length - parent_length) <= IMPORTED_LEAF_LENGTH_TOLERANCE * max(length, parent_length)
 
 
 def _follows_the_body(heads: np.ndarray, parents: np.ndarray, site: int, solid: np.ndarray) -> bool:
@@ -417,6 +447,66 @@ def segments_to_aim(segments: np.ndarray, owner: np.ndarray, parents: np.ndarray
             aim[owner == joint] = True
             lengths[owner == joint] = lengths[below].max()
     return aim, lengths
+
+
+def leaves_to_heads(
+    segments: np.ndarray,
+    owner: np.ndarray,
+    aim: np.ndarray,
+    heads: np.ndarray,
+    parents: np.ndarray,
+    sources: np.ndarray,
+    solid: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """End a leaf at the head of a joint off its chain that starts where the leaf's body part ends.
+
+    A rig whose feet hang from the root (IK feet) leaves the shin a leaf with the foot's head at the
+    ankle, where the artist's shin bone ended: the Knight's `.glb` keeps that end as `LowerLeg.L_end`,
+    which Blender's importer loses. Continued and aimed, the shin ran into the foot, and the foot,
+    aimed away from it, up the shin. A leaf's segment (`aim`, owned by a joint with no children)
+    ends at the nearest head of a heat source that is neither it nor above it, lies within
+    LEAF_TO_HEAD_COS of the segment's direction, no farther than the segment is long and at least
+    END_SITE_MIN_VOXELS from its head, with most of the way to it inside the solid; it is then not
+    aimed.
+
+    Parameters
+    ----------
+    segments : (S, 2, 3) float64, voxel units
+    owner : (S,) int64
+    aim : (S,) bool, segments `aim_leaves` would turn
+    heads : (J, 3) float64, voxel units
+    parents : (J,) int64, the tree as the segments see it
+    sources : (J,) bool, the heat sources, whose heads a leaf may end at
+    solid : (X, Y, Z) bool
+
+    Returns
+    -------
+    segments : (S, 2, 3) float64, those leaves' tails moved to the heads
+    aim : (S,) bool, less those leaves
+    """
+    segments, aim = segments.copy(), aim.copy()
+    steps = np.linspace(0, 1, END_SITE_SAMPLES)[:, None]
+    for i in np.flatnonzero(aim & ~np.isin(owner, parents)):
+        head, along = segments[i, 0], segments[i, 1] - segments[i, 0]
+        length = float(np.linalg.norm(along))
+        above, joint = [], int(owner[i])
+        while joint >= 0:
+            above.append(joint)
+            joint = int(parents[joint])
+        offsets = heads - head
+        distance = np.linalg.norm(offsets, axis=1)
+        ahead = (
+            sources
+            & ~np.isin(np.arange(len(heads)), above)
+            & (distance >= END_SITE_MIN_VOXELS)
+            & (distance <= length)
+            & (offsets @ along >= LEAF_TO_HEAD_COS * distance * length)
+        )
+        for joint in np.flatnonzero(ahead)[np.argsort(distance[ahead])]:
+            if _in_solid(head + steps * offsets[joint], solid).mean() >= 0.5:
+                segments[i, 1], aim[i] = heads[joint], False
+                break
+    return segments, aim
 
 
 def aim_leaves(

@@ -220,6 +220,7 @@ def skin(
             )
         segments, owner, in_voxels = _bone_segments(skeleton, sources, misleading, grid)
         aim, reach_lengths = filaments.segments_to_aim(in_voxels, owner, parents)
+        in_voxels, aim = filaments.leaves_to_heads(in_voxels, owner, aim, heads, parents, sources, solid)
         in_voxels = filaments.aim_leaves(in_voxels, aim, solid, reach_lengths)
         seeds, attached = filaments.seed_voxels(in_voxels, owner, solid)
     report["seed_voxels"] = int((seeds >= 0).sum())
