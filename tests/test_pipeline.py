@@ -9,10 +9,10 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from bench import checks
-from bench.models import densify
+from bench.models import densify, model_paths
 from tests import synthetic
 from tests.conftest import shared_model
-from worker import formats, pipeline
+from worker import formats, pipeline, weights
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.limits import Limits
 from worker.params import SkinParams
@@ -227,6 +227,46 @@ def test_rigid_parts_bind_a_plate_to_one_bone_and_keep_a_sleeve_over_a_joint_ble
     assert (sleeve_weights.max(axis=1) < 0.9).mean() > 0.1
     blended = _dense(asset, pipeline.skin(asset, PARAMS.model_copy(update={"rigid_parts": "off"})))[4]
     assert (blended.max(axis=1) < 0.99).any()
+
+
+def test_a_foot_pad_follows_the_ik_foot_whose_head_it_holds_and_a_chained_foot_keeps_its_blend():
+    """A game robot's IK foot hangs from the root, its head where the leg's last bone ends in the
+    pad; the leg's longer filament out-heated it over half the pad, which the artist binds to the
+    foot. A foot chained to the leg keeps the heat's blend with it (the Adventurer's shoes)."""
+    leg = synthetic.capsule((0, 0, 0.1), (0, 0, 1.0), 0.1)
+    pad = trimesh.creation.box(extents=(0.5, 0.5, 0.12)).subdivide_to_size(0.05)
+    pad.apply_translation((0, 0, 0.06))
+    for foot_parent, rigid in ((0, True), (1, False)):
+        rig = synthetic.skeleton(
+            [
+                ("root", -1, (0.6, 0.0, 0.0)),
+                ("leg", 0, (0.0, 0.0, 1.0)),
+                ("leg_end", 1, (0.0, 0.0, 0.06)),
+                ("foot", foot_parent, (0.0, 0.0, 0.06)),
+                ("foot_end", 3, (0.2, 0.0, 0.06)),
+            ],
+            [True, True, False, True, False],
+        )
+        asset = synthetic.as_asset([leg, pad], rig)
+        leg_weights, pad_weights = _dense(asset, pipeline.skin(asset, PARAMS))
+        assert (leg_weights.argmax(axis=1) == 1).all()
+        assert np.allclose(pad_weights[:, 3], 1) == rigid
+        assert rigid or (pad_weights.max(axis=1) < 0.99).mean() > 0.5
+
+
+def test_a_spike_traps_base_follows_its_root_a_point_bone_at_the_spikes_pivot():
+    """The zoo's spike trap: its root starts where the spikes bone does, inside the base, and gets
+    no seed voxel of its own; the base took the spikes' heat, where the artist binds it to the root."""
+    path = next(p for p in model_paths("zoo") if p.stem == "platformer_game-Hazard_SpikeTrap")
+    asset = formats.gltf.read(path.read_bytes())
+    bound = np.concatenate(_dense(asset, pipeline.skin(asset, PARAMS))).argmax(axis=1)
+    vertices = np.concatenate([p.vertices for p in asset.parts])
+    offsets = np.cumsum([0] + [len(p.vertices) for p in asset.parts[:-1]])
+    faces = np.concatenate([p.faces + o for p, o in zip(asset.parts, offsets, strict=True)])
+    pieces = weights.loose_pieces(vertices, faces)
+    base = pieces == np.bincount(pieces).argmax()
+    names = asset.skeleton.names
+    assert (bound[base] == names.index("Root")).all() and (bound[~base] == names.index("Spikes")).all()
 
 
 def test_a_skeleton_wholly_off_the_mesh_still_binds_it():

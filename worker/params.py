@@ -59,8 +59,9 @@ class SkinParams(BaseModel):
     rigid_parts: Literal["auto", "on", "off"] = Field(
         "auto",
         description="Bind each loose piece of the mesh to one bone: 'on' for every piece, 'auto' for pieces "
-        "that lie within one bone's heat (a robot's plates, separate joint caps) while clothing and hair that "
-        "span a joint keep blended weights, 'off' to blend everything.",
+        "that lie within one bone's heat (a robot's plates, separate joint caps) or hold a bone of their own "
+        "(an IK foot's pad, a joint ball around a limb bone's head) while clothing and hair that span a joint "
+        "keep blended weights, 'off' to blend everything.",
     )
     tolerance: float = Field(
         1e-3,

@@ -248,7 +248,10 @@ def skin(
         if params.rigid_parts != "off":
             dominant = np.concatenate([weights.dominant_bone(part) for part in scores])
             agreement = RIGID_AGREEMENT if params.rigid_parts == "auto" else 0.0
-            rigid = weights.rigid_bones(dominant, weights.loose_pieces(vertices, faces), agreement)
+            pieces = weights.loose_pieces(vertices, faces)
+            rigid = weights.rigid_bones(dominant, pieces, agreement)
+            holds = weights.filament_bones(seeds, heads, skeleton.parents, sources, grid, vertices, pieces)
+            rigid = np.where(holds >= 0, holds, rigid)
             for span, allowed in zip(spans, allowed_of, strict=True):  # a piece welded across two skins
                 bone = rigid[span]
                 bone[(bone >= 0) & ~allowed[np.maximum(bone, 0)]] = -1

@@ -10,6 +10,11 @@ from worker.voxelize import Grid
 
 FALLBACK_CHUNK_ELEMENTS = 2**22
 """Vertex x segment distances computed at a time by the nearest-bone fallback (96 MiB)."""
+HOLDER_MAX_PIECES = 4096
+"""A mesh of more loose pieces than this (a triangle soup, a scan) is no hard-surface rig: its
+pieces are not tested for the filaments they hold (bones x pieces box tests)."""
+HOLDER_SLACK_VOXELS = 0.5
+"""A piece's box holds a seed voxel's centre up to this far outside it: the grid rounds both."""
 
 
 def sampling_matrix(grid: Grid, index: np.ndarray, vertices: np.ndarray) -> sp.csr_matrix:
@@ -176,6 +181,100 @@ def rigid_bones(dominant: np.ndarray, pieces: np.ndarray, agreement: float) -> n
     choice = np.asarray(votes.argmax(axis=1)).ravel()
     rigid = (votes.max(axis=1).toarray().ravel() >= agreement * size) & (np.diff(votes.indptr) > 0)
     return np.where(rigid[pieces], choice[pieces], -1)
+
+
+def filament_bones(
+    seeds: np.ndarray,
+    heads: np.ndarray,
+    parents: np.ndarray,
+    sources: np.ndarray,
+    grid: Grid,
+    vertices: np.ndarray,
+    pieces: np.ndarray,
+) -> np.ndarray:
+    """The one bone each vertex follows, by the filaments and heads its loose piece holds; -1 elsewhere.
+
+    Hard-surface rigs give bones pieces of their own, which the solid welds to their neighbours,
+    so that a longer filament next door can out-heat the piece's own bone. A bone's holder is the
+    smallest piece (by bounding box) whose box holds all its seed voxels.
+
+    - A piece that holds the filament of exactly one bone with no weighted bone above it (an IK
+      foot or hand under the root, a root), and no other bone's head, follows it: a robot's foot
+      pad around an IK foot whose head sits where the leg's last bone ends, whose filament runs
+      into the pad and out-heated the foot there. A chained bone's piece keeps the heat's blend
+      with its parent: the Adventurer's artist gives its shoes to the shins, not the feet.
+    - A piece that holds no filament takes the one such bone, held by no piece, whose head its
+      box holds: a spike trap's base around its root, a point bone at the spikes' pivot with no
+      seed voxel of its own. A chained bone's head does not: a character's thigh piece holds
+      the knee, which the artist gives to the thigh.
+
+    A one-piece character holds every filament in its one piece, and sleeves and plates hold none:
+    they keep the weights of the heat (and of `rigid_bones`).
+
+    Parameters
+    ----------
+    seeds : (X, Y, Z) int32, the bone of each filament voxel, -1 elsewhere
+    heads : (J, 3) float64, voxel units
+    parents : (J,) int64, -1 for roots
+    sources : (J,) bool, the bones that take weight
+    grid : Grid
+    vertices : (V, 3) float64, model units
+    pieces : (V,) int64, loose piece of each vertex
+
+    Returns
+    -------
+    (V,) int64
+    """
+    n_pieces = int(pieces.max(initial=-1)) + 1
+    cells = np.argwhere(seeds >= 0)
+    if not len(cells) or not 1 < n_pieces <= HOLDER_MAX_PIECES:
+        return np.full(len(vertices), -1, dtype=np.int64)
+    bones = seeds[tuple(cells.T)].astype(np.int64)
+    centres = cells + 0.5
+    n_bones = int(bones.max()) + 1
+    seed_low, seed_high = np.full((n_bones, 3), np.inf), np.full((n_bones, 3), -np.inf)
+    np.minimum.at(seed_low, bones, centres)
+    np.maximum.at(seed_high, bones, centres)
+    at = grid.to_voxel(vertices)
+    piece_low, piece_high = np.full((n_pieces, 3), np.inf), np.full((n_pieces, 3), -np.inf)
+    np.minimum.at(piece_low, pieces, at)
+    np.maximum.at(piece_high, pieces, at)
+    seeded = np.unique(bones)
+    holds = np.all(
+        (piece_low[None] <= seed_low[seeded, None] + HOLDER_SLACK_VOXELS)
+        & (seed_high[seeded, None] <= piece_high[None] + HOLDER_SLACK_VOXELS),
+        axis=2,
+    )  # (bones, pieces)
+    size = np.prod(piece_high - piece_low, axis=1)
+    holder = np.where(holds, size[None], np.inf).argmin(axis=1)
+    held = holds.any(axis=1)
+    holder, bone = holder[held], seeded[held]
+    held_count = np.bincount(holder, minlength=n_pieces)
+    has_head = (
+        np.all(
+            (piece_low[:, None] <= heads[None] + HOLDER_SLACK_VOXELS)
+            & (heads[None] <= piece_high[:, None] + HOLDER_SLACK_VOXELS),
+            axis=2,
+        )
+        & sources
+    )  # (pieces, J)
+    # The held bone's head must be the only one in its piece's box: a character's head piece holds
+    # the neck's filament and the head bone's head, a tank's wheel a track bone's and the hull's.
+    unweighted_above = (parents < 0) | ~sources[np.maximum(parents, 0)]
+    alone = (
+        (held_count[holder] == 1)
+        & (has_head.sum(axis=1)[holder] == 1)
+        & has_head[holder, bone]
+        & unweighted_above[bone]
+    )
+    follows = np.full(n_pieces, -1, dtype=np.int64)
+    follows[holder[alone]] = bone[alone]
+    # A bone with no seed (a point bone at a child's head, as a spike trap's root) is held by none.
+    free = np.flatnonzero(held_count == 0)
+    unheld = has_head[free] & ~np.isin(np.arange(len(sources)), bone) & unweighted_above  # (free, J)
+    one = unheld.sum(axis=1) == 1
+    follows[free[one]] = unheld[one].argmax(axis=1)
+    return follows[pieces]
 
 
 def part_scores(heat: sp.csr_matrix, sharpness: np.ndarray, allowed: np.ndarray) -> sp.csr_matrix:
