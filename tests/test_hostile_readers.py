@@ -10,7 +10,7 @@ import pytest
 from tests import synthetic
 from worker import formats
 from worker.errors import InvalidAsset, LimitExceeded
-from worker.formats import bvh, mesh, skeleton_json, smd
+from worker.formats import buffers, bvh, mesh, skeleton_json, smd
 from worker.formats.ceilings import MAX_JOINTS
 
 BVH_HEAD = (
@@ -45,6 +45,22 @@ def joint_json(**head_or_tail) -> bytes:
 def test_hostile_skeleton_json(data, error, message):
     with pytest.raises(error, match=message):
         skeleton_json.read(data)
+
+
+@pytest.mark.parametrize(
+    ("text", "depth"),
+    [
+        (b'{"a": "[[[{{{"}', 1),
+        (b'{"a": "\\"[[[", "b": [[1]]}', 3),
+        (b'{"a": "\\\\", "b": "[\\\\\\"]"}', 1),
+        (b'["\\u005b", ["]]]]"]]', 2),
+        (b'"[', 1),
+    ],
+)
+def test_json_depth_counts_brackets_outside_strings_only(text, depth):
+    """Brackets inside strings, escaped quotes (a backslash before a quote, two before a closing one);
+    an unterminated string's brackets count, which errs on the safe side (the parser refuses it)."""
+    assert buffers.json_depth(text) == depth
 
 
 def test_skeleton_json_chain_listed_children_first_reads_in_linear_order():

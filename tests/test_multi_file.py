@@ -19,6 +19,7 @@ from service.errors import BadRequest, Unprocessable
 from tests.conftest import add_api_key, serving
 from tests.test_service import service, wait
 from worker import formats
+from worker.errors import InvalidAsset
 from worker.formats import gltf
 from worker.local import skin_files
 from worker.params import SkinParams
@@ -83,6 +84,18 @@ def test_a_missing_file_is_named_before_queueing():
     del files[IMAGE_URI]
     with pytest.raises(Unprocessable, match=r"'textures/skin\.png', which is missing"):
         uploads.match_resources(("man.gltf", text), files.items())
+
+
+def test_a_uri_that_is_not_a_string_fails_the_check_with_its_place():
+    """Matching reads only string URIs; the full check after it names a malformed one."""
+    text, files = gltf_with_files()
+    doc = json.loads(text)
+    doc["images"][0]["uri"] = 7
+    text = json.dumps(doc).encode()
+    matched = uploads.match_resources(("man.gltf", text), files.items())
+    assert matched == {BUFFER_URI: files["Cesium Man.bin"]}
+    with pytest.raises(InvalidAsset, match=r"images\.0\.uri"):
+        formats.check_upload("man.gltf", text, role="mesh", resources=matched)
 
 
 @pytest.mark.parametrize(

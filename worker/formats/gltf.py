@@ -105,11 +105,19 @@ def _decode_uri(uri: str, resources: Mapping[str, bytes]) -> bytes:
 
 def external_uris(data: bytes) -> list[str]:
     """The URIs of the files a .gltf or .glb refers to (buffers, then images; no data: URIs), each
-    once, as the document writes them. Only the JSON is read."""
+    once, as the document writes them. Only the JSON is read, and only where it names those files:
+    the upload's check (`check`) validates the whole document after the files are matched, so
+    this skips what is not a string where a URI goes rather than validating the structure twice
+    (half of a large upload's check)."""
     doc = _split_glb(data)[0] if data[:4] == GLB_MAGIC else buffers.load_json(data, "the glTF JSON")
-    structure = gltf_schema.check(doc)
-    uris = [buffer.uri for buffer in structure.buffers] + [image.uri for image in structure.images]
-    return list(dict.fromkeys(uri for uri in uris if uri is not None and not uri.startswith("data:")))
+    entries = [
+        entry
+        for kind in ("buffers", "images")
+        for entry in (doc.get(kind) if isinstance(doc, dict) and isinstance(doc.get(kind), list) else [])
+        if isinstance(entry, dict)
+    ]
+    uris = [entry.get("uri") for entry in entries]
+    return list(dict.fromkeys(uri for uri in uris if isinstance(uri, str) and not uri.startswith("data:")))
 
 
 def load_document(data: bytes, resources: Mapping[str, bytes] | None = None) -> Document:

@@ -6,7 +6,7 @@ against the array it points into. Fields Heatskin does not read are left alone (
 extensions and extras pass through to the output untouched.
 """
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -30,14 +30,22 @@ def element_bytes(accessor: dict[str, Any]) -> int:
 
 class _Object(BaseModel):
     model_config = ConfigDict(extra="allow", strict=True)
+    _field_names: ClassVar[frozenset[str]] = frozenset()
+    """The model's fields, kept per class: `model_fields` is a slow descriptor, and a large
+    document runs this validator on thousands of objects (a third of the Soldier's check)."""
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        super().__pydantic_init_subclass__(**kwargs)
+        cls._field_names = frozenset(cls.model_fields)
 
     @model_validator(mode="before")
     @classmethod
     def _no_nulls(cls, value: Any) -> Any:
         """glTF leaves an optional property out; a null in its place is malformed."""
         if isinstance(value, dict):
-            for name in cls.model_fields:
-                if name in value and value[name] is None:
+            for name in cls._field_names.intersection(value):
+                if value[name] is None:
                     raise ValueError(f"{name} is null; leave an optional property out instead")
         return value
 
