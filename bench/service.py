@@ -27,11 +27,11 @@ WORKERS = 2
 
 
 def _wait(client: httpx.Client, job_id: str) -> dict:
+    """The job's final status, asked for as `heatskin.Client` does: each request held until it changes."""
     while True:
-        body = client.get(f"/v1/jobs/{job_id}").json()
+        body = client.get(f"/v1/jobs/{job_id}", params={"wait": 10}).json()
         if body["status"] in TERMINAL:
             return body
-        time.sleep(0.05)
 
 
 STUDIO_MODEL = "platformer_game-Character_Gun"

@@ -43,6 +43,10 @@ second, where a fixed 0.5 s added 0.25 s on average; a long job costs a few requ
 TIMEOUT_S = 60.0
 NO_WORKER_AFTER_S = 5.0
 """How long a job may sit queued before the client asks the server whether any worker is alive."""
+HOLD_S = NO_WORKER_AFTER_S
+"""How long the server may hold a status request for a change of the job (`?wait=`): the client
+hears of each change, the end included, as it happens, and asks again at once. A server that
+answers such a request at once, unchanged (one from before `wait`), is polled as before."""
 SHOWN_FIELDS = ("status", "stage", "progress", "queue_position", "counts")
 
 Progress = Callable[[dict[str, Any]], None]
@@ -241,9 +245,10 @@ class Client:
         response = self._call("POST", "/v1/jobs", files=files, data={"params": json.dumps(params or {})})
         return response.json()["id"]
 
-    def status(self, job_id: str) -> dict[str, Any]:
-        """The job's status, progress and report (GET /v1/jobs/{id})."""
-        return self._call("GET", f"/v1/jobs/{job_id}").json()
+    def status(self, job_id: str, wait_s: float = 0.0) -> dict[str, Any]:
+        """The job's status, progress and report (GET /v1/jobs/{id}); with `wait_s`, once it changes
+        or ends, or after that many seconds (at most the server's 30)."""
+        return self._call("GET", f"/v1/jobs/{job_id}", params={"wait": wait_s} if wait_s else None).json()
 
     def batch_status(self, batch_id: str) -> dict[str, Any]:
         """The batch's counts by status and each job's status, plus an overall "status"."""
@@ -267,9 +272,15 @@ class Client:
             return None
 
     def _follow(
-        self, what: str, fetch: Callable[[], dict[str, Any]], progress: Progress | None, timeout_s: float | None
+        self,
+        what: str,
+        fetch: Callable[[float], dict[str, Any]],
+        progress: Progress | None,
+        timeout_s: float | None,
+        holds: bool = False,
     ) -> dict[str, Any]:
         """Poll `fetch` until its status is terminal; `progress` sees each changed state once.
+        `fetch` takes the seconds the server may hold the request for a change, when it `holds`.
 
         Raises NoWorker when it stays queued NO_WORKER_AFTER_S while the server has no worker,
         and Timeout past `timeout_s` seconds.
@@ -277,15 +288,20 @@ class Client:
         started = time.monotonic()
         queued_since, shown, interval = None, None, FIRST_POLL_S
         while True:
-            state = fetch()
+            asked = time.monotonic()
+            hold = HOLD_S if holds else 0.0
+            if timeout_s is not None:
+                hold = max(0.0, min(hold, timeout_s - (asked - started)))
+            state = fetch(hold)
             view = {name: state.get(name) for name in SHOWN_FIELDS}
-            if progress and view != shown:
+            changed = view != shown
+            if progress and changed:
                 progress(state)
             shown = view
             if state["status"] in TERMINAL:
                 return state
             now = time.monotonic()
-            queued_since = (queued_since or now) if state["status"] == "queued" else None
+            queued_since = (queued_since or asked) if state["status"] == "queued" else None
             if queued_since is not None and now - queued_since >= NO_WORKER_AFTER_S:
                 if self._known_workers() == 0:
                     raise NoWorker(
@@ -295,6 +311,8 @@ class Client:
                 queued_since = now  # a worker is alive: ask again only after as long
             if timeout_s is not None and now - started >= timeout_s:
                 raise Timeout(f"{what} is still {state['status']} after {timeout_s:g} s; it goes on on the server")
+            if hold and (changed or now - asked >= hold / 2):
+                continue  # the server held the request until this change or its end: ask again at once
             time.sleep(interval)
             interval = min(POLL_INTERVAL_S, interval * POLL_GROWTH)
 
@@ -303,7 +321,7 @@ class Client:
 
         Raises JobFailed when the job failed or was canceled, NoWorker or Timeout (see the module).
         """
-        final = self._follow(f"job {job_id}", lambda: self.status(job_id), progress, timeout_s)
+        final = self._follow(f"job {job_id}", lambda hold: self.status(job_id, hold), progress, timeout_s, holds=True)
         if final["status"] != "succeeded":
             error = final.get("error") or {}
             raise JobFailed(
@@ -358,7 +376,7 @@ class Client:
         self, batch_id: str, progress: Progress | None = None, timeout_s: float | None = None
     ) -> dict[str, Any]:
         """Poll the batch until none of its jobs is queued or running; returns its final state."""
-        return self._follow(f"batch {batch_id}", lambda: self.batch_status(batch_id), progress, timeout_s)
+        return self._follow(f"batch {batch_id}", lambda _: self.batch_status(batch_id), progress, timeout_s)
 
     def download_batch(self, batch_id: str, output: Path | str, skipped: Sequence[Path] = ()) -> BatchResult:
         """Write every succeeded result and manifest.json (with the skipped files) into `output`.

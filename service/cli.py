@@ -24,6 +24,10 @@ if TYPE_CHECKING:
     from heatskin.progress import ConsoleProgress
     from service.settings import Settings
 
+GRACEFUL_SHUTDOWN_S = 5.0
+"""How long a stopping `heatskin serve` lets open requests finish; a held status request or an
+event stream is cut after that (clients ask again, or reconnect)."""
+
 
 class ProgressBar:
     """One line on stderr per stage, redrawn in place."""
@@ -129,6 +133,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
             port=args.port,
             log_level="warning",
             http=header_timeout_protocol(settings.header_timeout_s),
+            # held status requests and event streams would otherwise hold a Ctrl-C until their jobs end
+            timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S,
         )
     finally:
         supervisor.close()

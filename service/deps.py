@@ -5,6 +5,7 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Request
 from redis import Redis
+from redis import asyncio as aioredis
 
 from service import keys
 from service.errors import Unauthorized
@@ -25,9 +26,15 @@ async def _store(request: Request) -> BlobStore:
     return request.app.state.store
 
 
+async def _changes(request: Request) -> aioredis.Redis:
+    return request.app.state.changes
+
+
 SettingsDep = Annotated[Settings, Depends(_settings)]
 RedisDep = Annotated[Redis, Depends(_redis)]
 StoreDep = Annotated[BlobStore, Depends(_store)]
+ChangesDep = Annotated[aioredis.Redis, Depends(_changes)]
+"""The asyncio client that requests waiting on a job listen with (`queue.job_changes`)."""
 
 
 async def _owner(

@@ -25,8 +25,10 @@ from typing import TYPE_CHECKING, Any
 from redis import Redis
 from redis.exceptions import RedisError
 from rq import Worker
+from rq.job import Job
 
 from worker.errors import HeatskinError
+from worker.jobs import announce_change
 
 if TYPE_CHECKING:
     from service.settings import Settings
@@ -74,6 +76,15 @@ class SupervisedWorker(Worker):
         # RQ puts the horse in its own process group, so a kill of the worker's group misses it
         die_with_parent(signal.SIGKILL, self.pid or os.getppid())
         super().main_work_horse(*args, **kwargs)
+
+    def handle_job_success(self, job: Job, *args: Any, **kwargs: Any) -> None:
+        super().handle_job_success(job, *args, **kwargs)
+        announce_change(self.connection, job.id)
+
+    def handle_job_failure(self, job: Job, *args: Any, **kwargs: Any) -> None:
+        # In the horse for an exception, in this worker for a horse that died or timed out.
+        super().handle_job_failure(job, *args, **kwargs)
+        announce_change(self.connection, job.id)
 
     def unsubscribe(self) -> None:
         """RQ's, but waiting at most PUBSUB_STOP_TIMEOUT_S for the command thread.

@@ -10,12 +10,14 @@ import os
 import socket
 import time
 import uuid
+from collections.abc import AsyncIterator, Awaitable, Callable
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel
 from redis import Redis
+from redis import asyncio as aioredis
 from redis.backoff import ExponentialBackoff
 from redis.client import Pipeline
 from redis.retry import Retry as RedisRetry
@@ -44,6 +46,9 @@ API_REDIS_RETRIES = 1
 """Retries of one API call to Redis: enough for a pooled connection that a Redis restart closed."""
 WORKER_REDIS_RETRIES = 10
 """Retries of a worker's call to Redis, about 13 s in all: a running job outlasts a Redis restart."""
+CHANGE_RECHECK_S = 1.0
+"""A client waiting on a job looks at it at least this often: a notice can be lost (a worker
+killed outright announces nothing) and a queued job's place moves with other jobs' starts."""
 
 
 class JobView(BaseModel):
@@ -81,6 +86,33 @@ def connect(settings: Settings, retries: int = API_REDIS_RETRIES) -> Redis:
         socket_connect_timeout=settings.redis_connect_timeout_s,
         retry=RedisRetry(ExponentialBackoff(cap=2.0, base=0.1), retries),
     )
+
+
+def connect_async(settings: Settings) -> aioredis.Redis:
+    """An asyncio client of settings.redis_url, for requests that wait on a job's changes (each
+    holds a connection while it listens, and no thread)."""
+    return aioredis.Redis.from_url(
+        settings.redis_url or DEFAULT_REDIS_URL,
+        socket_timeout=settings.redis_socket_timeout_s,
+        socket_connect_timeout=settings.redis_connect_timeout_s,
+    )
+
+
+@contextlib.asynccontextmanager
+async def job_changes(redis: aioredis.Redis, job_id: str) -> AsyncIterator[Callable[[float], Awaitable[None]]]:
+    """Listen for the job's change notices (`worker.jobs.announce_change`). Within the block,
+    ``await changed(timeout)`` returns at the next notice or after `timeout` seconds, at most
+    CHANGE_RECHECK_S; the caller then reads the job again, as a notice carries nothing."""
+    pubsub = redis.pubsub(ignore_subscribe_messages=True)
+    try:
+        await pubsub.subscribe(keyspace.job_changes(job_id))
+
+        async def changed(timeout: float) -> None:
+            await pubsub.get_message(timeout=max(0.0, min(timeout, CHANGE_RECHECK_S)))
+
+        yield changed
+    finally:
+        await pubsub.aclose()
 
 
 def new_id() -> str:
@@ -186,6 +218,7 @@ def cancel(redis: Redis, record: JobRecord) -> None:
             with contextlib.suppress(InvalidJobOperation):
                 job.cancel()
     records.save_job(redis, record.model_copy(update={"status": "canceled", "finished_at": time.time()}))
+    jobs.announce_change(redis, record.id)
 
 
 def sweep_dead_workers(redis: Redis, after_interrupted_sweep: bool = False) -> None:

@@ -89,12 +89,40 @@ def test_the_client_asks_soon_then_less_often(monkeypatch):
     states = iter([{"status": "running", "progress": i / 10} for i in range(9)] + [{"status": "succeeded"}])
     slept: list[float] = []
     monkeypatch.setattr(client_module.time, "sleep", slept.append)
-    final = Client("http://127.0.0.1:9")._follow("job x", lambda: next(states), None, None)
+    final = Client("http://127.0.0.1:9")._follow("job x", lambda _: next(states), None, None)
     assert final["status"] == "succeeded" and len(slept) == 9
     assert slept[0] == client_module.FIRST_POLL_S and slept[-1] == client_module.POLL_INTERVAL_S
     assert all(
         b == min(client_module.POLL_INTERVAL_S, a * client_module.POLL_GROWTH) for a, b in itertools.pairwise(slept)
     )
+
+
+def test_the_client_asks_again_at_once_where_the_server_holds_the_request(monkeypatch):
+    """Each answer of a server that holds the request is a change (or the end): no sleeping. A
+    server from before `wait` answers at once, unchanged, and is polled with the usual backoff."""
+    slept: list[float] = []
+    monkeypatch.setattr(client_module.time, "sleep", slept.append)
+    changes = iter([{"status": "running", "progress": i / 4} for i in range(4)] + [{"status": "succeeded"}])
+    holds: list[float] = []
+    follow = Client("http://127.0.0.1:9")._follow
+    final = follow("job x", lambda hold: holds.append(hold) or next(changes), None, None, holds=True)
+    assert final["status"] == "succeeded" and not slept and set(holds) == {client_module.HOLD_S}
+    unchanged = iter([{"status": "running", "progress": 0.5}] * 4 + [{"status": "succeeded"}])
+    assert follow("job x", lambda _: next(unchanged), None, None, holds=True)["status"] == "succeeded"
+    assert slept == pytest.approx([client_module.FIRST_POLL_S * client_module.POLL_GROWTH**k for k in range(3)])
+
+
+def test_client_waits_on_a_real_server_without_polling_delay(server, shared_models, tmp_path):
+    """Against the service, `wait` holds each request until the job changes: a few requests in all,
+    each answered with a new state, the last the end."""
+    client = Client(server)
+    job_id = client.submit(shared_model(shared_models, "SimpleSkin"), params={"resolution": 48})
+    answers: list[dict] = []
+    real_status = client.status
+    client.status = lambda job, wait_s=0.0: answers.append(real_status(job, wait_s)) or answers[-1]
+    assert client.wait(job_id)["status"] == "succeeded"
+    shown = [tuple(a.get(k) for k in client_module.SHOWN_FIELDS) for a in answers]
+    assert all(a != b for a, b in itertools.pairwise(shown)), shown  # every answer held until a change
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,9 @@
 """The service end to end: real Redis, real worker processes, real uploads."""
 
+import concurrent.futures
 import contextlib
 import io
+import itertools
 import json
 import os
 import re
@@ -112,6 +114,33 @@ def test_events_stream_until_the_job_ends(client, worker, shared_models):
         events = [json.loads(line[5:]) for line in stream.iter_lines() if line.startswith("data:")]
     assert events[-1]["status"] == "succeeded"
     assert [e["progress"] for e in events] == sorted(e["progress"] for e in events)
+
+
+def test_a_status_request_with_wait_answers_at_each_change_and_at_the_end(client, worker, shared_models):
+    """`?wait=` holds the request until the job changes: every answer differs from the one before,
+    far sooner than the 30 s asked for, and the last is the end."""
+    job = client.post("/v1/jobs", files={"mesh": ("c.glb", shared_model(shared_models, "CesiumMan").read_bytes())})
+    answers, started = [], time.monotonic()
+    while not answers or answers[-1]["status"] not in TERMINAL:
+        answers.append(client.get(f"/v1/jobs/{job.json()['id']}?wait=30").json())
+        assert time.monotonic() - started < 25, answers
+    shown = [(a["status"], a["stage"], a["progress"], a["queue_position"]) for a in answers]
+    assert answers[-1]["status"] == "succeeded" and all(a != b for a, b in itertools.pairwise(shown)), shown
+
+
+def test_a_waiting_status_request_is_held_and_hears_of_a_cancel(client, shared_models):
+    """No worker: the request is held for its wait, then says queued; a cancel ends a wait at once."""
+    mesh = shared_model(shared_models, "SimpleSkin").read_bytes()
+    job_id = client.post("/v1/jobs", files={"mesh": ("s.glb", mesh)}).json()["id"]
+    started = time.monotonic()
+    assert client.get(f"/v1/jobs/{job_id}?wait=1").json()["status"] == "queued"
+    assert time.monotonic() - started >= 0.9
+    assert client.get(f"/v1/jobs/{job_id}?wait=31").status_code == 422
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        waiting = pool.submit(lambda: client.get(f"/v1/jobs/{job_id}?wait=25").json())
+        time.sleep(0.5)
+        assert client.delete(f"/v1/jobs/{job_id}").status_code == 200
+        assert waiting.result(timeout=10)["status"] == "canceled"
 
 
 def test_mesh_with_skeleton_file_and_a_job_that_fails_with_a_reason(client, worker):

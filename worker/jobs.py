@@ -14,6 +14,8 @@ import resource
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict
+from redis import Redis
+from redis.exceptions import RedisError
 from rq import get_current_job
 from threadpoolctl import threadpool_limits
 
@@ -169,6 +171,14 @@ def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
         return JobOutcome(error=JobError(code="internal_error", message=message))
 
 
+def announce_change(redis: Redis, job_id: str) -> None:
+    """Tell whoever waits on the job (`service.queue.job_changes`) that its stage, progress or
+    status changed. A lost notice costs a waiter a second at most (it looks again that often), so
+    a Redis error here never fails the job that changed."""
+    with contextlib.suppress(RedisError):
+        redis.publish(keyspace.job_changes(job_id), "")
+
+
 def run_job(payload: dict[str, Any]) -> str:
     """Skin the uploaded files a `JobPayload` names; returns "succeeded" or "failed" (details in meta)."""
     job = get_current_job()
@@ -178,10 +188,15 @@ def run_job(payload: dict[str, Any]) -> str:
         if job is not None:
             job.meta.update(stage=stage, progress=round(fraction, 3))
             job.save_meta()
+            announce_change(job.connection, job.id)
 
     outcome = _skin(job_payload, progress)
     if job is not None:
-        job.meta.update(outcome.model_dump(mode="json"), stage="done", progress=1.0)
+        # A failure keeps the stage and progress it reached: no client draws it as 100% done in the
+        # moment before RQ marks the job finished.
+        job.meta.update(outcome.model_dump(mode="json", exclude={"stage", "progress"}))
+        if outcome.error is None:
+            job.meta.update(stage="done", progress=1.0)
         job.save_meta()
         for stage, timing in (outcome.report or {}).get("stages", {}).items():
             job.connection.hincrbyfloat(keyspace.STAGE_SECONDS, stage, timing["seconds"])

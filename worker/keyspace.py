@@ -18,6 +18,12 @@ def job_record(job_id: str) -> str:
     return f"heatskin:job:{job_id}"
 
 
+def job_changes(job_id: str) -> str:
+    """Pub/sub channel: a message each time the job's stage, progress or status changes (its
+    content says nothing; a listener reads the job again), so a waiting client hears of it at once."""
+    return f"heatskin:changes:{job_id}"
+
+
 def batch_record(batch_id: str) -> str:
     """String: the batch's record (service.records.BatchRecord as JSON)."""
     return f"heatskin:batch:{batch_id}"

@@ -13,7 +13,7 @@ from redis.exceptions import RedisError
 from starlette.datastructures import UploadFile
 
 from service import queue, records, uploads
-from service.deps import AUTHENTICATED, ClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
+from service.deps import AUTHENTICATED, ChangesDep, ClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, Conflict, Gone, NotFound, Unprocessable
 from service.filenames import clean_upload_name, content_disposition
 from service.limits import check_rate
@@ -33,6 +33,8 @@ FIRST_EVENT_POLL_S = 0.05
 EVENT_POLL_GROWTH = 1.5
 """The stream looks at the job after FIRST_EVENT_POLL_S, then EVENT_POLL_GROWTH times later each
 time, up to EVENT_POLL_S: a small job's end reaches the page within a few hundredths of a second."""
+MAX_WAIT_S = 30.0
+"""The longest a status request may wait for the job to change (`?wait=`)."""
 RESULT_GONE = "the result has expired and was removed; submit the file again"
 
 
@@ -175,35 +177,69 @@ async def submit(
     return _accepted(record)
 
 
+def _current(redis: Redis, record: JobRecord) -> queue.JobView:
+    """The job's view now: its record again too, which a cancel rewrites."""
+    return queue.view(redis, records.load_job(redis, record.id) or record)
+
+
+def _shown(view: queue.JobView) -> tuple:
+    return view.status, view.stage, view.progress, view.queue_position
+
+
 @router.get("/{job_id}", response_model=queue.JobView, summary="Status, progress and report of a job")
-def get_job(job_id: str, redis: RedisDep, owner: OwnerDep) -> queue.JobView:
-    return queue.view(redis, _record(redis, job_id, owner))
+async def get_job(
+    job_id: str,
+    redis: RedisDep,
+    changes: ChangesDep,
+    owner: OwnerDep,
+    wait: Annotated[
+        float,
+        Query(
+            ge=0,
+            le=MAX_WAIT_S,
+            description="Seconds to hold the request until the job ends or its status, stage, progress or "
+            "queue position changes (0: answer at once). A client that polls with it hears of the end "
+            "as soon as the worker is done, with no polling delay.",
+        ),
+    ] = 0,
+) -> queue.JobView:
+    record = await asyncio.to_thread(_record, redis, job_id, owner)
+    if not wait:
+        return await asyncio.to_thread(queue.view, redis, record)
+    deadline = time.monotonic() + wait
+    async with queue.job_changes(changes, job_id) as changed:  # listening before the first look misses nothing
+        first = view = await asyncio.to_thread(_current, redis, record)
+        while view.status not in TERMINAL and _shown(view) == _shown(first):
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            await changed(left)
+            view = await asyncio.to_thread(_current, redis, record)
+    return view
 
 
 @router.get("/{job_id}/events", summary="Server-Sent Events with status and progress until the job ends")
-async def events(job_id: str, redis: RedisDep, owner: OwnerDep) -> StreamingResponse:
+async def events(job_id: str, redis: RedisDep, changes: ChangesDep, owner: OwnerDep) -> StreamingResponse:
     record = await asyncio.to_thread(_record, redis, job_id, owner)
-
-    def current() -> queue.JobView:
-        return queue.view(redis, records.load_job(redis, job_id) or record)
 
     async def stream():
         last, interval = None, FIRST_EVENT_POLL_S
-        while True:
-            try:
-                view = await asyncio.to_thread(current)
-            except RedisError:  # the status goes on once Redis is back; a comment keeps the stream open
-                yield ": the job queue is unavailable for a moment\n\n"
-                await asyncio.sleep(EVENT_POLL_S)
-                continue
-            payload = view.model_dump_json(include={"id", "status", "progress", "stage", "queue_position", "error"})
-            if payload != last:
-                yield f"event: status\ndata: {payload}\n\n"
-                last = payload
-            if view.status in TERMINAL:
-                return
-            await asyncio.sleep(interval)
-            interval = min(EVENT_POLL_S, interval * EVENT_POLL_GROWTH)
+        async with queue.job_changes(changes, job_id) as changed:
+            while True:
+                try:
+                    view = await asyncio.to_thread(_current, redis, record)
+                except RedisError:  # the status goes on once Redis is back; a comment keeps the stream open
+                    yield ": the job queue is unavailable for a moment\n\n"
+                    await asyncio.sleep(EVENT_POLL_S)
+                    continue
+                payload = view.model_dump_json(include={"id", "status", "progress", "stage", "queue_position", "error"})
+                if payload != last:
+                    yield f"event: status\ndata: {payload}\n\n"
+                    last = payload
+                if view.status in TERMINAL:
+                    return
+                await changed(interval)
+                interval = min(EVENT_POLL_S, interval * EVENT_POLL_GROWTH)
 
     return StreamingResponse(stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache"})
 
