@@ -59,6 +59,8 @@ def _one_job(client: httpx.Client, path: Path, params: dict) -> dict:
             "queued_s": final["started_at"] - final["created_at"],
             "in_worker_s": final["finished_at"] - final["started_at"],
             "engine_in_worker_s": final["report"]["engine_seconds"],
+            # upload, queue, hearing of the end and download: what the service adds to the horse
+            "outside_worker_s": single - (final["finished_at"] - final["started_at"]),
         },
     }
 
@@ -137,7 +139,7 @@ def main() -> None:
     )
     for stem, row in results["end_to_end"].items():
         print(
-            f"upload to download {stem:<16} {row['upload_to_download_s']:6.2f} s = "
+            f"upload to download {stem:<16} {row['upload_to_download_s']:6.3f} s = "
             f"{row['ratio_to_engine']:.2f}x the engine in process ({row['engine_in_process_s']:.2f} s): "
             + ", ".join(f"{k} {v:.3f}" for k, v in row["split"].items())
         )
