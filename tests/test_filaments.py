@@ -88,6 +88,29 @@ def test_a_hand_keeps_its_segments_to_fingers_side_by_side():
     assert (owner == 0).sum() == 5
 
 
+def test_a_head_gives_no_segment_to_eyebrows_farther_off_than_the_bone_up_through_it():
+    """A root head bone with a chain up through it and two eyebrows at its front, each ending in
+    an end site: only the segment up stays. With a parent, the chain that goes on its way does."""
+    joints = [
+        ("Head", -1, (0.0, 0, 0)),
+        ("Head2", 0, (0.0, 0, 1.0)),
+        ("Head3", 1, (0.0, 0, 2.0)),
+        ("Brow.L", 0, (0.6, -0.8, 0.6)),
+        ("Brow.R", 0, (-0.6, -0.8, 0.6)),
+        ("Brow.L_end", 3, (0.6, -0.8, 0.9)),
+        ("Brow.R_end", 4, (-0.6, -0.8, 0.9)),
+        ("Head3_end", 2, (0.0, 0, 3.0)),
+    ]
+    skel = synthetic.skeleton(joints, [True] * 5 + [False] * 3)
+    segments, owner = filaments.bone_segments(skel, skel.deform)
+    assert len(segments[owner == 0]) == 1 and np.allclose(segments[owner == 0][0, 1], skel.heads[1])
+    neck = synthetic.skeleton(
+        [("Neck", -1, (0.0, 0, -1.0)), *[(n, p + 1, h) for n, p, h in joints]], [True] * 6 + [False] * 3
+    )
+    segments, owner = filaments.bone_segments(neck, neck.deform)
+    assert np.allclose(segments[owner == 1][:, 1], neck.heads[[2]])
+
+
 def test_a_bone_in_the_empty_middle_of_a_hollow_base_binds_to_the_base_not_to_the_pad_above_it():
     x, y, z = np.meshgrid(np.arange(40), np.arange(40), np.arange(44), indexing="ij")
     radius = np.hypot(x + 0.5 - 20, y + 0.5 - 20)

@@ -9,7 +9,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from bench import checks
-from bench.models import densify, model_paths
+from bench.models import artist_weights, densify, model_paths
 from tests import synthetic
 from tests.conftest import shared_model
 from worker import formats, pipeline, weights
@@ -267,6 +267,18 @@ def test_a_spike_traps_base_follows_its_root_a_point_bone_at_the_spikes_pivot():
     base = pieces == np.bincount(pieces).argmax()
     names = asset.skeleton.names
     assert (bound[base] == names.index("Root")).all() and (bound[~base] == names.index("Spikes")).all()
+
+
+def test_a_wasps_head_and_thorax_keep_their_bones_when_its_neck_reaches_for_wings_and_abdomen():
+    """The zoo's wasp hangs its wings and abdomen from the neck: the neck's segments to them ran
+    through the head and back through the thorax, and took them from their own bones."""
+    path = next(p for p in model_paths("zoo") if p.stem == "easy_enemies-Wasp")
+    asset = formats.gltf.read(path.read_bytes())
+    bound = np.concatenate(_dense(asset, pipeline.skin(asset, PARAMS))).argmax(axis=1)
+    artist = np.concatenate(artist_weights(asset)).argmax(axis=1)
+    for bone, share in (("Head", 0.85), ("Thorax", 0.9)):
+        mine = artist == asset.skeleton.names.index(bone)
+        assert (bound[mine] == asset.skeleton.names.index(bone)).mean() > share, bone
 
 
 def test_a_skeleton_wholly_off_the_mesh_still_binds_it():

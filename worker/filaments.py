@@ -202,8 +202,65 @@ def bone_segments(
             child.append(end)
     segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3)
     owner = np.asarray(owner, dtype=np.int64)
-    keep = ~shadowed_segments(segments, owner, np.asarray(child, dtype=np.int64))
+    child = np.asarray(child, dtype=np.int64)
+    keep = ~shadowed_segments(segments, owner, child) & ~offset_leaves(heads, parents, skeleton.deform, owner, child)
     return segments[keep], owner[keep]
+
+
+def offset_leaves(
+    heads: np.ndarray, parents: np.ndarray, deform: np.ndarray, owner: np.ndarray, child: np.ndarray
+) -> np.ndarray:
+    """Segments from a joint to a leaf child (one with no deforming child of its own) that lies
+    farther off than the child that continues the joint: the eyebrows on a blob's or a crab's head
+    bone, whose segments ran diagonally through the body (the head's continuation is the bone up
+    through it) and took it from the bones there (the zoo's Enemy and Crab), or the wings and the
+    abdomen hung from a wasp's neck, whose segments ran through its head and back through its
+    thorax.
+
+    The continuing child is the one that goes on most nearly the way the joint's parent came in;
+    for a root, the one with the most deforming descendants. A root where several children tie
+    for that (a tank's hull bone over its track links, a hand of one-bone fingers) keeps every
+    segment: nothing tells which of them is the body's.
+
+    Parameters
+    ----------
+    heads : (J, 3) float64
+    parents : (J,) int64, parents before children
+    deform : (J,) bool
+    owner : (S,) int64, the joint each segment belongs to
+    child : (S,) int64, the child each segment runs to, -1 for a leaf's
+
+    Returns
+    -------
+    (S,) bool
+    """
+    descendants = np.zeros(len(parents))  # deforming ones
+    for joint in range(len(parents) - 1, -1, -1):  # children before parents: each is counted when its parent adds it
+        if parents[joint] >= 0 and deform[joint]:
+            descendants[parents[joint]] += 1 + descendants[joint]
+    leaf = np.ones(len(parents), dtype=bool)
+    leaf[parents[(parents >= 0) & deform]] = False
+    offset = np.zeros(len(owner), dtype=bool)
+    to_child = np.flatnonzero(child >= 0)
+    by_owner = to_child[np.argsort(owner[to_child], kind="stable")]
+    joints, starts, counts = np.unique(owner[by_owner], return_index=True, return_counts=True)
+    for joint, start, count in zip(joints, starts, counts, strict=True):
+        if count < 2:
+            continue
+        mine = by_owner[start : start + count]
+        kids = child[mine]
+        reach = np.linalg.norm(heads[kids] - heads[joint], axis=1)
+        incoming = heads[joint] - heads[parents[joint]] if parents[joint] >= 0 else np.zeros(3)
+        if np.linalg.norm(incoming) > 0:
+            cos = (heads[kids] - heads[joint]) @ incoming / np.maximum(reach * np.linalg.norm(incoming), 1e-12)
+            main = int(np.argmax(cos))
+        else:
+            below = descendants[kids]
+            if np.count_nonzero(below == below.max()) > 1:
+                continue
+            main = int(np.argmax(below))
+        offset[mine] = leaf[kids] & (reach > reach[main])
+    return offset
 
 
 def shadowed_segments(segments: np.ndarray, owner: np.ndarray, child: np.ndarray) -> np.ndarray:
