@@ -5,6 +5,7 @@ the worker reports (stage, progress, report, error) lives in the RQ job's meta
 (`worker.jobs.JobOutcome`). RQ jobs carry a `JobPayload`: ids and file names, never mesh bytes.
 """
 
+import asyncio
 import contextlib
 import os
 import socket
@@ -20,6 +21,7 @@ from redis import Redis
 from redis import asyncio as aioredis
 from redis.backoff import ExponentialBackoff
 from redis.client import Pipeline
+from redis.exceptions import RedisError
 from redis.retry import Retry as RedisRetry
 from rq import Queue, Retry, Worker
 from rq.command import send_stop_job_command
@@ -102,17 +104,33 @@ def connect_async(settings: Settings) -> aioredis.Redis:
 async def job_changes(redis: aioredis.Redis, job_id: str) -> AsyncIterator[Callable[[float], Awaitable[None]]]:
     """Listen for the job's change notices (`worker.jobs.announce_change`). Within the block,
     ``await changed(timeout)`` returns at the next notice or after `timeout` seconds, at most
-    CHANGE_RECHECK_S; the caller then reads the job again, as a notice carries nothing."""
+    CHANGE_RECHECK_S; the caller then reads the job again, as a notice carries nothing. It is
+    listening when the block starts, so no notice after the caller's first look is missed.
+
+    While Redis is away, `changed` waits out its timeout and subscribes again on its next call:
+    a listener never fails its request or its event stream; the caller's own reads say what
+    Redis says."""
     pubsub = redis.pubsub(ignore_subscribe_messages=True)
+    subscribed = False
+
+    async def changed(timeout: float) -> None:
+        nonlocal subscribed
+        timeout = max(0.0, min(timeout, CHANGE_RECHECK_S))
+        try:
+            if not subscribed:
+                await pubsub.subscribe(keyspace.job_changes(job_id))
+                subscribed = True
+            await pubsub.get_message(timeout=timeout)
+        except RedisError:
+            subscribed = False
+            await asyncio.sleep(timeout)
+
     try:
-        await pubsub.subscribe(keyspace.job_changes(job_id))
-
-        async def changed(timeout: float) -> None:
-            await pubsub.get_message(timeout=max(0.0, min(timeout, CHANGE_RECHECK_S)))
-
+        await changed(0.0)
         yield changed
     finally:
-        await pubsub.aclose()
+        with contextlib.suppress(RedisError):
+            await pubsub.aclose()
 
 
 def new_id() -> str:

@@ -198,13 +198,21 @@ def test_without_redis_routes_answer_503_json_with_retry_after(tmp_path):
 
 
 def test_redis_killed_is_restarted_and_every_job_finishes(healthy):
+    """...and an event stream open through the restart goes on to the job's end."""
     job_ids = [submit(healthy.base, "CesiumMan", resolution) for resolution in (96, 64, 48)]
+    events: list[str] = []
+    following = threading.Event()
+    follower = threading.Thread(target=follow_events, args=(healthy.base, job_ids[-1], events, following))
+    follower.start()
+    assert following.wait(SETTLE_S)
     (redis_pid,) = pids(healthy.data_dir, "redis-server")
     os.kill(redis_pid, signal.SIGKILL)
     wait_until(lambda: pids(healthy.data_dir, "redis-server") not in ([], [redis_pid]), "a new redis-server")
     assert len(pids(healthy.data_dir, "redis-server")) == 1
     wait_finished(healthy.base, job_ids)  # their records survived in the append-only file
     assert status(healthy.base, submit(healthy.base)) is not None
+    follower.join(timeout=SETTLE_S)
+    assert json.loads(events[-1])["status"] in ("succeeded", "failed")
 
 
 def test_redis_stalled_answers_503_and_the_event_loop_runs_on(healthy):
