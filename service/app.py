@@ -58,7 +58,7 @@ def create_app(settings: Settings, redis: Redis | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        app.state.changes = queue.connect_async(settings)  # here: its connections belong to this event loop
+        app.state.changes = queue.JobChanges(queue.connect_async(settings))  # here: it belongs to this event loop
         task = asyncio.create_task(_janitor(app))
         yield
         task.cancel()

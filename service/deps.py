@@ -5,10 +5,10 @@ from typing import Annotated
 
 from fastapi import Depends, Header, Request
 from redis import Redis
-from redis import asyncio as aioredis
 
 from service import keys
 from service.errors import Unauthorized
+from service.queue import JobChanges
 from service.settings import Settings
 from worker.storage import BlobStore
 
@@ -26,15 +26,15 @@ async def _store(request: Request) -> BlobStore:
     return request.app.state.store
 
 
-async def _changes(request: Request) -> aioredis.Redis:
+async def _changes(request: Request) -> JobChanges:
     return request.app.state.changes
 
 
 SettingsDep = Annotated[Settings, Depends(_settings)]
 RedisDep = Annotated[Redis, Depends(_redis)]
 StoreDep = Annotated[BlobStore, Depends(_store)]
-ChangesDep = Annotated[aioredis.Redis, Depends(_changes)]
-"""The asyncio client that requests waiting on a job listen with (`queue.job_changes`)."""
+ChangesDep = Annotated[JobChanges, Depends(_changes)]
+"""Where requests that wait on a job hear of its changes."""
 
 
 async def _owner(

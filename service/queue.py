@@ -51,6 +51,9 @@ WORKER_REDIS_RETRIES = 10
 CHANGE_RECHECK_S = 1.0
 """A client waiting on a job looks at it at least this often: a notice can be lost (a worker
 killed outright announces nothing) and a queued job's place moves with other jobs' starts."""
+MAX_LISTENERS = 512
+"""Requests that listen for job changes at once (held status requests and event streams), each
+on a Redis connection of its own; Redis takes 10,000 clients by default."""
 
 
 class JobView(BaseModel):
@@ -100,37 +103,58 @@ def connect_async(settings: Settings) -> aioredis.Redis:
     )
 
 
-@contextlib.asynccontextmanager
-async def job_changes(redis: aioredis.Redis, job_id: str) -> AsyncIterator[Callable[[float], Awaitable[None]]]:
-    """Listen for the job's change notices (`worker.jobs.announce_change`). Within the block,
-    ``await changed(timeout)`` returns at the next notice or after `timeout` seconds, at most
-    CHANGE_RECHECK_S; the caller then reads the job again, as a notice carries nothing. It is
-    listening when the block starts, so no notice after the caller's first look is missed.
+class JobChanges:
+    """Where requests hear of a job's changes (`worker.jobs.announce_change`): an asyncio Redis
+    client, and a cap of MAX_LISTENERS on how many listen at once. Each listener holds a Redis
+    connection; past the cap a request waits out its rechecks instead (every CHANGE_RECHECK_S),
+    so held requests and event streams cannot use up Redis's connections."""
 
-    While Redis is away, `changed` waits out its timeout and subscribes again on its next call:
-    a listener never fails its request or its event stream; the caller's own reads say what
-    Redis says."""
-    pubsub = redis.pubsub(ignore_subscribe_messages=True)
-    subscribed = False
+    def __init__(self, redis: aioredis.Redis, max_listeners: int | None = None) -> None:
+        self.redis = redis
+        self.listeners = asyncio.Semaphore(MAX_LISTENERS if max_listeners is None else max_listeners)
 
-    async def changed(timeout: float) -> None:
-        nonlocal subscribed
-        timeout = max(0.0, min(timeout, CHANGE_RECHECK_S))
-        try:
-            if not subscribed:
-                await pubsub.subscribe(keyspace.job_changes(job_id))
-                subscribed = True
-            await pubsub.get_message(timeout=timeout)
-        except RedisError:
+    @contextlib.asynccontextmanager
+    async def listen(self, job_id: str) -> AsyncIterator[Callable[[float], Awaitable[None]]]:
+        """Within the block, ``await changed(timeout)`` returns at the job's next notice or after
+        `timeout` seconds, at most CHANGE_RECHECK_S; the caller then reads the job again, as a
+        notice carries nothing. It is listening when the block starts, so no notice after the
+        caller's first look is missed.
+
+        While Redis is away, `changed` waits out its timeout and subscribes again on its next
+        call: a listener never fails its request or its event stream; the caller's own reads say
+        what Redis says."""
+        if self.listeners.locked():
+
+            async def recheck(timeout: float) -> None:
+                await asyncio.sleep(max(0.0, min(timeout, CHANGE_RECHECK_S)))
+
+            yield recheck
+            return
+        async with self.listeners:
+            pubsub = self.redis.pubsub(ignore_subscribe_messages=True)
             subscribed = False
-            await asyncio.sleep(timeout)
 
-    try:
-        await changed(0.0)
-        yield changed
-    finally:
-        with contextlib.suppress(RedisError):
-            await pubsub.aclose()
+            async def changed(timeout: float) -> None:
+                nonlocal subscribed
+                timeout = max(0.0, min(timeout, CHANGE_RECHECK_S))
+                try:
+                    if not subscribed:
+                        await pubsub.subscribe(keyspace.job_changes(job_id))
+                        subscribed = True
+                    await pubsub.get_message(timeout=timeout)
+                except RedisError:
+                    subscribed = False
+                    await asyncio.sleep(timeout)
+
+            try:
+                await changed(0.0)
+                yield changed
+            finally:
+                with contextlib.suppress(RedisError):
+                    await pubsub.aclose()
+
+    async def aclose(self) -> None:
+        await self.redis.aclose()
 
 
 def new_id() -> str:

@@ -19,7 +19,7 @@ import pytest
 from fastapi.testclient import TestClient
 from redis import Redis
 
-from service import embedded, keys
+from service import embedded, keys, queue
 from service.app import create_app
 from service.records import TERMINAL
 from service.settings import Settings
@@ -128,7 +128,7 @@ def test_a_status_request_with_wait_answers_at_each_change_and_at_the_end(client
     assert answers[-1]["status"] == "succeeded" and all(a != b for a, b in itertools.pairwise(shown)), shown
 
 
-def test_a_waiting_status_request_is_held_and_hears_of_a_cancel(client, shared_models):
+def test_a_waiting_status_request_is_held_and_hears_of_a_cancel(client, settings, shared_models):
     """No worker: the request is held for its wait, then says queued; a cancel ends a wait at once."""
     mesh = shared_model(shared_models, "SimpleSkin").read_bytes()
     job_id = client.post("/v1/jobs", files={"mesh": ("s.glb", mesh)}).json()["id"]
@@ -136,11 +136,28 @@ def test_a_waiting_status_request_is_held_and_hears_of_a_cancel(client, shared_m
     assert client.get(f"/v1/jobs/{job_id}?wait=1").json()["status"] == "queued"
     assert time.monotonic() - started >= 0.9
     assert client.get(f"/v1/jobs/{job_id}?wait=31").status_code == 422
+    assert _held_until_canceled(client, job_id, Redis.from_url(settings.redis_url)) == 1  # one listener
+
+
+def _held_until_canceled(client: TestClient, job_id: str, redis: Redis) -> int:
+    """Cancel the job while a request waits on it; how many listened on its channel meanwhile."""
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         waiting = pool.submit(lambda: client.get(f"/v1/jobs/{job_id}?wait=25").json())
         time.sleep(0.5)
+        ((_, listening),) = redis.pubsub_numsub(keyspace.job_changes(job_id))
         assert client.delete(f"/v1/jobs/{job_id}").status_code == 200
         assert waiting.result(timeout=10)["status"] == "canceled"
+    return listening
+
+
+def test_past_the_listener_cap_a_held_request_rechecks_instead(settings, shared_models, monkeypatch):
+    """Each listener holds a Redis connection: past MAX_LISTENERS a held request subscribes to
+    nothing, and still hears of the cancel at its next look."""
+    monkeypatch.setattr(queue, "MAX_LISTENERS", 0)
+    with TestClient(create_app(settings)) as client:
+        mesh = shared_model(shared_models, "SimpleSkin").read_bytes()
+        job_id = client.post("/v1/jobs", files={"mesh": ("s.glb", mesh)}).json()["id"]
+        assert _held_until_canceled(client, job_id, Redis.from_url(settings.redis_url)) == 0
 
 
 def test_mesh_with_skeleton_file_and_a_job_that_fails_with_a_reason(client, worker):

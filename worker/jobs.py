@@ -172,7 +172,7 @@ def _skin(payload: JobPayload, progress: Any) -> JobOutcome:
 
 
 def announce_change(redis: Redis, job_id: str) -> None:
-    """Tell whoever waits on the job (`service.queue.job_changes`) that its stage, progress or
+    """Tell whoever waits on the job (`service.queue.JobChanges`) that its stage, progress or
     status changed. A lost notice costs a waiter a second at most (it looks again that often), so
     a Redis error here never fails the job that changed."""
     with contextlib.suppress(RedisError):

@@ -207,7 +207,7 @@ async def get_job(
     if not wait:
         return await asyncio.to_thread(queue.view, redis, record)
     deadline = time.monotonic() + wait
-    async with queue.job_changes(changes, job_id) as changed:  # listening before the first look misses nothing
+    async with changes.listen(job_id) as changed:  # listening before the first look misses nothing
         first = view = await asyncio.to_thread(_current, redis, record)
         while view.status not in TERMINAL and _shown(view) == _shown(first):
             left = deadline - time.monotonic()
@@ -224,7 +224,7 @@ async def events(job_id: str, redis: RedisDep, changes: ChangesDep, owner: Owner
 
     async def stream():
         last, interval = None, FIRST_EVENT_POLL_S
-        async with queue.job_changes(changes, job_id) as changed:
+        async with changes.listen(job_id) as changed:
             while True:
                 try:
                     view = await asyncio.to_thread(_current, redis, record)
