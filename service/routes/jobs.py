@@ -183,6 +183,7 @@ def _current(redis: Redis, record: JobRecord) -> queue.JobView:
 
 
 def _shown(view: queue.JobView) -> tuple:
+    """What a held status request waits to see change."""
     return view.status, view.stage, view.progress, view.queue_position
 
 
@@ -203,9 +204,9 @@ async def get_job(
         ),
     ] = 0,
 ) -> queue.JobView:
+    if not wait:  # one hop to the thread pool, as the plain route took before `wait`
+        return await asyncio.to_thread(lambda: queue.view(redis, _record(redis, job_id, owner)))
     record = await asyncio.to_thread(_record, redis, job_id, owner)
-    if not wait:
-        return await asyncio.to_thread(queue.view, redis, record)
     deadline = time.monotonic() + wait
     async with changes.listen(job_id) as changed:  # listening before the first look misses nothing
         first = view = await asyncio.to_thread(_current, redis, record)
