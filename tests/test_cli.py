@@ -26,7 +26,8 @@ def test_skin_writes_output_and_report(tmp_path, shared_models, validator):
 
 def test_skin_of_a_glb_imports_nothing_it_does_not_use(tmp_path, shared_models):
     """A `heatskin skin` process pays for every import (0.5 s of CPU is most of a small file's run):
-    no server, queue, HTTP client, FBX reader or plain-mesh loader for a GLB."""
+    no server, queue, HTTP client, FBX reader or plain-mesh loader for a GLB, and no scipy.spatial
+    (0.05-0.09 s) for a rig with no ground or control leaves."""
     model = shared_model(shared_models, "RiggedSimple")
     script = (
         "import sys; from service.cli import main; "
@@ -37,6 +38,7 @@ def test_skin_of_a_glb_imports_nothing_it_does_not_use(tmp_path, shared_models):
     assert run.returncode == 0, run.stderr
     loaded = {name.split(".")[0] for name in run.stdout.split()}
     assert not loaded & {"httpx", "redis", "rq", "fastapi", "uvicorn", "starlette", "trimesh", "ufbx", "boto3"}
+    assert "scipy.spatial" not in run.stdout.split()
 
 
 def test_quiet_mesh_and_skeleton_to_json(tmp_path):

@@ -9,7 +9,7 @@ import trimesh
 from bench.models import model_paths
 from tests import synthetic
 from tests.conftest import shared_model, validate_gltf
-from worker import formats
+from worker import formats, geometry
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import gltf, smd
 from worker.local import pack_weights, skin_files, unpack_weights, write_later
@@ -101,6 +101,15 @@ def test_smd_round_trip_caps_links_at_three(shared_models):
         links = int(corner[9])
         assert 1 <= links <= 3
         assert abs(sum(float(w) for w in corner[11::2]) - 1) < 1e-4
+
+
+def test_gltf_node_rotations_match_scipys_of_any_quaternion():
+    from scipy.spatial.transform import Rotation
+
+    quaternions = np.random.default_rng(5).normal(size=(200, 4)) * np.array([[1], [1e-3], [1e3], [1]] * 50)
+    quaternions[:4] = [[0, 0, 0, 1], [1, 0, 0, 0], [0, 0, 0, -2], [0, 1e-3, 0, 0]]
+    expected = Rotation.from_quat(quaternions).as_matrix()
+    assert np.allclose(geometry.quaternion_matrices(quaternions), expected, atol=1e-12)
 
 
 def test_smd_angles_are_the_rotation_of_any_bind_matrix():

@@ -1,11 +1,15 @@
 """Skeleton -> bone segments -> per-bone seed voxels inside the solid."""
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from worker.asset import Skeleton
 from worker.geometry import distance_to_segments, expand_runs
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 LEAF_LENGTH_RATIO = 1.0
 """A true leaf's segment, as a fraction of its parent's segment length."""
@@ -391,6 +395,8 @@ def needed_controls(
     """
     needed = np.zeros(len(candidates), dtype=bool)
     if (candidates & leaves).any():
+        from scipy.spatial import cKDTree  # here: few rigs need it, and its import cost every run 0.05-0.09 s
+
         surface = cKDTree(np.argwhere(_surface(solid)))  # once for every leaf
         for joint in np.flatnonzero(candidates & leaves):
             needed[joint] = _runs_along_the_body(clip_to_grid(segments[owner == joint], solid.shape), solid, surface)
@@ -426,7 +432,7 @@ def _surface(solid: np.ndarray) -> np.ndarray:
     return solid & ~enclosed
 
 
-def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray, surface: cKDTree) -> bool:
+def _runs_along_the_body(segments: np.ndarray, solid: np.ndarray, surface: "cKDTree") -> bool:
     """Whether (K, 2, 3) segments (voxel units, inside the grid) lie partly inside the solid
     (ALONG_INSIDE_SHARE of their length or more) and on average within ALONG_GAP_SHARE of the grid's
     size from it; `surface` is a tree of the solid's surface voxels (`_surface`).

@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import buffers, gltf_compressed, gltf_schema
 from worker.formats.ceilings import check_invertible
+from worker.geometry import quaternion_matrices
 from worker.limits import Limits
 
 GLB_MAGIC = b"glTF"
@@ -371,17 +371,17 @@ def _apply_sparse(document: Document, index: int, dense: np.ndarray) -> np.ndarr
 
 
 def _local_matrices(nodes: list[dict[str, Any]]) -> np.ndarray:
-    """(N, 4, 4) node-to-parent matrices of `nodes`, their rotations converted in one call (scipy
-    takes 15 microseconds a call: 1.5 s for a scene of 100,000 nodes one at a time)."""
+    """(N, 4, 4) node-to-parent matrices of `nodes`, their rotations converted in one call (one at
+    a time, scipy took 15 microseconds a call: 1.5 s for a scene of 100,000 nodes)."""
     matrices = np.zeros((len(nodes), 4, 4))
     if not nodes:
         return matrices
     quaternions = np.array([n.get("rotation", [0, 0, 0, 1]) for n in nodes], dtype=np.float64)  # x, y, z, w
-    # Scaled to their largest component (never 0, gltf_schema) so that scipy's normalization
-    # neither overflows nor underflows on a hostile 1e308 or 1e-320.
+    # Scaled to their largest component (never 0, gltf_schema) so that the normalization neither
+    # overflows nor underflows on a hostile 1e308 or 1e-320.
     quaternions /= np.abs(quaternions).max(axis=1, keepdims=True)
     scales = np.array([n.get("scale", [1, 1, 1]) for n in nodes], dtype=np.float64)
-    matrices[:, :3, :3] = Rotation.from_quat(quaternions).as_matrix() * scales[:, None, :]
+    matrices[:, :3, :3] = quaternion_matrices(quaternions) * scales[:, None, :]
     matrices[:, :3, 3] = [n.get("translation", [0, 0, 0]) for n in nodes]
     matrices[:, 3, 3] = 1
     for i, node in enumerate(nodes):

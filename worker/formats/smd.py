@@ -9,7 +9,6 @@ from array import array
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, LimitExceeded, UnsupportedFormat
@@ -33,6 +32,8 @@ class Corner:
 
 def euler_to_matrix(angles: np.ndarray) -> np.ndarray:
     """SMD rotation (x, y, z radians, applied X then Y then Z about the fixed axes) -> (3, 3)."""
+    from scipy.spatial.transform import Rotation  # here: its import costs every other format's run 0.05-0.09 s
+
     return Rotation.from_euler(SMD_EULER_AXES, angles).as_matrix()
 
 
@@ -43,6 +44,8 @@ def matrix_to_euler(rotation: np.ndarray) -> np.ndarray:
     one that of its mirror image through the origin, and a flat one (a zero scale) none. At gimbal
     lock z is 0, as Source's own tools write it.
     """
+    from scipy.spatial.transform import Rotation  # as in euler_to_matrix
+
     determinant = np.linalg.det(rotation)
     if not (np.isfinite(determinant) and determinant != 0):
         return np.zeros(3)
