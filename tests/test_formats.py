@@ -9,7 +9,7 @@ import trimesh
 from bench.models import model_paths
 from tests import synthetic
 from tests.conftest import shared_model, validate_gltf
-from worker import formats, geometry
+from worker import formats
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import gltf, smd
 from worker.local import pack_weights, skin_files, unpack_weights, write_later
@@ -109,7 +109,7 @@ def test_gltf_node_rotations_match_scipys_of_any_quaternion():
     quaternions = np.random.default_rng(5).normal(size=(200, 4)) * np.array([[1], [1e-3], [1e3], [1]] * 50)
     quaternions[:4] = [[0, 0, 0, 1], [1, 0, 0, 0], [0, 0, 0, -2], [0, 1e-3, 0, 0]]
     expected = Rotation.from_quat(quaternions).as_matrix()
-    assert np.allclose(geometry.quaternion_matrices(quaternions), expected, atol=1e-12)
+    assert np.allclose(gltf.quaternion_matrices(quaternions), expected, atol=1e-12)
 
 
 def test_smd_angles_are_the_rotation_of_any_bind_matrix():

@@ -1,5 +1,5 @@
-"""Small geometry helpers that more than one stage needs: distances to bone segments, rotations of
-unit quaternions, and runs of items expanded into one flat index."""
+"""Small geometry helpers that more than one stage needs: distances to bone segments, and runs of
+items expanded into one flat index."""
 
 import numpy as np
 
@@ -21,27 +21,6 @@ def distance_to_segments(points: np.ndarray, a: np.ndarray, b: np.ndarray) -> np
     length2 = (ab * ab).sum(axis=-1)
     t = np.clip(((points - a) * ab).sum(axis=-1) / np.where(length2 > 0, length2, 1), 0, 1)
     return np.linalg.norm(points - (a + t[..., None] * ab), axis=-1)
-
-
-def quaternion_matrices(quaternions: np.ndarray) -> np.ndarray:
-    """Rotation matrices of quaternions, normalized first (as scipy's `Rotation.from_quat`, whose
-    module took 0.05-0.09 s of every `heatskin skin` run to import for this alone).
-
-    Parameters
-    ----------
-    quaternions : (N, 4) float64, x, y, z, w, none of them 0 and none near overflow
-
-    Returns
-    -------
-    (N, 3, 3) float64
-    """
-    x, y, z, w = (quaternions / np.linalg.norm(quaternions, axis=1, keepdims=True)).T
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def expand_runs(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

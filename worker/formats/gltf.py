@@ -20,7 +20,6 @@ from worker.asset import Asset, MeshPart, PartWeights, Skeleton
 from worker.errors import InvalidAsset, UnsupportedFormat
 from worker.formats import buffers, gltf_compressed, gltf_schema
 from worker.formats.ceilings import check_invertible
-from worker.geometry import quaternion_matrices
 from worker.limits import Limits
 
 GLB_MAGIC = b"glTF"
@@ -368,6 +367,27 @@ def _apply_sparse(document: Document, index: int, dense: np.ndarray) -> np.ndarr
 
 
 # --- scene graph ------------------------------------------------------------------------
+
+
+def quaternion_matrices(quaternions: np.ndarray) -> np.ndarray:
+    """Rotation matrices of quaternions, normalized first (as scipy's `Rotation.from_quat`, whose
+    module took 0.05-0.09 s of every `heatskin skin` run to import for this alone).
+
+    Parameters
+    ----------
+    quaternions : (N, 4) float64, x, y, z, w, none of them 0 and none near overflow
+
+    Returns
+    -------
+    (N, 3, 3) float64
+    """
+    x, y, z, w = (quaternions / np.linalg.norm(quaternions, axis=1, keepdims=True)).T
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ]
+    return np.stack([np.stack(row, axis=-1) for row in rows], axis=-2)
 
 
 def _local_matrices(nodes: list[dict[str, Any]]) -> np.ndarray:
