@@ -67,7 +67,7 @@ def strongest_is_nearest_through_solid(volume: Volume, vertices: np.ndarray, wei
     (of the vertices on pieces that some filament reaches)."""
     index, adjacency = diffuse.voxel_graph(volume.solid)
     rows = index[volume.seeds >= 0]
-    owner = diffuse.nearest_bone(adjacency, rows, volume.seeds[volume.seeds >= 0].astype(np.int64))
+    owner, _ = diffuse.nearest_bone(adjacency, rows, volume.seeds[volume.seeds >= 0].astype(np.int64))
     cells = _vertex_voxels(volume, vertices)
     nearest = owner[index[cells[:, 0], cells[:, 1], cells[:, 2]]]
     reached = nearest >= 0

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.sparse import csgraph
 
 from worker import diffuse
 
@@ -94,25 +95,29 @@ def test_coarsening_is_galerkin_over_2x2x2_blocks_of_one_field(far: int):
 
 
 def _slow_block_system(solid, seeds, n_bones):
-    """The heat system as the first version built it: scipy slicing of one Laplacian per bone."""
+    """The heat system by scipy slicing of the solid's adjacency, one bone at a time, with each
+    face out of a field's free voxels weighted 1 / (CUT_FALL * steps + 1), the steps by a
+    shortest-path search of its own."""
     index, adjacency = diffuse.voxel_graph(solid)
     bone_of = np.full(adjacency.shape[0], -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
-    owner = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    owner, _ = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    steps = csgraph.shortest_path(adjacency, indices=seed_rows, unweighted=True).min(axis=0)
     near = diffuse.neighbourhoods(diffuse.neighbour_table(index), owner, n_bones)
     coo = adjacency.tocoo()
     touching = np.eye(n_bones, dtype=bool)
     a, b = owner[coo.row], owner[coo.col]
     touching[a[(a >= 0) & (b >= 0)], b[(a >= 0) & (b >= 0)]] = True
     assert np.array_equal(near, touching)
-    laplacian = (sp.diags(np.diff(adjacency.indptr).astype(float)) - adjacency).tocsr()
     blocks, rhs, voxels, bones = [], [], [], []
     for bone in np.unique(bone_of[seed_rows]):
-        free = np.flatnonzero(np.isin(owner, np.flatnonzero(near[bone])) & (bone_of < 0))
-        rows = laplacian[free]
-        blocks.append(rows[:, free])
-        rhs.append(-(rows @ (bone_of == bone).astype(float)))
+        in_field = np.isin(owner, np.flatnonzero(near[bone])) & (bone_of < 0)
+        free = np.flatnonzero(in_field)
+        rows = adjacency[free]
+        degree = rows @ np.where(in_field, 1, 1 / (1 + diffuse.CUT_FALL * steps))
+        blocks.append(sp.diags(degree) - rows[:, free])
+        rhs.append(rows @ (bone_of == bone).astype(float))
         voxels.append(free)
         bones.append(np.full(len(free), bone))
     return sp.block_diag(blocks, format="csr"), np.concatenate(rhs), np.concatenate(voxels), np.concatenate(bones)
@@ -120,24 +125,27 @@ def _slow_block_system(solid, seeds, n_bones):
 
 def test_block_system_matches_a_slow_reference():
     rng = np.random.default_rng(7)
-    solid = rng.random((20, 14, 12)) < 0.85
-    seeds = np.where(solid & (rng.random(solid.shape) < 0.01), rng.integers(0, 6, solid.shape), -1)
+    solid = rng.random((40, 12, 10)) < 0.85
+    # Ten bones in a row along x, so that each cell touches only the next ones and fields are cut.
+    bone_along_x = np.broadcast_to(np.arange(40)[:, None, None] // 4, solid.shape)
+    seeds = np.where(solid & (rng.random(solid.shape) < 0.01), bone_along_x, -1)
     index = np.full(solid.shape, -1, dtype=np.int32)
     index[solid] = np.arange(solid.sum())
     table = diffuse.neighbour_table(index)
     bone_of = np.full(len(table), -1, dtype=np.int64)
     bone_of[index[seeds >= 0]] = seeds[seeds >= 0]
     _, adjacency = diffuse.voxel_graph(solid)
-    owner = diffuse.nearest_bone(adjacency, index[seeds >= 0], seeds[seeds >= 0])
-    near = diffuse.neighbourhoods(table, owner, 6)
-    operator, rhs, voxel = diffuse.block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, near)
-    matrix, expected_rhs, expected_voxel, expected_bone = _slow_block_system(solid, seeds, 6)
+    owner, steps = diffuse.nearest_bone(adjacency, index[seeds >= 0], seeds[seeds >= 0])
+    near = diffuse.neighbourhoods(table, owner, 10)
+    operator, rhs, voxel = diffuse.block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, steps, near)
+    matrix, expected_rhs, expected_voxel, expected_bone = _slow_block_system(solid, seeds, 10)
     assert len(np.unique(expected_bone)) > 3, "several fields"
     order = np.lexsort((voxel, operator.cells[:, 0]))  # the reference runs bone by bone
     assert np.array_equal(voxel[order], expected_voxel) and np.array_equal(operator.cells[order, 0], expected_bone)
     assert np.array_equal(operator.cells[:, 1:], np.argwhere(solid)[voxel])
-    assert abs(operator.to_csr()[order][:, order] - matrix).max() == 0
+    assert abs(operator.to_csr()[order][:, order] - matrix).max() < 1e-6  # single precision
     assert np.array_equal(rhs[order], expected_rhs)
+    assert np.any((matrix.diagonal() % 1) > 0), "some faces cross the cut"
 
 
 def test_fields_of_one_voxel_each_are_solved_directly():
@@ -152,3 +160,38 @@ def test_fields_of_one_voxel_each_are_solved_directly():
     )
     rhs = rng.random(n)
     assert np.allclose(diffuse.solve(operator, rhs, 1e-3), rhs / operator.diagonal)
+
+
+def test_a_field_cut_at_its_neighbourhood_stays_near_the_exact_field():
+    """Eight bones in a row along a bar: each field is solved on its own cell and the two beside
+    it. Letting it fall linearly to 0 beyond the cut must beat holding it at 0 there."""
+    n_bones = 8
+    solid = np.zeros((50, 12, 12), dtype=bool)
+    solid[1:-1, 1:-1, 1:-1] = True
+    seeds = np.full(solid.shape, -1)
+    for bone in range(n_bones):
+        seeds[6 * bone + 3 : 6 * bone + 6, 6, 6] = bone
+    index, adjacency = diffuse.voxel_graph(solid)
+    table = diffuse.neighbour_table(index)
+    bone_of = np.full(len(table), -1, dtype=np.int64)
+    seed_rows = index[seeds >= 0]
+    bone_of[seed_rows] = seeds[seeds >= 0]
+    owner, steps = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    near = diffuse.neighbourhoods(table, owner, n_bones)
+    assert near.sum(axis=1).max() == 3, "each field is cut beyond the cells beside its own"
+
+    laplacian = (sp.diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency).tocsr()
+    free = np.flatnonzero(bone_of < 0)
+    exact = (bone_of[:, None] == np.arange(n_bones)).astype(float)
+    factor = spla.splu(laplacian[free][:, free].tocsc())
+    exact[free] = factor.solve(-(laplacian[free] @ exact))
+
+    def error(steps_across: np.ndarray) -> float:
+        operator, rhs, voxel = diffuse.block_system(
+            table, np.argwhere(solid).astype(np.int32), bone_of, owner, steps_across, near
+        )
+        return float(np.abs(diffuse.solve(operator, rhs, 1e-8) - exact[voxel, operator.cells[:, 0]]).mean())
+
+    # Steps of 0 everywhere make every face out of the field absorb, as the cut once did.
+    leaky, absorbing = error(steps), error(np.zeros_like(steps))
+    assert leaky < absorbing / 2, (leaky, absorbing)

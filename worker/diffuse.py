@@ -5,10 +5,12 @@ filament and 0 on every other bone's, so the fields of a body sum to 1 and a sho
 is not swamped by a long spine: the value at a point is the chance that a random walk from it
 reaches that bone first.
 
-A bone's heat is negligible beyond the bones around it, so each field is solved only on its
-neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it. All
-neighbourhoods go into one block-diagonal system, solved once by conjugate gradients
-preconditioned with a multigrid over the grid's own 2x2x2 blocks.
+A bone's heat is small beyond the bones around it, so each field is solved only on its
+neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it. Beyond
+that cut the field is taken to fall linearly to 0 on the way to the filament that owns the
+voxel across it, rather than to be 0 there at once. All neighbourhoods go into one block-diagonal system,
+solved once by conjugate gradients preconditioned with a multigrid over the grid's own 2x2x2
+blocks.
 """
 
 import math
@@ -25,6 +27,11 @@ COARSEST_UNKNOWNS = 500
 """The hierarchy stops coarsening at this many unknowns, solved by sparse LU."""
 MAX_CG_ITERATIONS = 200
 """Cap on preconditioned CG iterations (multigrid usually needs under 20)."""
+CUT_FALL = 0.5
+"""Beyond a field's neighbourhood the field falls linearly to 0 over this share of the way to the
+filament that owns the voxel across the cut. `bench.quality` at 128 (zoo / shared random-pose
+ratio to nearest bone): held at 0 at the cut, 0.496 / 0.588; 1, 0.483 / 0.594; 0.5, 0.484 / 0.586.
+A harmonic field falls faster than linearly away from its bone."""
 SOLVE_DTYPE = np.float32
 """The solve is memory-bound and its tolerance far above float32 precision: single precision
 took 25% less time at 256^3 with the same residual."""
@@ -91,7 +98,9 @@ def _csr_from_table(neighbours: np.ndarray, values: np.ndarray, n_columns: int, 
     return sp.csr_matrix((values[inside], columns, indptr), shape=(len(neighbours), n_columns))
 
 
-def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.ndarray) -> np.ndarray:
+def nearest_bone(
+    adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Geodesic Voronoi partition of the voxels by the bone whose filament is nearest.
 
     Parameters
@@ -102,9 +111,10 @@ def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.
 
     Returns
     -------
-    (N,) int64: owning bone, -1 for voxels no filament reaches (islands).
+    owner : (N,) int64, owning bone, -1 for voxels no filament reaches (islands)
+    steps : (N,) float64, face steps to the nearest filament (0 on one, inf on islands)
     """
-    _, _, sources = csgraph.dijkstra(
+    steps, _, sources = csgraph.dijkstra(
         adjacency, indices=seed_rows, min_only=True, unweighted=True, return_predecessors=True
     )
     owner = np.full(adjacency.shape[0], -1, dtype=np.int64)
@@ -112,7 +122,7 @@ def nearest_bone(adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.
     lookup = np.full(adjacency.shape[0], -1, dtype=np.int64)
     lookup[seed_rows] = seed_bone
     owner[reached] = lookup[sources[reached]]
-    return owner
+    return owner, steps
 
 
 def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.ndarray:
@@ -236,21 +246,30 @@ class GridOperator:
 
 
 def block_system(
-    table: np.ndarray, coordinates: np.ndarray, bone_of: np.ndarray, owner: np.ndarray, near: np.ndarray
+    table: np.ndarray,
+    coordinates: np.ndarray,
+    bone_of: np.ndarray,
+    owner: np.ndarray,
+    steps: np.ndarray,
+    near: np.ndarray,
 ) -> tuple[GridOperator, np.ndarray, np.ndarray]:
     """One bone's field per block: the graph Laplacian on the bone's free neighbourhood.
 
-    Solid neighbours outside a field's neighbourhood, and other bones' filaments, count in a
-    voxel's degree and hold the field at 0; the bone's own filament holds it at 1 (the right-hand
-    side). Unknowns run red voxels (even x + y + z) first, as the multigrid's sweeps want them,
-    then bone by bone, then in voxel order.
+    Other bones' filaments hold the field at 0 and the bone's own at 1 (the right-hand side). A
+    solid neighbour outside the neighbourhood, `steps` s from its own filament, is taken to hold
+    d / (d + 1) of the voxel's value, d = CUT_FALL * s, as if the field fell linearly to 0 on
+    the way there: its face adds 1 / (d + 1) to the voxel's degree, where a filament (s = 0)
+    adds 1. Held at 0 instead, as the neighbourhood's edge once was, the fields lost most of
+    their heat at the cut (under half of it reached 57% of a big-headed character's vertices),
+    and a head lost its cap to the ear chains on it. Unknowns run red voxels (even x + y + z)
+    first, as the multigrid's sweeps want them, then bone by bone, then in voxel order.
 
     Parameters
     ----------
     table : (N, 6) int32, from `neighbour_table`
     coordinates : (N, 3) int32, voxel of each solid row
     bone_of : (N,) int64, bone of each filament voxel, -1 elsewhere
-    owner : (N,) int64, from `nearest_bone`
+    owner, steps : (N,) int64 and (N,) float64, from `nearest_bone`
     near : (B, B) bool, from `neighbourhoods`
 
     Returns
@@ -297,14 +316,22 @@ def block_system(
         np.add.at(rhs, touched[touched >= 0], 1)
         local[red_free] = -1
         local[black_free] = -1
-    degree = _row_counts(table >= 0).astype(SOLVE_DTYPE)
-    couplings = (neighbours >= 0).astype(SOLVE_DTYPE)
+    in_field = neighbours >= 0
+    degree = _row_counts(in_field).astype(SOLVE_DTYPE)
+    solid_degree = _row_counts(table >= 0)
+    # Only unknowns with a face out of their field's free voxels (to a filament or across the
+    # cut) need their faces' steps: 7% of the studio character's million, 9% of the Soldier's.
+    edge = np.flatnonzero(degree < np.take(solid_degree, voxel))
+    across = np.take(table, np.take(voxel, edge), axis=0)
+    leak = np.where((across >= 0) & ~in_field[edge], 1 / (1 + CUT_FALL * np.take(steps, across)), 0)
+    degree[edge] += leak.sum(axis=1, dtype=SOLVE_DTYPE)
+    couplings = in_field.astype(SOLVE_DTYPE)
     np.negative(couplings, out=couplings)  # a third of the time np.where takes
     voxel_cells = np.empty((len(table), 4), dtype=np.int32)
     voxel_cells[:, 1:] = coordinates
     cells = np.take(voxel_cells, voxel, axis=0)
     cells[:, 0] = bone
-    operator = GridOperator(neighbours=neighbours, couplings=couplings, diagonal=degree[voxel], cells=cells)
+    operator = GridOperator(neighbours=neighbours, couplings=couplings, diagonal=degree, cells=cells)
     return operator, rhs, voxel
 
 
@@ -506,9 +533,9 @@ def heat(
     bone_of = np.full(len(table), -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
-    owner = nearest_bone(_adjacency(table), seed_rows, bone_of[seed_rows])  # not held through the solve
+    owner, steps = nearest_bone(_adjacency(table), seed_rows, bone_of[seed_rows])  # not held through the solve
     near = neighbourhoods(table, owner, n_bones)
-    operator, rhs, voxel = block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, near)
+    operator, rhs, voxel = block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, steps, near)
     bone = operator.cells[:, 0]
     values = solve(operator, rhs, tolerance, progress) if len(voxel) else rhs
 
