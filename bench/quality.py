@@ -271,6 +271,11 @@ def main() -> None:
     args = parser.parse_args()
     params = SkinParams(sharpness=args.sharpness, min_weight=args.min_weight, tolerance=args.tolerance)
     sets = ["shared", "zoo"] if args.model_set == "all" else [args.model_set]
+    stems = {p.stem for name in sets for p in model_paths(name)}
+    if not stems:
+        parser.error(f"no .glb models in {', '.join(str(f) for f in MODEL_SETS[args.model_set])}")
+    if unknown := sorted(set(args.models) - stems):
+        parser.error(f"not in the {args.model_set} set: {', '.join(unknown)}")
     results = {name: run_set(name, args.resolution, params, args.models) for name in sets}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(results, indent=2))
