@@ -260,8 +260,8 @@ def block_system(
     d / (d + 1) of the voxel's value, d = CUT_FALL * s, as if the field fell linearly to 0 on
     the way there: its face adds 1 / (d + 1) to the voxel's degree, where a filament (s = 0)
     adds 1. Held at 0 instead, as the neighbourhood's edge once was, the fields lost most of
-    their heat at the cut (under half of it reached 57% of a big-headed character's vertices),
-    and a head lost its cap to the ear chains on it. Unknowns run red voxels (even x + y + z)
+    their heat at the cut (under half of it reached 51% of a big-headed skull's vertices, 8%
+    now), and a head lost its cap to the ear chains on it. Unknowns run red voxels (even x + y + z)
     first, as the multigrid's sweeps want them, then bone by bone, then in voxel order.
 
     Parameters
