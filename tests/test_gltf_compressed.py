@@ -18,7 +18,10 @@ from worker.limits import Limits
 from worker.local import skin_files
 from worker.params import SkinParams
 
-FAST = SkinParams(resolution=32)
+FAST = SkinParams(resolution=32, min_weight=0)
+"""No pruning: a weight at `min_weight` in the plain file that a lossy variant's moved vertices
+take just under it is dropped, and moves the rest of its vertex by as much (CesiumMan under
+Draco: 0.01 at two vertices of 3,273, where every other weight moved by under 0.001)."""
 LOSSLESS_WEIGHT_TOLERANCE = 1e-6
 DRACO_WEIGHT_TOLERANCE = 5e-3
 """Weights move this little when Draco's 16-bit quantization moves the vertices."""
