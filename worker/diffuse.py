@@ -8,9 +8,9 @@ reaches that bone first.
 A bone's heat is small beyond the bones around it, so each field is solved only on its
 neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it. Beyond
 that cut the field is taken to fall linearly to 0 on the way to the filament that owns the
-voxel across it, rather than to be 0 there at once. All neighbourhoods go into one block-diagonal system,
-solved once by conjugate gradients preconditioned with a multigrid over the grid's own 2x2x2
-blocks.
+voxel across it, rather than to be 0 there at once. All neighbourhoods go into one
+block-diagonal system, solved once by conjugate gradients preconditioned with a multigrid over
+the grid's own 2x2x2 blocks.
 """
 
 import math
@@ -261,8 +261,8 @@ def block_system(
     the way there: its face adds 1 / (d + 1) to the voxel's degree, where a filament (s = 0)
     adds 1. Held at 0 instead, as the neighbourhood's edge once was, the fields lost most of
     their heat at the cut (under half of it reached 51% of a big-headed skull's vertices, 8%
-    now), and a head lost its cap to the ear chains on it. Unknowns run red voxels (even x + y + z)
-    first, as the multigrid's sweeps want them, then bone by bone, then in voxel order.
+    now), and a head lost its cap to the ear chains on it. Unknowns run red voxels (even
+    x + y + z) first, as the multigrid's sweeps want them, then bone by bone, then in voxel order.
 
     Parameters
     ----------
