@@ -88,10 +88,15 @@ def robot() -> tuple[list[trimesh.Trimesh], Skeleton]:
     return parts, skeleton(joints, [not name.endswith("_end") for name, _, _ in joints])
 
 
-def as_asset(meshes: list[trimesh.Trimesh], skel: Skeleton) -> Asset:
-    """An in-memory Asset of the meshes (one part each)."""
+def as_asset(meshes: list[trimesh.Trimesh], skel: Skeleton, object_names: tuple[str, ...] = ()) -> Asset:
+    """An in-memory Asset of the meshes (one part each), each part of the object named alongside it."""
     parts = tuple(
-        MeshPart(vertices=np.asarray(m.vertices, float), faces=np.asarray(m.faces, np.int64), name=f"part{i}")
+        MeshPart(
+            vertices=np.asarray(m.vertices, float),
+            faces=np.asarray(m.faces, np.int64),
+            name=f"part{i}",
+            object_name=object_names[i] if object_names else "",
+        )
         for i, m in enumerate(meshes)
     )
     return Asset(parts=parts, skeleton=skel, kind="gltf")

@@ -50,7 +50,7 @@ def test_ascii_fbx_reads_mesh_bones_units_and_hierarchy(text):
     asset = formats.read_asset("box.fbx", text.encode())
     assert asset.kind == "fbx" and formats.detect("box.bin", text.encode()) == "fbx"
     (part,) = asset.parts
-    assert part.vertices.shape == (8, 3) and part.faces.shape == (12, 3)
+    assert part.vertices.shape == (8, 3) and part.faces.shape == (12, 3) and part.object_name == "Body"
     # centimeters to meters, control points in file order
     expected = box_points() / 100
     assert np.allclose(part.vertices, expected)

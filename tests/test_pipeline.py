@@ -13,6 +13,7 @@ from bench.models import artist_weights, densify, model_paths
 from tests import synthetic
 from tests.conftest import shared_model
 from worker import formats, pipeline, weights
+from worker.asset import Skeleton
 from worker.errors import InvalidAsset, LimitExceeded
 from worker.limits import Limits
 from worker.params import SkinParams
@@ -214,6 +215,51 @@ def test_a_point_bone_under_a_lever_at_its_pivot_carries_the_base():
     assert (handle_weights[handle.vertices[:, 2] > 0.2].argmax(axis=1) == 1).mean() > 0.9
 
 
+def _chest() -> tuple[list[trimesh.Trimesh], Skeleton]:
+    """A box and its lid, welded in the solid; the box bone ends at the hinge, the lid bone runs along the seam."""
+    box = trimesh.creation.box(extents=(1.0, 0.8, 0.45)).subdivide_to_size(0.05)
+    box.apply_translation((0, 0, 0.225))
+    lid = trimesh.creation.box(extents=(1.0, 0.8, 0.4)).subdivide_to_size(0.05)
+    lid.apply_translation((0, 0, 0.652))  # apart in the mesh, fused in the solid
+    rig = synthetic.skeleton(
+        [
+            ("Chest_Bottom", -1, (0.0, 0.0, 0.15)),
+            ("Chest_Top", 0, (0.0, 0.38, 0.45)),
+            ("Chest_Top_end", 1, (0.0, 0.05, 0.47)),
+        ],
+        [True, True, False],
+    )
+    return [box, lid], rig
+
+
+def test_a_lid_named_after_its_bone_follows_it_where_the_box_bone_out_heats_it():
+    """The zoo's chest: the box bone's longer filament out-heated the lid, whose bone lies on the
+    seam; the artist named each object after the bone it follows."""
+    meshes, rig = _chest()
+    unnamed = synthetic.as_asset(meshes, rig)
+    assert (_dense(unnamed, pipeline.skin(unnamed, PARAMS))[1].argmax(axis=1) == 0).mean() > 0.5
+    named = synthetic.as_asset(meshes, rig, ("Chest_Bottom", "Chest_Top.001"))
+    box_weights, lid_weights = _dense(named, pipeline.skin(named, PARAMS))
+    assert np.allclose(lid_weights[:, 1], 1) and (box_weights.argmax(axis=1) == 0).all()
+    off = _dense(named, pipeline.skin(named, PARAMS.model_copy(update={"rigid_parts": "off"})))[1]
+    assert (off.argmax(axis=1) == 0).mean() > 0.5
+
+
+def test_an_object_named_after_a_bone_keeps_the_heat_where_its_piece_holds_another_bones_filament():
+    """A one-object prop named after its lever bone: the base holds the root's filament and stays the root's."""
+    base = trimesh.creation.box(extents=(0.6, 0.6, 0.1)).subdivide_to_size(0.05)
+    base.apply_translation((0, 0, 0.05))
+    handle = synthetic.capsule((0, 0, 0.1), (0.0, 0.2, 0.5), 0.04)
+    rig = synthetic.skeleton(
+        [("root", -1, (-0.25, 0.0, 0.05)), ("lever", 0, (0.0, 0.0, 0.1)), ("lever_end", 1, (0.0, 0.2, 0.5))],
+        [True, True, False],
+    )
+    asset = synthetic.as_asset([base, handle], rig, ("lever", "lever"))
+    base_weights, handle_weights = _dense(asset, pipeline.skin(asset, PARAMS))
+    assert (base_weights.argmax(axis=1) == 0).mean() > 0.8
+    assert (handle_weights[handle.vertices[:, 2] > 0.2].argmax(axis=1) == 1).mean() > 0.9
+
+
 def test_rigid_parts_bind_a_plate_to_one_bone_and_keep_a_sleeve_over_a_joint_blended():
     meshes, skel = synthetic.two_legged_figure()
     x = meshes[2].vertices[:, 0].mean()
@@ -267,6 +313,15 @@ def test_a_spike_traps_base_follows_its_root_a_point_bone_at_the_spikes_pivot():
     base = pieces == np.bincount(pieces).argmax()
     names = asset.skeleton.names
     assert (bound[base] == names.index("Root")).all() and (bound[~base] == names.index("Spikes")).all()
+
+
+def test_the_zoo_chests_lid_follows_the_bone_its_object_is_named_after():
+    path = next(p for p in model_paths("zoo") if p.stem == "platformer_game-Chest")
+    asset = formats.gltf.read(path.read_bytes())
+    assert {p.object_name for p in asset.parts} == {"Chest_Bottom", "Chest_Top"}
+    bound = np.concatenate(_dense(asset, pipeline.skin(asset, PARAMS))).argmax(axis=1)
+    artist = np.concatenate(artist_weights(asset)).argmax(axis=1)
+    assert (bound == artist).all()
 
 
 def test_a_wasps_head_and_thorax_keep_their_bones_when_its_neck_reaches_for_wings_and_abdomen():

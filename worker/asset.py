@@ -61,6 +61,9 @@ class MeshPart:
         Where the writer puts the weights back: a glTF primitive, an SMD's triangle corners, an
         FBX part's index.
     name : str
+    object_name : str
+        The name the artist gave the object this part belongs to (a glTF mesh node, an FBX mesh
+        model); "" where the file names none. A hard-surface rig names a piece after its bone.
     """
 
     vertices: np.ndarray
@@ -70,6 +73,7 @@ class MeshPart:
     uvs: np.ndarray | None = None
     source: "gltf.PrimitiveRef | tuple[smd.Corner, ...] | int | None" = None
     name: str = ""
+    object_name: str = ""
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,8 @@ SOLVE_BYTES_PER_SOLID_VOXEL = 1600
 RIGID_AGREEMENT = 0.9
 """With rigid_parts "auto", a loose piece follows one bone when that bone is strongest at this share
 of its vertices."""
+BLENDER_DUPLICATE = re.compile(r"\.\d{3}$")
+"""The suffix Blender gives a copied object (`Arm.L.001`), which keeps the name it was copied from."""
 STAGES = ("voxelize", "filaments", "diffuse", "weights")
 _STAGE_SHARE = {"voxelize": 0.1, "filaments": 0.05, "diffuse": 0.75, "weights": 0.1}
 
@@ -121,6 +123,14 @@ def _sharpness_of(joint: str, params: SkinParams) -> float:
     if joint in params.bone_sharpness:
         return params.bone_sharpness[joint]
     return next((v for p, v in params.bone_sharpness.items() if joint_matches(p, joint)), params.sharpness)
+
+
+def _named_bone(object_name: str, skeleton: Skeleton, sources: np.ndarray) -> int:
+    """The deforming bone an object is named after, or -1."""
+    for name in (object_name, BLENDER_DUPLICATE.sub("", object_name)):
+        if name in skeleton.names and sources[skeleton.names.index(name)]:
+            return skeleton.names.index(name)
+    return -1
 
 
 def _bone_segments(
@@ -251,8 +261,14 @@ def skin(
             agreement = RIGID_AGREEMENT if params.rigid_parts == "auto" else 0.0
             pieces = weights.loose_pieces(vertices, faces)
             rigid = weights.rigid_bones(dominant, pieces, agreement)
-            holds = weights.filament_bones(seeds, heads, skeleton.parents, sources, grid, vertices, pieces)
+            boxes = weights.piece_boxes(seeds, grid, vertices, pieces)
+            holds = weights.filament_bones(boxes, heads, skeleton.parents, sources)
             rigid = np.where(holds >= 0, holds, rigid)
+            named = np.concatenate(
+                [np.full(len(p.vertices), _named_bone(p.object_name, skeleton, sources)) for p in asset.parts]
+            )
+            named = weights.named_bones(named, boxes)
+            rigid = np.where(named >= 0, named, rigid)
             for span, allowed in zip(spans, allowed_of, strict=True):  # a piece welded across two skins
                 bone = rigid[span]
                 bone[(bone >= 0) & ~allowed[np.maximum(bone, 0)]] = -1

@@ -1,5 +1,7 @@
 """Heat field -> per-vertex weights: sampling, sharpness, pruning, influence cap."""
 
+from dataclasses import dataclass
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
@@ -183,15 +185,56 @@ def rigid_bones(dominant: np.ndarray, pieces: np.ndarray, agreement: float) -> n
     return np.where(rigid[pieces], choice[pieces], -1)
 
 
-def filament_bones(
-    seeds: np.ndarray,
-    heads: np.ndarray,
-    parents: np.ndarray,
-    sources: np.ndarray,
-    grid: Grid,
-    vertices: np.ndarray,
-    pieces: np.ndarray,
-) -> np.ndarray:
+@dataclass(frozen=True)
+class PieceBoxes:
+    """Each loose piece's bounding box and the filaments it holds, for the rules that bind pieces.
+
+    Attributes
+    ----------
+    pieces : (V,) int64, loose piece of each vertex
+    low, high : (P, 3) float64, each piece's box in voxel units
+    seeded : (B,) int64, the bones with filament voxels
+    holds : (B, P) bool, whether a piece's box holds all of a bone's filament voxels
+    tested : bool
+        False for a mesh of one piece or of more than HOLDER_MAX_PIECES: no piece is tested.
+    """
+
+    pieces: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    seeded: np.ndarray
+    holds: np.ndarray
+    tested: bool
+
+
+def piece_boxes(seeds: np.ndarray, grid: Grid, vertices: np.ndarray, pieces: np.ndarray) -> PieceBoxes:
+    """The boxes of the (V,) pieces of (V, 3) model-unit vertices and the (X, Y, Z) seeds' filaments they hold."""
+    n_pieces = int(pieces.max(initial=-1)) + 1
+    tested = 1 < n_pieces <= HOLDER_MAX_PIECES
+    if not tested:
+        nothing = np.zeros((0, 3))
+        return PieceBoxes(pieces, nothing, nothing, np.zeros(0, np.int64), np.zeros((0, 0), bool), False)
+    low, high = np.full((n_pieces, 3), np.inf), np.full((n_pieces, 3), -np.inf)
+    at = grid.to_voxel(vertices)
+    np.minimum.at(low, pieces, at)
+    np.maximum.at(high, pieces, at)
+    cells = np.argwhere(seeds >= 0)
+    bones = seeds[tuple(cells.T)].astype(np.int64)
+    centres = cells + 0.5
+    n_bones = int(bones.max(initial=-1)) + 1
+    seed_low, seed_high = np.full((n_bones, 3), np.inf), np.full((n_bones, 3), -np.inf)
+    np.minimum.at(seed_low, bones, centres)
+    np.maximum.at(seed_high, bones, centres)
+    seeded = np.unique(bones)
+    holds = np.all(
+        (low[None] <= seed_low[seeded, None] + HOLDER_SLACK_VOXELS)
+        & (seed_high[seeded, None] <= high[None] + HOLDER_SLACK_VOXELS),
+        axis=2,
+    )
+    return PieceBoxes(pieces, low, high, seeded, holds, True)
+
+
+def filament_bones(boxes: PieceBoxes, heads: np.ndarray, parents: np.ndarray, sources: np.ndarray) -> np.ndarray:
     """The one bone each vertex follows, by the filaments and heads its loose piece holds; -1 elsewhere.
 
     Hard-surface rigs give bones pieces of their own, which the solid welds to their neighbours,
@@ -213,38 +256,19 @@ def filament_bones(
 
     Parameters
     ----------
-    seeds : (X, Y, Z) int32, the bone of each filament voxel, -1 elsewhere
+    boxes : PieceBoxes
     heads : (J, 3) float64, voxel units
     parents : (J,) int64, -1 for roots
     sources : (J,) bool, the bones that take weight
-    grid : Grid
-    vertices : (V, 3) float64, model units
-    pieces : (V,) int64, loose piece of each vertex
 
     Returns
     -------
     (V,) int64
     """
-    n_pieces = int(pieces.max(initial=-1)) + 1
-    cells = np.argwhere(seeds >= 0)
-    if not len(cells) or not 1 < n_pieces <= HOLDER_MAX_PIECES:
-        return np.full(len(vertices), -1, dtype=np.int64)
-    bones = seeds[tuple(cells.T)].astype(np.int64)
-    centres = cells + 0.5
-    n_bones = int(bones.max()) + 1
-    seed_low, seed_high = np.full((n_bones, 3), np.inf), np.full((n_bones, 3), -np.inf)
-    np.minimum.at(seed_low, bones, centres)
-    np.maximum.at(seed_high, bones, centres)
-    at = grid.to_voxel(vertices)
-    piece_low, piece_high = np.full((n_pieces, 3), np.inf), np.full((n_pieces, 3), -np.inf)
-    np.minimum.at(piece_low, pieces, at)
-    np.maximum.at(piece_high, pieces, at)
-    seeded = np.unique(bones)
-    holds = np.all(
-        (piece_low[None] <= seed_low[seeded, None] + HOLDER_SLACK_VOXELS)
-        & (seed_high[seeded, None] <= piece_high[None] + HOLDER_SLACK_VOXELS),
-        axis=2,
-    )  # (bones, pieces)
+    pieces, piece_low, piece_high, seeded, holds = boxes.pieces, boxes.low, boxes.high, boxes.seeded, boxes.holds
+    n_pieces = len(piece_low)
+    if not boxes.tested or not len(seeded):
+        return np.full(len(pieces), -1, dtype=np.int64)
     size = np.prod(piece_high - piece_low, axis=1)
     holder = np.where(holds, size[None], np.inf).argmin(axis=1)
     held = holds.any(axis=1)
@@ -275,6 +299,40 @@ def filament_bones(
     one = unheld.sum(axis=1) == 1
     follows[free[one]] = unheld[one].argmax(axis=1)
     return follows[pieces]
+
+
+def named_bones(named: np.ndarray, boxes: PieceBoxes) -> np.ndarray:
+    """The bone each vertex follows because its piece's object is named after it; -1 elsewhere.
+
+    Hard-surface rigs are built from objects named after the bones they follow (a chest's
+    `Chest_Top` lid under its `Chest_Top` bone, a robot's `Arm.L`). The solid welds a lid to its
+    box, and a longer filament next door out-heats the lid's own bone, which lies on the seam;
+    the name says which bone the artist meant. A piece follows its object's bone when all its
+    vertices come from objects named after that one bone and its box holds no other bone's
+    filament: a one-object model named after a bone (a `Lever` whose base holds the root's
+    filament) or a `Body` around the legs' filaments keeps the heat's weights, and so does a
+    piece welded across two objects (a head joined to its neck).
+
+    Parameters
+    ----------
+    named : (V,) int64, the bone the object of each vertex is named after, -1 for none
+    boxes : PieceBoxes
+
+    Returns
+    -------
+    (V,) int64
+    """
+    pieces = boxes.pieces
+    if not boxes.tested or not (named >= 0).any():
+        return np.full(len(pieces), -1, dtype=np.int64)
+    n_pieces = len(boxes.low)
+    lowest, highest = np.full(n_pieces, np.iinfo(np.int64).max), np.full(n_pieces, -1)
+    np.minimum.at(lowest, pieces, named)
+    np.maximum.at(highest, pieces, named)
+    bone = np.where(lowest == highest, highest, -1)  # (P,): one name over the whole piece
+    others = boxes.holds & (boxes.seeded[:, None] != bone[None])  # (B, P)
+    bone[others.any(axis=0)] = -1
+    return bone[pieces]
 
 
 def part_scores(heat: sp.csr_matrix, sharpness: np.ndarray, allowed: np.ndarray) -> sp.csr_matrix:

@@ -139,6 +139,7 @@ def read(data: bytes, skeleton: Skeleton | None = None, limits: Limits | None = 
                 joint_mask=mask if mask.any() else None,
                 source=i,
                 name=name,
+                object_name=name,
             )
         )
     blender_reads = not meta["ascii"] and meta["version"] >= BLENDER_MIN_VERSION

@@ -514,6 +514,7 @@ def _mesh_parts(
                 uvs=_vertex_attribute(document, attributes, "TEXCOORD_0", 2, len(positions), where),
                 source=PrimitiveRef(mesh_node, node["mesh"], p),
                 name=f"{mesh.get('name', node['mesh'])}/{p}",
+                object_name=str(node.get("name", "")),
             )
         )
     return parts
