@@ -136,6 +136,18 @@ def test_obj_with_json_skeleton_becomes_a_skinned_glb(tmp_path, validator):
     ]
 
 
+def test_an_objs_object_names_name_no_bone():
+    """trimesh merges an OBJ's objects into one named after the first, which would bind every
+    piece that holds no filament to that bone."""
+    meshes, skel = synthetic.two_legged_figure()
+    first = skel.names[1]
+    obj = f"o {first}\n".encode() + trimesh.util.concatenate(meshes).export(file_type="obj").encode()
+    skeleton = json.dumps(synthetic.skeleton_json(skel)).encode()
+    asset = formats.read_asset("figure.obj", obj, ("figure.json", skeleton))
+    assert gltf.read(formats.mesh.to_glb(obj, "obj"), skeleton=asset.skeleton).parts[0].object_name == first
+    assert {p.object_name for p in asset.parts} == {""}
+
+
 BVH = b"""HIERARCHY
 ROOT hips
 {

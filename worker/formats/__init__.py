@@ -6,6 +6,7 @@ optional skeleton file, and writes results in the formats an asset can hold.
 
 import json
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import PurePath
 
 from worker import registry
@@ -113,6 +114,8 @@ def read_asset(
         if skeleton is None:
             raise InvalidAsset(f"a .{kind} mesh has no skeleton: send a .bvh, .smd or .json skeleton with it")
         asset = gltf.read(mesh.to_glb(data, kind), skeleton=skeleton, limits=limits)
+        # trimesh merges an OBJ's objects into one named after the first: the name is no object's
+        asset = replace(asset, parts=tuple(replace(p, object_name="") for p in asset.parts))
     elif kind == "fbx":
         asset = fbx.read(data, skeleton=skeleton, limits=limits)
     elif kind == "gltf":
