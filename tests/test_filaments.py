@@ -156,6 +156,21 @@ def test_only_a_tail_is_held_to_the_body_a_files_own_end_site_is_not():
     assert not filaments.misleading_end_sites(along, parents, deform, solid, np.array([False, False, True])).any()
 
 
+def test_a_files_own_end_site_that_starts_in_the_air_and_ends_in_the_body_stays():
+    """A tank's track bone starts in the air inside the track's loop and ends in its link (the
+    zoo's tanks): a file's end node stays when 2 voxels of its bone lie in the solid, wherever it
+    starts; a tail that runs mostly through the air is an importer's guess, and one that barely
+    enters the body tells nothing either way."""
+    solid = np.zeros((24, 8, 16), dtype=bool)
+    solid[1:23, 1:7, 1:6] = True  # the hull
+    solid[10:14, 1:7, 10:13] = True  # a link above it, apart
+    parents, deform = np.array([-1, 0, 1]), np.array([True, True, False])
+    for end, ignored in ((12.5, False), (10.5, True)):  # 2.5 and 0.5 voxels into the link
+        heads = np.array([[4.0, 4, 3], [12, 4, 7], [12, 4, end]])
+        assert filaments.misleading_end_sites(heads, parents, deform, solid)[2] == ignored, end
+        assert filaments.misleading_end_sites(heads, parents, deform, solid, np.array([False, False, True]))[2]
+
+
 def test_a_leafs_tail_as_long_as_its_parents_bone_is_an_importers_and_ignored():
     """A neck up a block of body and a head whose tail points 40 degrees off up, into the body:
     exactly as long as the neck's tail it is the length Blender's importer gives every leaf, and

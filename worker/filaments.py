@@ -86,13 +86,17 @@ def misleading_end_sites(
     """End sites (children that take no weight and have none) that would mislead their bone.
 
     An end site, such as a Blender bone's tail, ends its bone when it means something: the bone
-    has no other child to run to, the segment to it lies mostly inside the body, and it is at least
-    END_SITE_MIN_VOXELS long. After Blender's default glTF or FBX import tails are arbitrary (1 cm
-    stubs pointing up, a 5 m tail on the hips, back up a limb, sideways out of a neck); those are
-    ignored, and the bone runs to its other children or is aimed as a leaf. A tail must also follow
-    the body (`_follows_the_body`) and not be exactly as long as its parent's bone
-    (`_as_long_as_its_parent`); a file's own end nodes need not: the artists' turn back on
-    their chain (the zoo rat's back feet, cosine -0.93) and off their part (the crab's eyebrows).
+    has no other child to run to and the segment to it is at least END_SITE_MIN_VOXELS long. A
+    file's own end node is the artist's: it stays when END_SITE_MIN_VOXELS of its segment lie
+    inside the body, wherever it starts (a tank's track bone starts in the air inside the track's
+    loop and ends in its link; the zoo's tanks 0.74 and 0.44 -> 0.67 and 0.37 times nearest bone,
+    the Skull 0.55 -> 0.52, where the segment had to lie mostly inside), and it may turn back on
+    its chain (the zoo rat's back feet, cosine -0.93) or off its part (the crab's eyebrows). After
+    Blender's default glTF or FBX import, tails are arbitrary (1 cm stubs pointing up, a 5 m tail
+    on the hips, back up a limb, sideways out of a neck): a tail stays only when its segment lies
+    mostly inside the body, follows the body (`_follows_the_body`) and is not exactly as long as
+    its parent's bone (`_as_long_as_its_parent`). An ignored end site's bone runs to its other
+    children or is aimed as a leaf.
 
     Parameters
     ----------
@@ -118,19 +122,18 @@ def misleading_end_sites(
         head, tail = heads[bone], heads[site]
         length = float(np.linalg.norm(tail - head))
         steps = np.linspace(0, 1, END_SITE_SAMPLES)[:, None]  # as many for a stub as for a tail at 1e7
-        inside = _in_solid(head + steps * (tail - head), solid).mean() >= 0.5
-        misleading[site] = not (
-            inside
-            and length >= END_SITE_MIN_VOXELS
-            and (
-                tails is None
-                or not tails[site]
-                or (
-                    _follows_the_body(heads, parents, site, solid)
-                    and not _as_long_as_its_parent(heads, parents, tails, site)
-                )
+        inside = _in_solid(head + steps * (tail - head), solid).mean()
+        if tails is None or not tails[site]:
+            # A file's own end node is the artist's: a tank's track bone starts in the air inside
+            # the track's loop and ends in its link.
+            misleading[site] = not (length >= END_SITE_MIN_VOXELS and inside * length >= END_SITE_MIN_VOXELS)
+        else:
+            misleading[site] = not (
+                inside >= 0.5
+                and length >= END_SITE_MIN_VOXELS
+                and _follows_the_body(heads, parents, site, solid)
+                and not _as_long_as_its_parent(heads, parents, tails, site)
             )
-        )
     return misleading
 
 
