@@ -324,6 +324,18 @@ def test_the_zoo_chests_lid_follows_the_bone_its_object_is_named_after():
     assert (bound == artist).all()
 
 
+def test_the_zoo_tanks_track_links_follow_the_bones_whose_ends_they_hold():
+    """Each link of a tank's track is a piece that holds the end node of its track bone, which
+    starts in the air inside the track's loop or in a wheel: the heat split the links between
+    neighbouring bones and the hull's root (0.46 of their vertices on the artist's bone at 64)."""
+    path = next(p for p in model_paths("zoo") if p.stem == "tank-Tank")
+    asset = formats.gltf.read(path.read_bytes())
+    links = np.concatenate([np.full(len(p.vertices), p.object_name.startswith("TrackMesh")) for p in asset.parts])
+    bound = np.concatenate(_dense(asset, pipeline.skin(asset, PARAMS))).argmax(axis=1)
+    artist = np.concatenate(artist_weights(asset)).argmax(axis=1)
+    assert (bound[links] == artist[links]).mean() > 0.85
+
+
 def test_a_wasps_head_and_thorax_keep_their_bones_when_its_neck_reaches_for_wings_and_abdomen():
     """The zoo's wasp hangs its wings and abdomen from the neck: the neck's segments to them ran
     through the head and back through the thorax, and took them from their own bones."""

@@ -262,7 +262,9 @@ def skin(
             pieces = weights.loose_pieces(vertices, faces)
             rigid = weights.rigid_bones(dominant, pieces, agreement)
             boxes = weights.piece_boxes(seeds, grid, vertices, pieces)
-            holds = weights.filament_bones(boxes, heads, skeleton.parents, sources)
+            has_children = np.isin(np.arange(len(skeleton)), skeleton.parents)
+            ends = ~skeleton.deform & ~has_children & ~misleading
+            holds = weights.filament_bones(boxes, heads, skeleton.parents, sources, ends)
             rigid = np.where(holds >= 0, holds, rigid)
             named = np.concatenate(
                 [np.full(len(p.vertices), _named_bone(p.object_name, skeleton, sources)) for p in asset.parts]

@@ -234,7 +234,13 @@ def piece_boxes(seeds: np.ndarray, grid: Grid, vertices: np.ndarray, pieces: np.
     return PieceBoxes(pieces, low, high, seeded, holds, True)
 
 
-def filament_bones(boxes: PieceBoxes, heads: np.ndarray, parents: np.ndarray, sources: np.ndarray) -> np.ndarray:
+def filament_bones(
+    boxes: PieceBoxes,
+    heads: np.ndarray,
+    parents: np.ndarray,
+    sources: np.ndarray,
+    ends: np.ndarray,
+) -> np.ndarray:
     """The one bone each vertex follows, by the filaments and heads its loose piece holds; -1 elsewhere.
 
     Hard-surface rigs give bones pieces of their own, which the solid welds to their neighbours,
@@ -250,6 +256,9 @@ def filament_bones(boxes: PieceBoxes, heads: np.ndarray, parents: np.ndarray, so
       box holds: a spike trap's base around its root, a point bone at the spikes' pivot with no
       seed voxel of its own. A chained bone's head does not: a character's thigh piece holds
       the knee, which the artist gives to the thigh.
+    - The smallest piece with no filament and no weighted bone's head whose box holds a bone's
+      end node follows that bone, unless it is so for two: a tank's track link holds the end of
+      its track bone, which starts in the air inside the track's loop, or in a wheel.
 
     A one-piece character holds every filament in its one piece, and sleeves and plates hold none:
     they keep the weights of the heat (and of `rigid_bones`).
@@ -260,6 +269,7 @@ def filament_bones(boxes: PieceBoxes, heads: np.ndarray, parents: np.ndarray, so
     heads : (J, 3) float64, voxel units
     parents : (J,) int64, -1 for roots
     sources : (J,) bool, the bones that take weight
+    ends : (J,) bool, end nodes that end their bone (see `filaments.misleading_end_sites`)
 
     Returns
     -------
@@ -274,14 +284,12 @@ def filament_bones(boxes: PieceBoxes, heads: np.ndarray, parents: np.ndarray, so
     held = holds.any(axis=1)
     holder, bone = holder[held], seeded[held]
     held_count = np.bincount(holder, minlength=n_pieces)
-    has_head = (
-        np.all(
-            (piece_low[:, None] <= heads[None] + HOLDER_SLACK_VOXELS)
-            & (heads[None] <= piece_high[:, None] + HOLDER_SLACK_VOXELS),
-            axis=2,
-        )
-        & sources
+    in_box = np.all(
+        (piece_low[:, None] <= heads[None] + HOLDER_SLACK_VOXELS)
+        & (heads[None] <= piece_high[:, None] + HOLDER_SLACK_VOXELS),
+        axis=2,
     )  # (pieces, J)
+    has_head = in_box & sources
     # The held bone's head must be the only one in its piece's box: a character's head piece holds
     # the neck's filament and the head bone's head, a tank's wheel a track bone's and the hull's.
     unweighted_above = (parents < 0) | ~sources[np.maximum(parents, 0)]
@@ -298,6 +306,15 @@ def filament_bones(boxes: PieceBoxes, heads: np.ndarray, parents: np.ndarray, so
     unheld = has_head[free] & ~np.isin(np.arange(len(sources)), bone) & unweighted_above  # (free, J)
     one = unheld.sum(axis=1) == 1
     follows[free[one]] = unheld[one].argmax(axis=1)
+    bare = free[~has_head[free].any(axis=1)]
+    ending = np.flatnonzero(ends & (parents >= 0) & sources[np.maximum(parents, 0)])
+    holds_end = in_box[np.ix_(bare, ending)]  # (bare, E)
+    held_end = holds_end.any(axis=0)
+    if held_end.any():
+        ending = ending[held_end]
+        end_holder = bare[np.where(holds_end[:, held_end], size[bare, None], np.inf).argmin(axis=0)]  # (E,)
+        one = np.bincount(end_holder, minlength=n_pieces)[end_holder] == 1
+        follows[end_holder[one]] = parents[ending[one]]
     return follows[pieces]
 
 
