@@ -183,6 +183,11 @@ def test_an_unknown_required_extension_is_named_before_any_geometry():
     )
 
 
+def test_extensions_used_that_are_not_names_fail_with_a_reason():
+    """The writer sorts its own extension names into the list: a number there stopped the job."""
+    assert_refused(mutated("CesiumMan", _set("extensionsUsed", [1, "KHR_draco_mesh_compression"])), "extensionsUsed")
+
+
 def _joint_chain(count: int, extra_nodes: int = 0) -> bytes:
     """A glTF with a triangle skinned to a chain of `count` joints (and `extra_nodes` loose nodes)."""
     positions = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=np.float32).tobytes()

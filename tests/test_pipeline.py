@@ -405,6 +405,17 @@ def test_everything_excluded_is_a_clear_error():
         pipeline.skin(synthetic.as_asset(meshes, skel), SkinParams(exclude_bones=list(skel.names)))
 
 
+def test_a_mesh_of_degenerate_triangles_is_a_clear_error():
+    """The fuzzer's RiggedSimple with every triangle's corners on one line filled no voxel, and
+    binding its bones to the nearest surface found none."""
+    meshes, skel = synthetic.two_legged_figure()
+    flat = meshes[0].copy()
+    flat.faces[:, 2] = flat.faces[:, 1]
+    asset = synthetic.as_asset([flat], skel)
+    with pytest.raises(InvalidAsset, match="degenerate"):
+        pipeline.skin(asset, PARAMS)
+
+
 def test_report_has_times_memory_and_counts():
     meshes, skel = synthetic.two_legged_figure()
     progress = []

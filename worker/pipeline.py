@@ -199,6 +199,8 @@ def skin(
     check_memory(grid_mib, "the voxel grid", params.resolution, 3, limits.max_job_memory_mb)
     with stages.run("voxelize"):
         grid, solid = voxelize.voxelize(vertices, faces, params.resolution)
+    if not solid.any():  # any triangle with an area marks the voxels it passes through
+        raise InvalidAsset("every triangle of the mesh is degenerate (its corners on one line): it has no surface")
     report["grid"] = list(grid.shape)
     report["voxel_size"] = grid.voxel_size
     report["solid_voxels"] = int(solid.sum())

@@ -163,6 +163,7 @@ class Scene(_Object):
 
 class Document(_Object):
     asset: Asset
+    extensionsUsed: list[str] = Field(default_factory=list)  # sorted with the writer's own names
     extensionsRequired: list[str] = Field(default_factory=list)
     buffers: list[Buffer] = Field(default_factory=list)
     bufferViews: list[BufferView] = Field(default_factory=list)
