@@ -123,10 +123,8 @@ def misleading_end_sites(
         length = float(np.linalg.norm(tail - head))
         steps = np.linspace(0, 1, END_SITE_SAMPLES)[:, None]  # as many for a stub as for a tail at 1e7
         inside = _in_solid(head + steps * (tail - head), solid).mean()
-        if tails is None or not tails[site]:
-            # A file's own end node is the artist's: a tank's track bone starts in the air inside
-            # the track's loop and ends in its link.
-            misleading[site] = not (length >= END_SITE_MIN_VOXELS and inside * length >= END_SITE_MIN_VOXELS)
+        if tails is None or not tails[site]:  # inside the body for END_SITE_MIN_VOXELS, so as long
+            misleading[site] = inside * length < END_SITE_MIN_VOXELS
         else:
             misleading[site] = not (
                 inside >= 0.5

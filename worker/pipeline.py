@@ -125,12 +125,9 @@ def _sharpness_of(joint: str, params: SkinParams) -> float:
     return next((v for p, v in params.bone_sharpness.items() if joint_matches(p, joint)), params.sharpness)
 
 
-def _named_bone(object_name: str, skeleton: Skeleton, sources: np.ndarray) -> int:
-    """The deforming bone an object is named after, or -1."""
-    for name in (object_name, BLENDER_DUPLICATE.sub("", object_name)):
-        if name in skeleton.names and sources[skeleton.names.index(name)]:
-            return skeleton.names.index(name)
-    return -1
+def _named_bone(object_name: str, weighted: dict[str, int]) -> int:
+    """The bone of `weighted` (name -> joint) an object is named after, or -1."""
+    return weighted.get(object_name, weighted.get(BLENDER_DUPLICATE.sub("", object_name), -1))
 
 
 def _bone_segments(
@@ -268,8 +265,9 @@ def skin(
             ends = ~skeleton.deform & ~has_children & ~misleading
             holds = weights.filament_bones(boxes, heads, skeleton.parents, sources, ends)
             rigid = np.where(holds >= 0, holds, rigid)
+            weighted = {name: j for j, name in enumerate(skeleton.names) if sources[j]}
             named = np.concatenate(
-                [np.full(len(p.vertices), _named_bone(p.object_name, skeleton, sources)) for p in asset.parts]
+                [np.full(len(p.vertices), _named_bone(p.object_name, weighted)) for p in asset.parts]
             )
             named = weights.named_bones(named, boxes)
             rigid = np.where(named >= 0, named, rigid)
