@@ -68,6 +68,16 @@ def test_ground_and_control_bones_are_those_with_nothing_inside_above_them():
     assert filaments.ground_controls(heads, parents, solid).tolist() == [True, False, False, True, True]
 
 
+def test_a_head_just_off_the_solid_is_on_the_body():
+    """A spider's IK foot sits at a claw tip thinner than a voxel, which the grid misses: a head
+    with a solid voxel's centre within ON_BODY_VOXELS is not a ground or control bone."""
+    solid = np.zeros((20, 20, 20), dtype=bool)
+    solid[5:15, 5:15, 5:15] = True
+    heads = np.array([(10.0, 10, 1), (10.5, 10.5, 4.4), (10.5, 10.5, 3.8)])  # floor root, claw tip, 1.7 off
+    parents = np.array([-1, 0, 0])
+    assert filaments.ground_controls(heads, parents, solid).tolist() == [True, False, True]
+
+
 def test_a_hub_bone_gives_its_torso_to_the_bone_that_runs_up_it_not_to_the_gun_on_top():
     meshes, skel = synthetic.robot()
     segments, owner = filaments.bone_segments(skel, skel.deform)

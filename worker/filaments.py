@@ -37,6 +37,9 @@ tanks' roots, which carry the hull, reach 0.15 and 0.24; every root, body and po
 artists left unweighted (Fox, Adventurer, Knight, the spider, frog and robots) stays under 0.09."""
 SEGMENT_SAMPLES = 33
 """Points along a segment at which it is tested against the solid (stray leaves, leaves along the body)."""
+ON_BODY_VOXELS = 1.5
+"""A head with a solid voxel's centre this near is on the body, not in the air: the grid misses a
+thin tip, as a spider's claw around its IK foot."""
 POINT_BONE_VOXELS = 0.5
 """A bone whose every segment is shorter than this (voxels) is a point bone (see segments_to_aim)."""
 END_SITE_SAMPLES = 64
@@ -314,8 +317,24 @@ def _in_solid(points: np.ndarray, solid: np.ndarray) -> np.ndarray:
     return inside
 
 
+def _near_solid(points: np.ndarray, solid: np.ndarray, radius: float) -> np.ndarray:
+    """(N, 3) points in voxel units -> (N,) bool: a solid voxel's centre lies within `radius`."""
+    reach = int(np.ceil(radius))
+    steps = np.arange(-reach, reach + 1)
+    offsets = np.stack(np.meshgrid(steps, steps, steps, indexing="ij"), axis=-1).reshape(-1, 3)
+    cells = np.floor(points).astype(np.int64)
+    near = np.zeros(len(points), dtype=bool)
+    for offset in offsets:
+        centre = cells + offset + 0.5
+        close = np.linalg.norm(centre - points, axis=1) <= radius
+        near |= close & _in_solid(centre, solid)
+    return near
+
+
 def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -> np.ndarray:
-    """Joints that are ground or control bones: their head and every ancestor's lie outside the solid.
+    """Joints that are ground or control bones: their head and every ancestor's lie outside the solid,
+    more than ON_BODY_VOXELS from it (the zoo's spider 0.53 -> 0.35 times nearest bone, its back
+    IK feet at claw tips 1 voxel off the solid at 128, where its other feet lie inside).
 
     A game rig's root sits on the floor between the feet, and IK targets and pole targets hang
     from it in the air; glTF keeps no deform flag to tell them apart, but a bone inside the body
@@ -332,7 +351,7 @@ def ground_controls(heads: np.ndarray, parents: np.ndarray, solid: np.ndarray) -
     -------
     (J,) bool
     """
-    ground = ~_in_solid(heads, solid)
+    ground = ~_near_solid(heads, solid, ON_BODY_VOXELS)
     for joint in np.flatnonzero(parents >= 0):
         ground[joint] &= ground[parents[joint]]
     return ground
