@@ -195,3 +195,43 @@ def test_a_field_cut_at_its_neighbourhood_stays_near_the_exact_field():
     # Steps of 0 everywhere make every face out of the field absorb, as the cut once did.
     leaky, absorbing = error(steps), error(np.zeros_like(steps))
     assert leaky < absorbing / 2, (leaky, absorbing)
+
+
+def test_a_small_cell_beside_a_big_one_reaches_only_near_its_own():
+    """A track link beside a tank's hull: the link's field is solved only within
+    REACH_PER_CELL_SIZE * cbrt(its cell) steps of its cell, not over the whole hull, and stays
+    near the field solved over all of it."""
+    solid = np.zeros((122, 26, 22), dtype=bool)
+    solid[1:-1, 1:21, 1:-1] = True
+    solid[59:63, 21:25, 9:13] = True  # a link on the hull's side
+    seeds = np.full(solid.shape, -1)
+    seeds[4:118, 15, 11] = 0  # the hull's long filament
+    seeds[60:62, 23, 10:12] = 1
+    index, adjacency = diffuse.voxel_graph(solid)
+    table = diffuse.neighbour_table(index)
+    bone_of = np.full(len(table), -1, dtype=np.int64)
+    seed_rows = index[seeds >= 0]
+    bone_of[seed_rows] = seeds[seeds >= 0]
+    owner, steps = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    near = diffuse.neighbourhoods(table, owner, 2)
+    own = np.flatnonzero(owner == 1)
+    assert len(table) > diffuse.FAR_NEIGHBOURHOOD_RATIO * len(own), "the link's neighbourhood is the whole box"
+    operator, rhs, voxel = diffuse.block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, steps, near)
+
+    reach = diffuse.REACH_PER_CELL_SIZE * len(own) ** (1 / 3)
+    from_cell = csgraph.dijkstra(adjacency, indices=own, min_only=True, unweighted=True)
+    link = operator.cells[:, 0] == 1
+    expected = np.flatnonzero((from_cell <= reach) & (bone_of < 0))
+    assert np.array_equal(np.sort(voxel[link]), expected)
+    assert link.sum() < 0.3 * len(table), (link.sum(), len(table), len(own), reach)
+    assert np.array_equal(np.sort(voxel[~link]), np.flatnonzero(bone_of < 0)), "the hull's field is whole"
+
+    laplacian = (sp.diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency).tocsr()
+    free = np.flatnonzero(bone_of < 0)
+    exact, info = spla.cg(laplacian[free][:, free], -(laplacian[free] @ (bone_of == 1).astype(float)), rtol=1e-10)
+    assert info == 0
+    exact_at = np.zeros(len(table))
+    exact_at[free] = exact
+    cut = diffuse.solve(operator, rhs, 1e-8)[link]
+    assert np.abs(cut - exact_at[voxel[link]]).max() < 0.05
+    assert exact_at[from_cell > reach].max() < 0.05, "the heat left out is small"

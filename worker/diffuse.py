@@ -6,9 +6,10 @@ is not swamped by a long spine: the value at a point is the chance that a random
 reaches that bone first.
 
 A bone's heat is small beyond the bones around it, so each field is solved only on its
-neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it. Beyond
-that cut the field is taken to fall linearly to 0 on the way to the filament that owns the
-voxel across it, rather than to be 0 there at once. All neighbourhoods go into one
+neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it, and where
+those are far bigger than its own cell (a tank's track link beside the hull), only the part of
+them near its own. Beyond that cut the field is taken to fall linearly to 0 on the way to the
+filament that owns the voxel across it, rather than to be 0 there at once. All neighbourhoods go into one
 block-diagonal system, solved once by conjugate gradients preconditioned with a multigrid over
 the grid's own 2x2x2 blocks.
 """
@@ -32,6 +33,13 @@ CUT_FALL = 0.5
 filament that owns the voxel across the cut. `bench.quality` at 128 (zoo / shared random-pose
 ratio to nearest bone): held at 0 at the cut, 0.496 / 0.588; 1, 0.483 / 0.594; 0.5, 0.484 / 0.586.
 A harmonic field falls faster than linearly away from its bone."""
+FAR_NEIGHBOURHOOD_RATIO = 16
+REACH_PER_CELL_SIZE = 3.0
+"""A field whose neighbourhood holds more than FAR_NEIGHBOURHOOD_RATIO times the voxels of its own
+cell reaches into the cells beside it only REACH_PER_CELL_SIZE times the cube root of its cell's
+voxels (face steps from its cell): a tank's 44 track links each took the whole hull, 27 unknowns
+per solid voxel, while their heat 20 steps into the hull was below 0.03. The shared characters'
+fields keep 99-100% of their unknowns, the tanks' 30-40%."""
 SOLVE_DTYPE = np.float32
 """The solve is memory-bound and its tolerance far above float32 precision: single precision
 took 25% less time at 256^3 with the same residual."""
@@ -287,6 +295,9 @@ def block_system(
         cells = np.flatnonzero(near[bone])
         # Each cell's rows come sorted (a stable argsort): timsort merges the runs (1.7x faster).
         region = np.sort(np.concatenate([by_owner[cell_starts[c] : cell_starts[c + 1]] for c in cells]), kind="stable")
+        own = by_owner[cell_starts[bone] : cell_starts[bone + 1]]
+        if len(region) > FAR_NEIGHBOURHOOD_RATIO * len(own):
+            region = region[_within_steps(table, own, region, REACH_PER_CELL_SIZE * len(own) ** (1 / 3))]
         free = region[bone_of[region] < 0]
         free_of_bone.append((free[red[free]], free[~red[free]]))
     # Every red unknown before every black one, as the multigrid's sweeps want them.
@@ -333,6 +344,36 @@ def block_system(
     cells[:, 0] = bone
     operator = GridOperator(neighbours=neighbours, couplings=couplings, diagonal=degree, cells=cells)
     return operator, rhs, voxel
+
+
+def _within_steps(table: np.ndarray, start: np.ndarray, region: np.ndarray, reach: float) -> np.ndarray:
+    """(R,) bool: which of the `region` rows lie at most `reach` face steps from the `start` rows,
+    on paths through the region (breadth first, a layer at a time).
+
+    Parameters
+    ----------
+    table : (N, 6) int32, from `neighbour_table`
+    start : (S,) int64 rows, within the region
+    region : (R,) int64 rows
+    reach : float
+    """
+    inside = np.zeros(len(table) + 1, dtype=bool)  # the extra slot answers the table's -1, never inside
+    inside[region] = True
+    reached = np.zeros(len(table) + 1, dtype=bool)
+    reached[start] = True
+    slot = np.zeros(len(table) + 1, dtype=np.int64)
+    frontier = start
+    for _ in range(int(reach)):
+        step = np.take(table, frontier, axis=0).ravel()
+        step = step[inside[step] & ~reached[step]]
+        if not len(step):
+            break
+        # Each row once, without a sort: the last write of a row's position wins.
+        position = np.arange(len(step))
+        slot[step] = position
+        frontier = step[slot[step] == position]
+        reached[frontier] = True
+    return reached[region]
 
 
 class _Level:
