@@ -9,9 +9,9 @@ A bone's heat is small beyond the bones around it, so each field is solved only 
 neighbourhood: the geodesic Voronoi cell of its filament plus the cells that touch it, and where
 those are far bigger than its own cell (a tank's track link beside the hull), only the part of
 them near its own. Beyond that cut the field is taken to fall linearly to 0 on the way to the
-filament that owns the voxel across it, rather than to be 0 there at once. All neighbourhoods go into one
-block-diagonal system, solved once by conjugate gradients preconditioned with a multigrid over
-the grid's own 2x2x2 blocks.
+filament that owns the voxel across it, rather than to be 0 there at once. All neighbourhoods
+go into one block-diagonal system, solved once by conjugate gradients preconditioned with a
+multigrid over the grid's own 2x2x2 blocks.
 """
 
 import math
@@ -368,7 +368,7 @@ def _within_steps(table: np.ndarray, start: np.ndarray, region: np.ndarray, reac
         step = step[inside[step] & ~reached[step]]
         if not len(step):
             break
-        # Each row once, without a sort: the last write of a row's position wins.
+        # Each row once, without a sort: of a row's positions, the one whose write stays reads itself back.
         position = np.arange(len(step))
         slot[step] = position
         frontier = step[slot[step] == position]
