@@ -130,8 +130,18 @@ def test_a_bone_in_the_empty_middle_of_a_hollow_base_binds_to_the_base_not_to_th
     seeds, attached = filaments.seed_voxels(segments, np.array([0, 1]), solid)
     assert attached.tolist() == [0]
     root = np.argwhere(seeds == 0)
-    assert len(root) > 100 and root[:, 2].max() < 34
+    assert len(root) > 20 and root[:, 2].max() < 8, "at its head: the base's bottom, not all its height"
     assert (seeds[solid & (z >= 34)] != 0).all()
+
+
+def test_a_bone_just_off_a_thin_limb_binds_along_its_length():
+    solid = np.zeros((30, 12, 12), dtype=bool)
+    solid[3:27, 5:7, 5:7] = True  # a tail two voxels thick
+    segments = np.array([[(4.0, 9, 6), (26.0, 9, 6)]])  # drawn 2.5 voxels beside it
+    seeds, attached = filaments.seed_voxels(segments, np.array([0]), solid)
+    assert attached.tolist() == [0]
+    tail = np.argwhere(seeds == 0)
+    assert tail[:, 0].min() <= 5 and tail[:, 0].max() >= 25
 
 
 def test_a_leaf_that_ends_in_the_air_away_from_the_body_is_a_control():

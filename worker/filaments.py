@@ -17,6 +17,13 @@ SAMPLES_PER_VOXEL = 4
 """Points per voxel length when rasterizing a segment."""
 ATTACH_SLACK_VOXELS = 1.0
 """An outside bone binds to solid voxels up to this much farther than its nearest one."""
+ATTACH_ALONG_VOXELS = 3.0
+"""An outside bone whose nearest solid lies within this binds along its length, as a bone drawn
+just off a thin limb; one farther off binds at its head, where it turns what it carries: a
+bouncer's root runs up the hollow middle of its spring, as far from all of it, and bound along
+its length it took the spring up to where the top's filament claimed it (0.97 times nearest bone;
+0.68 bound at its head, strongest bone 87% -> 97%, the artist blending the spring from the base
+to the top)."""
 ATTACH_CHUNK = 2**22
 """Voxel x segment distances computed at a time when attaching an outside bone (96 MiB)."""
 LEAF_REACH = 4.0
@@ -667,10 +674,10 @@ def clip_to_grid(segments: np.ndarray, shape: tuple[int, int, int]) -> np.ndarra
 
 def _attach_cells(
     solid_cells: np.ndarray, segments: np.ndarray, claimed_gap: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, float]:
     """The solid voxels a bone wholly outside the solid binds to: those within ATTACH_SLACK_VOXELS
     of its nearest, among the voxels that much nearer to it than to the filament of any bone
-    inside the solid (among all, where none is).
+    inside the solid (among all, where none is), and how far that nearest one is.
 
     A bouncer's root runs up the empty middle of its hollow base to the top pad; the solid nearest
     to it is the pad, which the top bone's filament runs into, and the base it carries lies
@@ -687,6 +694,7 @@ def _attach_cells(
     -------
     cells : (A, 3) int64
     nearest : (A,) int64, the segment nearest to each
+    closest : float, voxel units, from the segments to the nearest of them
     """
     gap = np.empty(len(solid_cells))
     nearest = np.empty(len(solid_cells), dtype=np.int64)
@@ -695,15 +703,17 @@ def _attach_cells(
         gap[chunk], nearest[chunk] = distance.min(axis=1), distance.argmin(axis=1)
     own = gap + ATTACH_SLACK_VOXELS < claimed_gap  # nearer by a voxel at least: the grid rounds both
     pool = own if own.any() else np.ones(len(gap), dtype=bool)
-    close = pool & (gap <= gap[pool].min() + ATTACH_SLACK_VOXELS)
-    return solid_cells[close], nearest[close]
+    closest = float(gap[pool].min())
+    close = pool & (gap <= closest + ATTACH_SLACK_VOXELS)
+    return solid_cells[close], nearest[close], closest
 
 
 def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rasterize segments (in voxel units) into the solid; each voxel goes to the nearest bone.
 
     The part of a segment outside the solid is dropped. A joint none of whose segments touch
-    the solid is bound to the solid voxels nearest to it (see `_attach_cells`).
+    the solid is bound to the solid voxels nearest to it (see `_attach_cells`), or nearest to its
+    head where none lies within ATTACH_ALONG_VOXELS.
 
     Parameters
     ----------
@@ -741,7 +751,9 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
         )
         for joint in outside_joints:
             mine = np.flatnonzero(owner == joint)
-            hits, nearest = _attach_cells(solid_cells, segments[mine], claimed_gap)
+            hits, nearest, gap = _attach_cells(solid_cells, segments[mine], claimed_gap)
+            if gap > ATTACH_ALONG_VOXELS:
+                hits, nearest, _ = _attach_cells(solid_cells, np.repeat(segments[mine][:, :1], 2, axis=1), claimed_gap)
             cells = np.concatenate([cells, hits])
             seg = np.concatenate([seg, mine[nearest]])
             inside = np.concatenate([inside, np.ones(len(hits), dtype=bool)])
