@@ -162,6 +162,20 @@ def test_fields_of_one_voxel_each_are_solved_directly():
     assert np.allclose(diffuse.solve(operator, rhs, 1e-3), rhs / operator.diagonal)
 
 
+def _cells(
+    solid: np.ndarray, seeds: np.ndarray, n_bones: int
+) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What `diffuse.heat` builds before the block system: adjacency, neighbour table, the bone of
+    each filament row, the Voronoi owners and steps, and the neighbourhoods."""
+    index, adjacency = diffuse.voxel_graph(solid)
+    table = diffuse.neighbour_table(index)
+    bone_of = np.full(len(table), -1, dtype=np.int64)
+    seed_rows = index[seeds >= 0]
+    bone_of[seed_rows] = seeds[seeds >= 0]
+    owner, steps = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    return adjacency, table, bone_of, owner, steps, diffuse.neighbourhoods(table, owner, n_bones)
+
+
 def test_a_field_cut_at_its_neighbourhood_stays_near_the_exact_field():
     """Eight bones in a row along a bar: each field is solved on its own cell and the two beside
     it. Letting it fall linearly to 0 beyond the cut must beat holding it at 0 there."""
@@ -171,13 +185,7 @@ def test_a_field_cut_at_its_neighbourhood_stays_near_the_exact_field():
     seeds = np.full(solid.shape, -1)
     for bone in range(n_bones):
         seeds[6 * bone + 3 : 6 * bone + 6, 6, 6] = bone
-    index, adjacency = diffuse.voxel_graph(solid)
-    table = diffuse.neighbour_table(index)
-    bone_of = np.full(len(table), -1, dtype=np.int64)
-    seed_rows = index[seeds >= 0]
-    bone_of[seed_rows] = seeds[seeds >= 0]
-    owner, steps = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
-    near = diffuse.neighbourhoods(table, owner, n_bones)
+    adjacency, table, bone_of, owner, steps, near = _cells(solid, seeds, n_bones)
     assert near.sum(axis=1).max() == 3, "each field is cut beyond the cells beside its own"
 
     laplacian = (sp.diags(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency).tocsr()
@@ -207,13 +215,7 @@ def test_a_small_cell_beside_a_big_one_reaches_only_near_its_own():
     seeds = np.full(solid.shape, -1)
     seeds[4:118, 15, 11] = 0  # the hull's long filament
     seeds[60:62, 23, 10:12] = 1
-    index, adjacency = diffuse.voxel_graph(solid)
-    table = diffuse.neighbour_table(index)
-    bone_of = np.full(len(table), -1, dtype=np.int64)
-    seed_rows = index[seeds >= 0]
-    bone_of[seed_rows] = seeds[seeds >= 0]
-    owner, steps = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
-    near = diffuse.neighbourhoods(table, owner, 2)
+    adjacency, table, bone_of, owner, steps, near = _cells(solid, seeds, 2)
     own = np.flatnonzero(owner == 1)
     assert len(table) > diffuse.FAR_NEIGHBOURHOOD_RATIO * len(own), "the link's neighbourhood is the whole box"
     operator, rhs, voxel = diffuse.block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, steps, near)
