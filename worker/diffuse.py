@@ -361,7 +361,7 @@ def _within_steps(table: np.ndarray, start: np.ndarray, region: np.ndarray, reac
     inside[region] = True
     reached = np.zeros(len(table) + 1, dtype=bool)
     reached[start] = True
-    slot = np.zeros(len(table) + 1, dtype=np.int64)
+    slot = np.zeros(len(table) + 1, dtype=np.int32)  # rows are int32, as the table's
     frontier = start
     for _ in range(int(reach)):
         step = np.take(table, frontier, axis=0).ravel()
@@ -369,7 +369,7 @@ def _within_steps(table: np.ndarray, start: np.ndarray, region: np.ndarray, reac
         if not len(step):
             break
         # Each row once, without a sort: of a row's positions, the one whose write stays reads itself back.
-        position = np.arange(len(step))
+        position = np.arange(len(step), dtype=np.int32)
         slot[step] = position
         frontier = step[slot[step] == position]
         reached[frontier] = True

@@ -753,7 +753,8 @@ def seed_voxels(segments: np.ndarray, owner: np.ndarray, solid: np.ndarray) -> t
             mine = np.flatnonzero(owner == joint)
             hits, nearest, gap = _attach_cells(solid_cells, segments[mine], claimed_gap)
             if gap > ATTACH_ALONG_VOXELS:
-                hits, nearest, _ = _attach_cells(solid_cells, np.repeat(segments[mine][:, :1], 2, axis=1), claimed_gap)
+                head = segments[mine[:1]][:, [0, 0]]  # every segment of a bone starts at its head
+                hits, nearest, _ = _attach_cells(solid_cells, head, claimed_gap)
             cells = np.concatenate([cells, hits])
             seg = np.concatenate([seg, mine[nearest]])
             inside = np.concatenate([inside, np.ones(len(hits), dtype=bool)])
