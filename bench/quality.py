@@ -100,9 +100,10 @@ def deform(vertices: np.ndarray, dense: np.ndarray, pose: np.ndarray) -> np.ndar
 
 
 def nearest_bone(asset: Asset) -> list[np.ndarray]:
-    """The naive baseline: each vertex wholly on the bone segment nearest in straight line."""
-    sources = asset.skeleton.deform
-    segments, owner = filaments.bone_segments(asset.skeleton, sources)
+    """The naive baseline: each vertex wholly on the bone segment nearest in straight line, a segment
+    from each joint to each of its children (none of the engine's rules on which segments a bone
+    owns, so that the baseline does not move with them)."""
+    segments, owner, _ = filaments.joint_segments(asset.skeleton, asset.skeleton.deform)
     out = []
     for part in asset.parts:
         mine = np.ones(len(owner), dtype=bool) if part.joint_mask is None else part.joint_mask[owner]

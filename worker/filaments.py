@@ -182,7 +182,25 @@ def _follows_the_body(heads: np.ndarray, parents: np.ndarray, site: int, solid: 
 def bone_segments(
     skeleton: Skeleton, sources: np.ndarray, ignored: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The filaments of the heat-source joints: each joint to each of its children.
+    """The filaments of the heat-source joints: `joint_segments`, less those that run along
+    another bone (`shadowed_segments`) or to a leaf off to the side (`offset_leaves`).
+
+    Returns
+    -------
+    segments : (S, 2, 3) float64, model units
+    owner : (S,) int64, the joint each segment belongs to
+    """
+    segments, owner, child = joint_segments(skeleton, sources, ignored)
+    heads, parents = skeleton.heads, skeleton.parents
+    shadowed = shadowed_segments(segments, owner, child)
+    keep = ~shadowed & ~offset_leaves(heads, parents, skeleton.deform, owner, child)
+    return segments[keep], owner[keep]
+
+
+def joint_segments(
+    skeleton: Skeleton, sources: np.ndarray, ignored: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each heat-source joint to each of its children.
 
     Children that take no weight (end sites) still end a segment, unless `ignored`. A joint with
     no children gets a short segment continuing its parent's direction.
@@ -199,6 +217,7 @@ def bone_segments(
     -------
     segments : (S, 2, 3) float64, model units
     owner : (S,) int64, the joint each segment belongs to
+    child : (S,) int64, the child each segment runs to, -1 for a leaf's
     """
     heads, parents = skeleton.heads, skeleton.parents
     ignored = np.zeros(len(parents), dtype=bool) if ignored is None else ignored
@@ -216,10 +235,7 @@ def bone_segments(
             owner.append(joint)
             child.append(end)
     segments = np.asarray(segments, dtype=np.float64).reshape(-1, 2, 3)
-    owner = np.asarray(owner, dtype=np.int64)
-    child = np.asarray(child, dtype=np.int64)
-    keep = ~shadowed_segments(segments, owner, child) & ~offset_leaves(heads, parents, skeleton.deform, owner, child)
-    return segments[keep], owner[keep]
+    return segments, np.asarray(owner, dtype=np.int64), np.asarray(child, dtype=np.int64)
 
 
 def offset_leaves(
