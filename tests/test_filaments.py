@@ -91,6 +91,39 @@ def test_a_hub_bone_gives_its_torso_to_the_bone_that_runs_up_it_not_to_the_gun_o
     assert (strongest[upper] == skel.names.index("Head")).mean() > 0.95
 
 
+def test_a_hub_gives_no_segment_to_a_child_whose_own_bones_run_back_along_it():
+    """An animal rig's body bone sits low in the middle, its hips bone at the back, and the hips'
+    torso bone runs forward again over the body: the body's segment to the hips would take the
+    back from the torso and hips. Its segments to the legs and along a spine that goes on stay."""
+    skel = synthetic.skeleton(
+        [
+            ("Body", -1, (0.0, 0, 0)),
+            ("Hips", 0, (0.0, 1.3, 0.4)),
+            ("Torso", 1, (0.0, 0.65, 0.35)),
+            ("Torso_end", 2, (0.0, 0.0, 0.35)),
+            ("Leg.L", 0, (0.3, 0.7, -0.2)),
+            ("Leg.R", 0, (-0.3, 0.7, -0.2)),
+            ("Foot.L", 4, (0.3, 0.7, -1.0)),
+            ("Foot.R", 5, (-0.3, 0.7, -1.0)),
+        ],
+        [True] * 3 + [False] + [True] * 4,
+    )
+    segments, owner = filaments.bone_segments(skel, skel.deform)
+    body_ends = segments[owner == 0][:, 1]
+    assert not np.isclose(body_ends, skel.heads[1]).all(axis=1).any()
+    assert len(body_ends) == 2  # the legs
+    spine = synthetic.skeleton(
+        [
+            ("Hips", -1, (0.0, 0, 0)),
+            ("Spine", 0, (0.0, 0, 1.0)),
+            ("Chest", 1, (0.0, 0, 2.0)),
+            ("Leg", 0, (0.3, 0, -0.2)),
+        ],
+    )
+    segments, owner = filaments.bone_segments(spine, spine.deform)
+    assert (owner == 0).sum() == 2
+
+
 def test_a_hand_keeps_its_segments_to_fingers_side_by_side():
     fingers = [(f"finger{i}", 0, (1.0, 0.02 * i, 0.0)) for i in range(4)]
     skel = synthetic.skeleton([("hand", -1, (0.0, 0, 0)), *fingers, ("thumb", 0, (0.2, -0.05, 0))])

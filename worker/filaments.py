@@ -82,7 +82,7 @@ SHADOW_SAMPLES = 16
 SHADOW_RATIO = 0.25
 SHADOW_COS = 0.9
 SHADOW_COVER = 0.5
-"""When a segment to one of several children is a sibling's (see shadowed_segments)."""
+"""When a segment to one of several children is another bone's (see shadowed_segments)."""
 AIM_SAMPLES_PER_AXIS = 32
 """Solid voxels sampled per axis of the box around a leaf's head when aiming it."""
 LEAF_TO_HEAD_COS = 0.85
@@ -192,8 +192,8 @@ def bone_segments(
     """
     segments, owner, child = joint_segments(skeleton, sources, ignored)
     heads, parents = skeleton.heads, skeleton.parents
-    shadowed = shadowed_segments(segments, owner, child)
-    keep = ~shadowed & ~offset_leaves(heads, parents, skeleton.deform, owner, child)
+    offset = offset_leaves(heads, parents, skeleton.deform, owner, child)
+    keep = ~offset & ~shadowed_segments(segments, owner, child, parents, ~offset)
     return segments[keep], owner[keep]
 
 
@@ -294,21 +294,32 @@ def offset_leaves(
     return offset
 
 
-def shadowed_segments(segments: np.ndarray, owner: np.ndarray, child: np.ndarray) -> np.ndarray:
-    """Segments from a joint with several children to one of them that run along a sibling's bone.
+def shadowed_segments(
+    segments: np.ndarray, owner: np.ndarray, child: np.ndarray, parents: np.ndarray, kept: np.ndarray
+) -> np.ndarray:
+    """Segments from a joint with several children to one of them that run along other bones below
+    the joint.
 
     A robot's body bone has children all over its torso (a head, legs, an eye, a gun on top); the
     segment to the gun runs up through the torso beside the head bone's own segment, and would take
-    the torso from it. A segment to a child is the sibling's when a segment of that sibling runs
-    the same way (or back along it: |cos| SHADOW_COS or more), is at least SHADOW_COVER of its
-    length, and lies on average within SHADOW_RATIO of its length from SHADOW_SAMPLES points
-    along it.
+    the torso from it. An animal's body bone in the middle of its back has a hips bone behind it
+    whose torso bone runs forward again (the zoo's rat), and a snake's floor root has segments up
+    its coils beside the body chain's own: those took the back and the coils from the bones the
+    artists give them. A segment to a child is another bone's when the segments that run the same
+    way or back along it (|cos| SHADOW_COS or more), of the joints below it that have one segment
+    each (a bone's own body, not a hub's reach to a child of its own), lie beside at least
+    SHADOW_COVER of it and, on average over SHADOW_SAMPLES points along it, within SHADOW_RATIO of
+    its length of the nearest of them. The child's own bones that go on ahead of it (cos above 0)
+    are not alongside it: a spine goes on past each of its joints. A wasp's neck reaches back
+    through the thorax to the abdomen; that is the neck's reach, not the thorax bone's body.
 
     Parameters
     ----------
     segments : (S, 2, 3) float64, any one unit
     owner : (S,) int64
     child : (S,) int64, the child each segment runs to, -1 for a leaf's
+    parents : (J,) int64, parents before children
+    kept : (S,) bool, the segments that stay by other rules, the only ones that can lie alongside
 
     Returns
     -------
@@ -319,17 +330,54 @@ def shadowed_segments(segments: np.ndarray, owner: np.ndarray, child: np.ndarray
     steps = (np.arange(SHADOW_SAMPLES) + 0.5)[:, None] / SHADOW_SAMPLES
     along = segments[:, 1] - segments[:, 0]
     length = np.linalg.norm(along, axis=1)
+    first, after = _subtrees(parents)
+    single = (np.bincount(owner[kept], minlength=len(counts)) == 1)[owner]
     for i in np.flatnonzero((counts[owner] > 1) & (child >= 0) & (length > 0)):
-        siblings = child[(owner == owner[i]) & (child != child[i])]
-        others = np.flatnonzero(np.isin(owner, siblings) & (length >= SHADOW_COVER * length[i]))
-        cos = np.abs(along[others] @ along[i]) / (length[others] * length[i])
-        others = others[cos >= SHADOW_COS]
+        cos = along @ along[i] / np.maximum(length * length[i], 1e-300)
+        below = (first[owner] > first[owner[i]]) & (first[owner] < after[owner[i]])
+        ahead = (first[owner] >= first[child[i]]) & (first[owner] < after[child[i]]) & (cos > 0)
+        alongside = kept & single & below & ~ahead & (np.abs(cos) >= SHADOW_COS) & (length > 0)
+        others = np.flatnonzero(alongside)
         if not len(others):
             continue
         points = segments[i, 0] + steps * along[i]
         near = distance_to_segments(points[:, None], segments[others, 0], segments[others, 1])
-        shadowed[i] = (near.mean(axis=0) < SHADOW_RATIO * length[i]).any()
+        offset = points[:, None] - segments[others, 0]
+        beside = np.einsum("pkc,kc->pk", offset, along[others]) / length[others] ** 2  # share along each
+        beside = (beside >= 0) & (beside <= 1) & (near < SHADOW_RATIO * length[i])
+        close = near.min(axis=1).mean() < SHADOW_RATIO * length[i]
+        shadowed[i] = close and beside.any(axis=1).mean() >= SHADOW_COVER
     return shadowed
+
+
+def _subtrees(parents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each joint's subtree as a range of a depth-first numbering: joint d lies in a's subtree
+    (d == a included) when ``first[a] <= first[d] < after[a]``.
+
+    Parameters
+    ----------
+    parents : (J,) int64, parents before children
+
+    Returns
+    -------
+    first, after : (J,) int64
+    """
+    size = np.ones(len(parents), dtype=np.int64)
+    for joint in range(len(parents) - 1, -1, -1):  # children before parents
+        if parents[joint] >= 0:
+            size[parents[joint]] += size[joint]
+    first = np.zeros(len(parents), dtype=np.int64)
+    free = np.zeros(len(parents), dtype=np.int64)  # the next number a child of each joint takes
+    roots = 0
+    for joint, parent in enumerate(parents.tolist()):
+        if parent >= 0:
+            first[joint] = free[parent]
+            free[parent] += size[joint]
+        else:
+            first[joint] = roots
+            roots += size[joint]
+        free[joint] = first[joint] + 1
+    return first, first + size
 
 
 def _in_solid(points: np.ndarray, solid: np.ndarray) -> np.ndarray:
