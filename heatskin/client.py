@@ -366,11 +366,12 @@ class Client:
         if not models:
             raise FileNotFoundError(errno.ENOENT, "no model files in the folder", str(folder))
         files = [("mesh", (p.name, p.read_bytes())) for p in models]
-        # A batch knows its files by name: a .gltf's .bin and images go with it, flat.
-        referenced = {path for p in models for _, path in referenced_files(p)} - set(models)
-        files += [("mesh", (path.name, path.read_bytes())) for path in sorted(referenced)]
+        # A .gltf's .bin and images go with it, named by their path from the folder, as it writes
+        # them: two models' textures of one name in two folders stay two files.
+        referenced = {name: path for p in models for name, path in referenced_files(p) if path not in models}
+        files += [("mesh", (name, referenced[name].read_bytes())) for name in sorted(referenced)]
         response = self._call("POST", "/v1/batches", files=files, data={"params": json.dumps(params or {})})
-        return response.json()["id"], [p for p in skipped if p not in referenced]
+        return response.json()["id"], [p for p in skipped if p not in referenced.values()]
 
     def wait_batch(
         self, batch_id: str, progress: Progress | None = None, timeout_s: float | None = None

@@ -11,7 +11,7 @@ import zlib
 from dataclasses import dataclass
 
 from service.errors import BadRequest, TooLarge
-from service.filenames import clean_upload_name
+from service.filenames import clean_upload_name, clean_upload_path
 
 MAX_ZIP_ENTRIES = 1000
 MAX_DIRECTORY_BYTES = MAX_ZIP_ENTRIES * 1024
@@ -119,15 +119,6 @@ def _asset_entries(archive: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
     return entries
 
 
-def _entry_name(raw: str, keep_folders: bool) -> str:
-    """An entry's clean name, or with `keep_folders` its path of clean parts ("textures/skin.png";
-    a ".." part cleans to a plain name, so no path leaves the archive)."""
-    if not keep_folders:
-        return clean_upload_name(raw, "upload")
-    parts = [part for part in raw.replace("\\", "/").split("/") if part not in ("", ".")]
-    return "/".join(clean_upload_name(part, "upload") for part in parts) or "upload"
-
-
 def read_zip(data: bytes, caps: ZipCaps, keep_folders: bool = False) -> list[tuple[str, bytes]]:
     """The files of a .zip as (clean name, bytes), refusing bombs and unreadable entries.
 
@@ -159,5 +150,6 @@ def read_zip(data: bytes, caps: ZipCaps, keep_folders: bool = False) -> list[tup
             except MALFORMED as exc:
                 raise BadRequest(f"zip entry {info.filename!r} cannot be read: {exc}") from exc
             total += len(content)
-            files.append((_entry_name(info.filename, keep_folders), content))
+            clean = clean_upload_path if keep_folders else clean_upload_name
+            files.append((clean(info.filename, "upload"), content))
     return files

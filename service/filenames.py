@@ -53,6 +53,13 @@ def clean_upload_name(raw: str | None, fallback: str) -> str:
     return _truncate(stem, MAX_NAME_BYTES - len(suffix.encode())) + suffix
 
 
+def clean_upload_path(raw: str | None, fallback: str) -> str:
+    """An upload's path of clean parts ("textures/skin.png"), each as `clean_upload_name` makes a
+    name; a ".." part cleans to a plain name, so no path leaves the upload."""
+    parts = [part for part in (raw or "").replace("\\", "/").split("/") if part not in ("", ".")]
+    return "/".join(clean_upload_name(part, fallback) for part in parts) or fallback
+
+
 def ascii_fallback(name: str) -> str:
     """`name` with every character outside printable ASCII, and quotes and backslashes, as "_"."""
     return "".join(c if " " <= c <= "~" and c not in HEADER_UNSAFE else "_" for c in name)
@@ -68,7 +75,8 @@ def content_disposition(name: str) -> str:
 
 
 def unique_names(names: list[str]) -> list[str]:
-    """`names` with repeats made distinct ("a.glb", "a-2.glb", ...), for entries of one zip.
+    """`names` with repeats made distinct ("a.glb", "a-2.glb", ...; a path keeps its folder), for
+    entries of one zip.
 
     Names differing only in case count as repeats: they would overwrite each other when the zip
     is extracted on Windows or macOS.
@@ -80,7 +88,7 @@ def unique_names(names: list[str]) -> list[str]:
         candidate, n = name, 1
         while candidate.casefold() in seen:
             n += 1
-            candidate = f"{path.stem}-{n}{path.suffix}"
+            candidate = str(path.with_name(f"{path.stem}-{n}{path.suffix}"))
         seen.add(candidate.casefold())
         out.append(candidate)
     return out

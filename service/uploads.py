@@ -7,6 +7,7 @@ filename the URI as the .gltf writes it (`scene.bin`, `textures/skin.png`), or t
 file that was not sent is named in a 422 before anything is queued.
 """
 
+import posixpath
 import unicodedata
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -17,7 +18,7 @@ from starlette.datastructures import FormData, UploadFile
 
 from service import archive
 from service.errors import BadRequest, Unprocessable
-from service.filenames import UNSAFE_CATEGORIES
+from service.filenames import UNSAFE_CATEGORIES, unique_names
 from worker import formats
 from worker.errors import HeatskinError
 from worker.formats import gltf
@@ -143,10 +144,19 @@ def gather(
 
 
 def batch_resources(files: list[tuple[str, bytes]]) -> tuple[list[tuple[str, bytes]], dict[str, dict[str, bytes]]]:
-    """A batch's files less those its .gltf files refer to, and each such .gltf's resources
-    (URI -> bytes), so that a model and its .bin are one job. Batch files are known by name
-    alone, so a URI's last path part finds its file; a missing one fails that model's job."""
-    by_name = dict(files)
+    """A batch's files less those its .gltf files refer to, each named by its last path part (made
+    distinct), and each such .gltf's resources (URI -> bytes), so that a model and its .bin are
+    one job.
+
+    A URI is the file at that path from the .gltf's own folder (a zip's entries and the parts of
+    `heatskin submit --batch` keep their folders: two models' `textures/skin.png` are two files);
+    where no file has that path, the one file of that name, for a batch sent flat. A missing or
+    ambiguous one fails that model's job, naming it.
+    """
+    by_path = dict(files)
+    by_name: dict[str, list[str]] = {}
+    for path in by_path:
+        by_name.setdefault(PurePosixPath(path).name, []).append(path)
     used: set[str] = set()
     resources: dict[str, dict[str, bytes]] = {}
     for name, data in files:
@@ -156,7 +166,15 @@ def batch_resources(files: list[tuple[str, bytes]]) -> tuple[list[tuple[str, byt
             uris = gltf.external_uris(data)
         except HeatskinError:
             continue  # the job's own check gives the reason
-        found = {uri: PurePosixPath(unquote(uri).replace("\\", "/")).name for uri in uris}
-        resources[name] = {uri: by_name[base] for uri, base in found.items() if base in by_name and base != name}
-        used |= {base for base in found.values() if base in by_name}
-    return [(n, d) for n, d in files if n not in used or n in resources], resources
+        folder = PurePosixPath(name).parent
+        found = {}
+        for uri in uris:
+            path = posixpath.normpath((folder / unquote(uri).replace("\\", "/")).as_posix())
+            same_name = by_name.get(PurePosixPath(path).name, [])
+            found[uri] = path if path in by_path else same_name[0] if len(same_name) == 1 else None
+        resources[name] = {uri: by_path[path] for uri, path in found.items() if path is not None and path != name}
+        used |= {path for path in found.values() if path is not None}
+    left = [(n, d) for n, d in files if n not in used or n in resources]
+    flat = unique_names([PurePosixPath(n).name for n, _ in left])
+    resources = {new: resources[old] for (old, _), new in zip(left, flat, strict=True) if old in resources}
+    return [(new, d) for (_, d), new in zip(left, flat, strict=True)], resources

@@ -3,9 +3,11 @@ avatars: through the upload rules, the API, the batch API, `Client.submit` and t
 
 import io
 import json
+import struct
 import subprocess
 import sys
 import zipfile
+import zlib
 from pathlib import Path
 
 import pytest
@@ -41,6 +43,24 @@ def gltf_with_files() -> tuple[bytes, dict[str, bytes]]:
     image["uri"] = IMAGE_URI
     doc["buffers"][0]["uri"] = BUFFER_URI
     return json.dumps(doc).encode(), {"Cesium Man.bin": blob, IMAGE_URI: texture}
+
+
+def one_pixel_png(rgb: tuple[int, int, int]) -> bytes:
+    """A valid 1 x 1 PNG of one colour."""
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    header = struct.pack(">IIBBBBB", 1, 1, 8, 2, 0, 0, 0)
+    pixels = zlib.compress(bytes([0, *rgb]))  # one row: filter byte 0, then red, green, blue
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", pixels) + chunk(b"IEND", b"")
+
+
+def embedded_image(result: bytes) -> bytes:
+    """The bytes of a skinned GLB's first image."""
+    document = gltf.load_document(result)
+    view = document.json["bufferViews"][document.json["images"][0]["bufferView"]]
+    return bytes(document.blob[view.get("byteOffset", 0) : view.get("byteOffset", 0) + view["byteLength"]])
 
 
 def zip_of(entries: dict[str, bytes]) -> bytes:
@@ -133,6 +153,23 @@ def test_a_batch_counts_a_gltf_and_its_files_as_one_model():
     assert set(resources["man.gltf"]) == {BUFFER_URI, IMAGE_URI}
 
 
+def test_a_batch_finds_each_gltf_s_files_from_its_own_folder():
+    """Two models in two folders of one zip, each with its own `textures/skin.png`: each keeps its
+    own texture, and their names are made distinct only once their files are found."""
+    text, files = gltf_with_files()
+    other = one_pixel_png((255, 0, 0))
+    entries = [("a/man.gltf", text), ("b/man.gltf", text), ("a/Cesium Man.bin", files["Cesium Man.bin"])]
+    entries += [("b/Cesium Man.bin", files["Cesium Man.bin"]), ("a/" + IMAGE_URI, files[IMAGE_URI])]
+    entries += [("b/" + IMAGE_URI, other)]
+    left, resources = uploads.batch_resources(entries)
+    assert [name for name, _ in left] == ["man.gltf", "man-2.gltf"]
+    assert resources["man.gltf"][IMAGE_URI] == files[IMAGE_URI] and resources["man-2.gltf"][IMAGE_URI] == other
+    # Sent flat, a file is found by name where no file has the path, and only where one has the name.
+    flat = [("a.gltf", text), ("Cesium Man.bin", files["Cesium Man.bin"]), ("skin.png", other), ("x/skin.png", other)]
+    _, resources = uploads.batch_resources(flat)
+    assert set(resources["a.gltf"]) == {BUFFER_URI}
+
+
 def test_the_client_sends_only_files_inside_the_gltf_folder(tmp_path):
     text, files = gltf_with_files()
     doc = json.loads(text)
@@ -202,6 +239,12 @@ def test_the_client_sends_the_files_a_gltf_refers_to_alone_and_in_a_folder_batch
     for name, data in files.items():
         (folder / name).write_bytes(data)
     (folder / "man.gltf").write_bytes(text)
+    # A second model whose texture has the same name in another folder: each must keep its own.
+    doc = json.loads(text)
+    doc["images"][0] |= {"uri": "other/skin.png", "mimeType": "image/png"}
+    (folder / "other").mkdir()
+    (folder / "other" / "skin.png").write_bytes(other := one_pixel_png((255, 0, 0)))
+    (folder / "woman.gltf").write_text(json.dumps(doc))
     (folder / "simple.glb").write_bytes((MODELS_DIR / "SimpleSkin.glb").read_bytes())
     data_dir = tmp_path / "data"
     with serving(data_dir, CLIENT_PORT) as base:
@@ -209,9 +252,12 @@ def test_the_client_sends_the_files_a_gltf_refers_to_alone_and_in_a_folder_batch
         assert Path(written).name == "man.skinned.glb"
         validator(Path(written).read_bytes())
         batch = Client(base, api_key=add_api_key(data_dir)).skin_folder(folder, tmp_path / "out", {"resolution": 32})
-    assert sorted(entry["input"] for entry in batch.manifest) == ["man.gltf", "simple.glb"]
+    assert sorted(entry["input"] for entry in batch.manifest) == ["man.gltf", "simple.glb", "woman.gltf"]
     assert {entry["status"] for entry in batch.manifest} == {"succeeded"}
-    validator((tmp_path / "out" / "man.skinned.glb").read_bytes())
+    for stem, texture in (("man", files[IMAGE_URI]), ("woman", other)):
+        result = (tmp_path / "out" / f"{stem}.skinned.glb").read_bytes()
+        validator(result)
+        assert embedded_image(result) == texture
 
 
 def test_heatskin_skin_reads_a_gltf_s_files_from_its_folder(tmp_path, validator):

@@ -18,7 +18,7 @@ from starlette.datastructures import UploadFile
 from service import archive, queue, records, uploads
 from service.deps import KeyedClientDep, OwnerDep, RedisDep, SettingsDep, StoreDep
 from service.errors import BadRequest, NotFound
-from service.filenames import clean_upload_name, content_disposition, unique_names
+from service.filenames import clean_upload_name, clean_upload_path, content_disposition, unique_names
 from service.limits import check_rate
 from service.records import BatchEntry, BatchRecord
 from service.settings import Settings
@@ -110,10 +110,11 @@ async def submit(
     await asyncio.to_thread(check_rate, redis, client, settings.rate_limit_per_minute)
     form = await request.form(max_part_size=settings.max_upload_bytes)
     uploads = [f for key in ("mesh", "skeleton") for f in form.getlist(key) if isinstance(f, UploadFile)]
-    files = [(clean_upload_name(f.filename, "upload"), await f.read()) for f in uploads]
+    # Names keep their folders until each .gltf has found its files (see uploads.batch_resources).
+    files = [(clean_upload_path(f.filename, "upload"), await f.read()) for f in uploads]
     if len(files) == 1 and files[0][0].lower().endswith(".zip"):
         files = await asyncio.to_thread(
-            archive.read_zip, files[0][1], archive.caps_for_upload(settings.max_upload_bytes)
+            archive.read_zip, files[0][1], archive.caps_for_upload(settings.max_upload_bytes), keep_folders=True
         )
     files = list(zip(unique_names([name for name, _ in files]), [data for _, data in files], strict=True))
     if not files:
