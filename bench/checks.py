@@ -65,9 +65,11 @@ def bled_vertices(volume: Volume, vertices: np.ndarray, weights: np.ndarray) -> 
 def strongest_is_nearest_through_solid(volume: Volume, vertices: np.ndarray, weights: np.ndarray) -> float:
     """Share of vertices whose strongest bone is the bone nearest to them along paths inside the body
     (of the vertices on pieces that some filament reaches)."""
-    index, adjacency = diffuse.voxel_graph(volume.solid)
+    index = diffuse.voxel_index(volume.solid)
     rows = index[volume.seeds >= 0]
-    owner, _ = diffuse.nearest_bone(adjacency, rows, volume.seeds[volume.seeds >= 0].astype(np.int64))
+    owner, _ = diffuse.nearest_bone(
+        diffuse.neighbour_table(index), rows, volume.seeds[volume.seeds >= 0].astype(np.int64)
+    )
     cells = _vertex_voxels(volume, vertices)
     nearest = owner[index[cells[:, 0], cells[:, 1], cells[:, 2]]]
     reached = nearest >= 0

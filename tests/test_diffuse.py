@@ -7,6 +7,13 @@ from scipy.sparse import csgraph
 from worker import diffuse
 
 
+def _voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
+    """The solid's row numbers and (N, N) adjacency of face neighbours, for scipy's graph searches."""
+    index = diffuse.voxel_index(solid)
+    table = diffuse.neighbour_table(index)
+    return index, diffuse._csr_from_table(table, np.broadcast_to(1.0, table.shape), len(table))
+
+
 def _box_with_two_bones(n: int = 24) -> tuple[np.ndarray, np.ndarray]:
     solid = np.zeros((n, 8, 8), dtype=bool)
     solid[1:-1, 1:-1, 1:-1] = True
@@ -94,15 +101,35 @@ def test_coarsening_is_galerkin_over_2x2x2_blocks_of_one_field(far: int):
     assert np.all(np.diff(colour) >= 0), "red aggregates first"
 
 
+def test_each_voxel_goes_to_a_nearest_filament_through_the_solid():
+    """The breadth-first partition against scipy's shortest paths from each bone's filament: the
+    steps are the nearest filament's, the owner one of the bones that near (a tie takes either),
+    and an island no filament reaches has no owner."""
+    rng = np.random.default_rng(3)
+    solid = rng.random((30, 14, 12)) < 0.7
+    solid[:, 7, :] = False  # two halves, only the lower one seeded: the upper is an island
+    seeds = np.where(solid & (rng.random(solid.shape) < 0.01), rng.integers(0, 5, solid.shape), -1)
+    seeds[:, 8:, :] = -1
+    index, adjacency = _voxel_graph(solid)
+    owner, steps = diffuse.nearest_bone(diffuse.neighbour_table(index), index[seeds >= 0], seeds[seeds >= 0])
+    by_bone = np.stack(
+        [csgraph.dijkstra(adjacency, indices=index[seeds == bone], min_only=True, unweighted=True) for bone in range(5)]
+    )
+    assert np.array_equal(steps, by_bone.min(axis=0))
+    reached = np.isfinite(steps)
+    assert (~reached).sum() > 100 and np.all(owner[~reached] == -1)
+    assert np.array_equal(by_bone[owner[reached], np.flatnonzero(reached)], steps[reached])
+
+
 def _slow_block_system(solid, seeds, n_bones):
     """The heat system by scipy slicing of the solid's adjacency, one bone at a time, with each
     face out of a field's free voxels weighted 1 / (CUT_FALL * steps + 1), the steps by a
     shortest-path search of its own."""
-    index, adjacency = diffuse.voxel_graph(solid)
+    index, adjacency = _voxel_graph(solid)
     bone_of = np.full(adjacency.shape[0], -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
-    owner, _ = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    owner, _ = diffuse.nearest_bone(diffuse.neighbour_table(index), seed_rows, bone_of[seed_rows])
     steps = csgraph.shortest_path(adjacency, indices=seed_rows, unweighted=True).min(axis=0)
     near = diffuse.neighbourhoods(diffuse.neighbour_table(index), owner, n_bones)
     coo = adjacency.tocoo()
@@ -134,8 +161,7 @@ def test_block_system_matches_a_slow_reference():
     table = diffuse.neighbour_table(index)
     bone_of = np.full(len(table), -1, dtype=np.int64)
     bone_of[index[seeds >= 0]] = seeds[seeds >= 0]
-    _, adjacency = diffuse.voxel_graph(solid)
-    owner, steps = diffuse.nearest_bone(adjacency, index[seeds >= 0], seeds[seeds >= 0])
+    owner, steps = diffuse.nearest_bone(table, index[seeds >= 0], seeds[seeds >= 0])
     near = diffuse.neighbourhoods(table, owner, 10)
     operator, rhs, voxel = diffuse.block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, steps, near)
     matrix, expected_rhs, expected_voxel, expected_bone = _slow_block_system(solid, seeds, 10)
@@ -167,12 +193,12 @@ def _cells(
 ) -> tuple[sp.csr_matrix, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What `diffuse.heat` builds before the block system: adjacency, neighbour table, the bone of
     each filament row, the Voronoi owners and steps, and the neighbourhoods."""
-    index, adjacency = diffuse.voxel_graph(solid)
+    index, adjacency = _voxel_graph(solid)
     table = diffuse.neighbour_table(index)
     bone_of = np.full(len(table), -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
-    owner, steps = diffuse.nearest_bone(adjacency, seed_rows, bone_of[seed_rows])
+    owner, steps = diffuse.nearest_bone(table, seed_rows, bone_of[seed_rows])
     return adjacency, table, bone_of, owner, steps, diffuse.neighbourhoods(table, owner, n_bones)
 
 

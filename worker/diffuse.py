@@ -21,7 +21,6 @@ from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse import csgraph
 from scipy.sparse.linalg import splu
 
 COARSEST_UNKNOWNS = 500
@@ -68,33 +67,11 @@ def neighbour_table(index: np.ndarray) -> np.ndarray:
     return table
 
 
-def voxel_graph(solid: np.ndarray) -> tuple[np.ndarray, sp.csr_matrix]:
-    """Number the solid voxels and connect face neighbours.
-
-    Parameters
-    ----------
-    solid : (X, Y, Z) bool
-
-    Returns
-    -------
-    index : (X, Y, Z) int32
-        Row of each solid voxel, -1 outside.
-    adjacency : (N, N) csr, symmetric, ones where two solid voxels share a face.
-    """
-    index = voxel_index(solid)
-    return index, _adjacency(neighbour_table(index))
-
-
 def voxel_index(solid: np.ndarray) -> np.ndarray:
     """(X, Y, Z) int32: the row of each solid voxel, in C order, -1 outside."""
     index = np.full(solid.shape, -1, dtype=np.int32)  # int32: a 512^3 grid would take 1 GiB in int64
     index[solid] = np.arange(int(solid.sum()))
     return index
-
-
-def _adjacency(table: np.ndarray) -> sp.csr_matrix:
-    """(N, N) csr of ones from a (N, 6) neighbour table."""
-    return _csr_from_table(table, np.broadcast_to(1.0, table.shape), len(table))
 
 
 def _csr_from_table(neighbours: np.ndarray, values: np.ndarray, n_columns: int, first_column: int = 0) -> sp.csr_matrix:
@@ -106,14 +83,15 @@ def _csr_from_table(neighbours: np.ndarray, values: np.ndarray, n_columns: int, 
     return sp.csr_matrix((values[inside], columns, indptr), shape=(len(neighbours), n_columns))
 
 
-def nearest_bone(
-    adjacency: sp.csr_matrix, seed_rows: np.ndarray, seed_bone: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Geodesic Voronoi partition of the voxels by the bone whose filament is nearest.
+def nearest_bone(table: np.ndarray, seed_rows: np.ndarray, seed_bone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Geodesic Voronoi partition of the voxels by the bone whose filament is nearest, breadth first
+    over the face neighbours, a layer at a time (half the time of scipy's Dijkstra with its
+    adjacency matrix built for it, and no matrix: 25 against 52 ms for the zoo's studio character at
+    128). A voxel as near to two filaments takes the bone of one of them.
 
     Parameters
     ----------
-    adjacency : (N, N) csr
+    table : (N, 6) int32, from `neighbour_table`
     seed_rows : (S,) int64
     seed_bone : (S,) int64
 
@@ -122,15 +100,26 @@ def nearest_bone(
     owner : (N,) int64, owning bone, -1 for voxels no filament reaches (islands)
     steps : (N,) float64, face steps to the nearest filament (0 on one, inf on islands)
     """
-    steps, _, sources = csgraph.dijkstra(
-        adjacency, indices=seed_rows, min_only=True, unweighted=True, return_predecessors=True
-    )
-    owner = np.full(adjacency.shape[0], -1, dtype=np.int64)
-    reached = sources >= 0
-    lookup = np.full(adjacency.shape[0], -1, dtype=np.int64)
-    lookup[seed_rows] = seed_bone
-    owner[reached] = lookup[sources[reached]]
-    return owner, steps
+    owner = np.full(len(table) + 1, -1, dtype=np.int64)  # the extra slot answers the table's -1
+    owner[seed_rows] = seed_bone
+    steps = np.full(len(table), np.inf)
+    steps[seed_rows] = 0
+    slot = np.zeros(len(table) + 1, dtype=np.int32)
+    frontier, layer = np.asarray(seed_rows), 0
+    while len(frontier):
+        layer += 1
+        step = np.take(table, frontier, axis=0).ravel()
+        source = np.repeat(frontier, table.shape[1])
+        open_ = (step >= 0) & (owner[step] < 0)
+        step, source = step[open_], source[open_]
+        # Each row once, without a sort: of a row's positions, the one whose write stays reads itself back.
+        position = np.arange(len(step), dtype=np.int32)
+        slot[step] = position
+        first = slot[step] == position
+        frontier = step[first]
+        owner[frontier] = owner[source[first]]
+        steps[frontier] = layer
+    return owner[:-1], steps
 
 
 def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.ndarray:
@@ -574,7 +563,7 @@ def heat(
     bone_of = np.full(len(table), -1, dtype=np.int64)
     seed_rows = index[seeds >= 0]
     bone_of[seed_rows] = seeds[seeds >= 0]
-    owner, steps = nearest_bone(_adjacency(table), seed_rows, bone_of[seed_rows])  # not held through the solve
+    owner, steps = nearest_bone(table, seed_rows, bone_of[seed_rows])
     near = neighbourhoods(table, owner, n_bones)
     operator, rhs, voxel = block_system(table, np.argwhere(solid).astype(np.int32), bone_of, owner, steps, near)
     bone = operator.cells[:, 0]
