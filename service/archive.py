@@ -141,6 +141,7 @@ def read_zip(data: bytes, caps: ZipCaps, keep_folders: bool = False) -> list[tup
         archive = zipfile.ZipFile(io.BytesIO(data))
     except MALFORMED as exc:
         raise BadRequest(f"the .zip cannot be read: {exc}") from exc
+    clean = clean_upload_path if keep_folders else clean_upload_name
     with archive:
         entries = _asset_entries(archive)
         files, total = [], 0
@@ -150,6 +151,5 @@ def read_zip(data: bytes, caps: ZipCaps, keep_folders: bool = False) -> list[tup
             except MALFORMED as exc:
                 raise BadRequest(f"zip entry {info.filename!r} cannot be read: {exc}") from exc
             total += len(content)
-            clean = clean_upload_path if keep_folders else clean_upload_name
             files.append((clean(info.filename, "upload"), content))
     return files

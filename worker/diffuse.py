@@ -86,7 +86,7 @@ def _csr_from_table(neighbours: np.ndarray, values: np.ndarray, n_columns: int, 
 def nearest_bone(table: np.ndarray, seed_rows: np.ndarray, seed_bone: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Geodesic Voronoi partition of the voxels by the bone whose filament is nearest, breadth first
     over the face neighbours, a layer at a time (half the time of scipy's Dijkstra with its
-    adjacency matrix built for it, and no matrix: 25 against 52 ms for the zoo's studio character at
+    adjacency matrix built for it, and no matrix: 43 against 78 ms for the zoo's studio character at
     128). A voxel as near to two filaments takes the bone of one of them.
 
     Parameters
@@ -112,14 +112,19 @@ def nearest_bone(table: np.ndarray, seed_rows: np.ndarray, seed_bone: np.ndarray
         source = np.repeat(frontier, table.shape[1])
         open_ = (step >= 0) & (owner[step] < 0)
         step, source = step[open_], source[open_]
-        # Each row once, without a sort: of a row's positions, the one whose write stays reads itself back.
-        position = np.arange(len(step), dtype=np.int32)
-        slot[step] = position
-        first = slot[step] == position
+        first = _first_of_each(step, slot)
         frontier = step[first]
         owner[frontier] = owner[source[first]]
         steps[frontier] = layer
     return owner[:-1], steps
+
+
+def _first_of_each(rows: np.ndarray, slot: np.ndarray) -> np.ndarray:
+    """(R,) bool: True at one position of each distinct row in `rows`, without a sort: of a row's
+    positions, the one whose write stays reads itself back. `slot` is (N + 1,) int32 scratch."""
+    position = np.arange(len(rows), dtype=np.int32)
+    slot[rows] = position
+    return slot[rows] == position
 
 
 def neighbourhoods(table: np.ndarray, owner: np.ndarray, n_bones: int) -> np.ndarray:
@@ -357,10 +362,7 @@ def _within_steps(table: np.ndarray, start: np.ndarray, region: np.ndarray, reac
         step = step[inside[step] & ~reached[step]]
         if not len(step):
             break
-        # Each row once, without a sort: of a row's positions, the one whose write stays reads itself back.
-        position = np.arange(len(step), dtype=np.int32)
-        slot[step] = position
-        frontier = step[slot[step] == position]
+        frontier = step[_first_of_each(step, slot)]
         reached[frontier] = True
     return reached[region]
 

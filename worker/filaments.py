@@ -342,8 +342,8 @@ def shadowed_segments(
             continue
         points = segments[i, 0] + steps * along[i]
         near = distance_to_segments(points[:, None], segments[others, 0], segments[others, 1])
-        offset = points[:, None] - segments[others, 0]
-        beside = np.einsum("pkc,kc->pk", offset, along[others]) / length[others] ** 2  # share along each
+        from_start = points[:, None] - segments[others, 0]
+        beside = np.einsum("pkc,kc->pk", from_start, along[others]) / length[others] ** 2  # share along each
         beside = (beside >= 0) & (beside <= 1) & (near < SHADOW_RATIO * length[i])
         close = near.min(axis=1).mean() < SHADOW_RATIO * length[i]
         shadowed[i] = close and beside.any(axis=1).mean() >= SHADOW_COVER
