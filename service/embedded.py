@@ -12,6 +12,8 @@ import fcntl
 import importlib.util
 import logging
 import os
+import random
+import resource
 import shutil
 import signal
 import subprocess
@@ -19,12 +21,14 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NoReturn
 
 from redis import Redis
 from redis.exceptions import RedisError
-from rq import Worker
+from rq import Queue, Worker
+from rq.executions import Execution
 from rq.job import Job
 
 from worker.errors import HeatskinError
@@ -68,14 +72,148 @@ def _child_of_this_process(signal_number: int) -> Callable[[], None]:
     return lambda: die_with_parent(signal_number, parent_pid)
 
 
-class SupervisedWorker(Worker):
-    """An RQ worker whose per-job process (work horse) is killed when the worker dies, and
-    that stops within a second of SIGTERM when idle."""
+HORSE_MAX_RESIDENT_MB = 1024
+"""A work horse that holds more than this after a job is replaced by a fresh one for the next, so
+that no heap a job grew and fragmented is held for good. Measured after jobs (the worker itself
+holds 130 MiB): 140 MiB after the studio character at 128, 200 after the Soldier at 256, 320
+after the zoo's Tank3 at 128."""
+KEEP_HORSE, END_HORSE = b"k", b"x"
+"""A work horse's answer when its job is done: it waits for the next, or it has exited."""
 
-    def main_work_horse(self, *args: Any, **kwargs: Any) -> None:
-        # RQ puts the horse in its own process group, so a kill of the worker's group misses it
-        die_with_parent(signal.SIGKILL, self.pid or os.getppid())
-        super().main_work_horse(*args, **kwargs)
+
+def _resident_mb() -> float:
+    """This process's resident memory in MiB (0 where /proc is not there to say)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return 0.0
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+@dataclass
+class _Horse:
+    """A work horse that runs job after job: the worker writes it a line per job, it answers a byte."""
+
+    pid: int
+    requests: int
+    """Write end of the pipe of job lines, ``job_id queue_name execution_id``."""
+    replies: int
+    """Read end of the pipe of its answers, KEEP_HORSE or END_HORSE."""
+    reply: bytes | None = None
+    """Its answer for the job it runs now, once read (b"" when it died)."""
+    status: int | None = None
+    """Its wait status, once reaped."""
+
+
+class SupervisedWorker(Worker):
+    """An RQ worker whose work horse runs job after job in a warm process, is killed when the
+    worker dies, and that stops within a second of SIGTERM when idle.
+
+    RQ forks a horse for every job. A job in a fresh fork pays a page fault for every page it
+    writes (47k for the studio character at 128, 11-19k in a warm process) and ran 10-35% slower
+    than in the process it was forked from; a horse that stays pays that once. It is still a
+    process of its own: a crash, a timeout kill or a cancel ends only the horse, as before, and
+    the next job gets a fresh one, as does the job after one that raised or after a horse past
+    HORSE_MAX_RESIDENT_MB.
+    """
+
+    _horse: _Horse | None = None
+
+    def fork_work_horse(self, job: Job, queue: Queue) -> None:
+        os.environ["RQ_WORKER_ID"] = self.name
+        request = f"{job.id} {queue.name} {self.execution.id}\n".encode()  # type: ignore[union-attr]
+        if self._horse is None:
+            self._horse = self._fork_horse()
+        try:
+            os.write(self._horse.requests, request)
+        except OSError:  # it died while it waited (killed, out of memory): a fresh one takes the job
+            self._end_horse()
+            self._horse = self._fork_horse()
+            with contextlib.suppress(OSError):  # if this one died too, wait_for_horse hears of it
+                os.write(self._horse.requests, request)
+        self._horse.reply = None
+        self._horse_pid = self._horse.pid
+
+    def _fork_horse(self) -> _Horse:
+        requests_read, requests = os.pipe()
+        replies, replies_write = os.pipe()
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:
+            os.setpgrp()  # as RQ's own horse: a kill of the worker's group misses it
+            os.close(requests)
+            os.close(replies)
+            die_with_parent(signal.SIGKILL, parent)
+            self._serve_jobs(requests_read, replies_write)
+        os.setpgid(pid, pid)  # here too, so that a kill at once cannot reach the worker's group
+        os.close(requests_read)
+        os.close(replies_write)
+        return _Horse(pid, requests, replies)
+
+    def _serve_jobs(self, requests: int, replies: int) -> NoReturn:
+        """The horse: RQ's `main_work_horse` for each job line, until the worker closes the pipe."""
+        random.seed()
+        self.setup_work_horse_signals()
+        self._is_horse = True
+        self.log = logging.getLogger("rq.worker")  # as RQ's horse logs
+        address_space = resource.getrlimit(resource.RLIMIT_AS)
+        try:
+            for line in os.fdopen(requests, "rb"):
+                job_id, queue_name, execution_id = line.decode().split()
+                os.environ["RQ_JOB_ID"] = job_id
+                job = self.job_class.fetch(job_id, connection=self.connection, serializer=self.serializer)
+                queue = self.queue_class(
+                    queue_name,
+                    connection=self.connection,
+                    job_class=self.job_class,
+                    serializer=self.serializer,
+                    death_penalty_class=self.death_penalty_class,
+                )
+                execution = Execution.fetch(execution_id, job.id, connection=self.connection)
+                self.execution = None
+                self.execution = execution
+                succeeded = self.perform_job(job, queue, execution)
+                resource.setrlimit(resource.RLIMIT_AS, address_space)  # a job's memory cap ends with it
+                if not succeeded or _resident_mb() > HORSE_MAX_RESIDENT_MB:
+                    os.write(replies, END_HORSE)
+                    break
+                os.write(replies, KEEP_HORSE)
+        except BaseException:
+            os._exit(1)  # as RQ's horse: the worker fails the job as a horse that died
+        os._exit(0)
+
+    def wait_for_horse(self) -> tuple[int | None, int | None, Any]:
+        """The horse's answer for its job: at once when it waits for the next (exit status 0),
+        else its exit status once it has ended. RQ's monitor timeout may interrupt this anywhere
+        and call it again, so what it has heard is kept on the horse."""
+        horse = self._horse
+        if horse is None:
+            return None, None, None
+        if horse.reply is None:
+            horse.reply = os.read(horse.replies, 1)
+        if horse.reply == KEEP_HORSE:
+            return horse.pid, 0, None
+        return horse.pid, self._end_horse(), None
+
+    def _end_horse(self) -> int | None:
+        """Close the horse's pipe of jobs (which ends it, if it waits for one), reap it and forget
+        it; returns its wait status."""
+        horse = self._horse
+        if horse is None:
+            return None
+        if horse.requests >= 0:
+            os.close(horse.requests)
+            horse.requests = -1
+        if horse.status is None:
+            with contextlib.suppress(ChildProcessError):  # reaped already: RQ goes by the job's status
+                horse.status = os.waitpid(horse.pid, 0)[1]
+        os.close(horse.replies)
+        self._horse = None
+        return horse.status
+
+    def teardown(self) -> None:
+        self._end_horse()
+        super().teardown()
 
     def handle_job_success(self, job: Job, *args: Any, **kwargs: Any) -> None:
         super().handle_job_success(job, *args, **kwargs)

@@ -22,6 +22,7 @@ import pytest
 from fastapi.testclient import TestClient
 from redis import Redis
 from rq import Worker
+from rq.job import Job
 
 from bench.models import MODELS_DIR
 from service import queue
@@ -84,9 +85,16 @@ def pids(data_dir: Path, kind: str) -> list[int]:
 
 
 def horses(data_dir: Path) -> dict[int, int]:
-    """Per-job processes (forked by a worker, same command line): horse pid -> worker pid."""
+    """Job processes (forked by a worker, same command line): horse pid -> worker pid."""
     workers = set(pids(data_dir, "cli worker"))
     return {pid: parent for pid in workers if (parent := parent_of(pid)) in workers}
+
+
+def worker_running(served: "Served", job_id: str) -> int:
+    """Pid of the worker process that runs the job, from its RQ records."""
+    redis = served.redis()
+    name = Job.fetch(job_id, connection=redis, serializer=queue.JSONSerializer).worker_name
+    return Worker.find_by_key(Worker.redis_worker_namespace_prefix + name, connection=redis).pid
 
 
 def assert_nothing_left(data_dir: Path) -> None:
@@ -260,8 +268,9 @@ def follow_events(base: str, job_id: str, events: list[str], following: threadin
 def test_worker_killed_mid_job_takes_its_job_along_and_is_replaced(healthy):
     job_id = submit(healthy.base, "Soldier", 256)
     wait_running(healthy.base, job_id)
-    wait_until(lambda: horses(healthy.data_dir), "a work horse")
-    ((horse, worker),) = horses(healthy.data_dir).items()
+    worker = worker_running(healthy, job_id)
+    wait_until(lambda: worker in horses(healthy.data_dir).values(), "a work horse")
+    (horse,) = (horse for horse, parent in horses(healthy.data_dir).items() if parent == worker)
     os.kill(worker, signal.SIGKILL)
     wait_until(lambda: not Path(f"/proc/{horse}").exists() or parent_of(horse) != worker, "the horse dies")
     assert horse not in processes_of(healthy.data_dir)
@@ -269,6 +278,33 @@ def test_worker_killed_mid_job_takes_its_job_along_and_is_replaced(healthy):
     assert final["status"] == "succeeded"  # retried on the other or the replacement worker
     wait_until(lambda: workers_up(healthy.base, WORKERS), "the worker replaced")
     assert worker not in pids(healthy.data_dir, "cli worker") and len(pids(healthy.data_dir, "cli worker")) >= WORKERS
+
+
+def test_a_work_horse_runs_job_after_job_and_one_that_dies_is_replaced(healthy):
+    resolutions = iter(range(33, 60))  # a resolution each: the content cache must not answer them
+    first = submit(healthy.base, resolution=next(resolutions))
+    wait_finished(healthy.base, [first])
+    worker = worker_running(healthy, first)
+    (horse,) = (horse for horse, parent in horses(healthy.data_dir).items() if parent == worker)
+    for _ in range(3):  # one job at a time: each goes to a worker whose horse waits for it
+        wait_finished(healthy.base, [submit(healthy.base, resolution=next(resolutions))])
+    assert horse in horses(healthy.data_dir)  # the same process ran the jobs after the first
+    assert len(horses(healthy.data_dir)) <= WORKERS
+
+    os.kill(horse, signal.SIGKILL)  # while it waits: the next job on its worker takes a fresh one
+    wait_until(lambda: horse not in processes_of(healthy.data_dir), "the killed horse is gone")
+    finals = wait_finished(healthy.base, [submit(healthy.base, resolution=next(resolutions)) for _ in range(4)])
+    assert all(final["status"] == "succeeded" for final in finals.values())
+
+    job_id = submit(healthy.base, "Soldier", 250)  # killed mid-job: the job is retried
+    wait_running(healthy.base, job_id)
+    worker = worker_running(healthy, job_id)
+    wait_until(lambda: worker in horses(healthy.data_dir).values(), "a work horse")
+    (horse,) = (horse for horse, parent in horses(healthy.data_dir).items() if parent == worker)
+    os.kill(horse, signal.SIGKILL)
+    (final,) = wait_finished(healthy.base, [job_id]).values()
+    assert final["status"] == "succeeded"
+    assert horse not in processes_of(healthy.data_dir)
 
 
 def test_health_counts_only_workers_alive_now(healthy):

@@ -75,8 +75,8 @@ class JobOutcome(BaseModel):
 
 
 def preload(store_url: str) -> None:
-    """Import everything a job uses, in the worker before RQ forks a work horse for each job: the
-    horse inherits the modules and pays no imports (numpy, scipy and trimesh take about
+    """Import everything a job uses, in the worker before it forks a work horse: the horse
+    inherits the modules and pays no imports (numpy, scipy and trimesh take about
     0.5 s to import, more than the solve of a small character). The engine itself is imported
     with this module; trimesh only when a plain mesh arrives. Opening the store once does the
     same for an S3 store's boto3 (about 1 s to import and load the S3 model). The horses inherit
@@ -123,7 +123,7 @@ def _cap_address_space(limits: Limits) -> None:
     """Make an allocation past the job's memory limit (with room for the interpreter) a MemoryError,
     which fails this job with its reason, rather than an out-of-memory kill of the whole worker.
 
-    run_job runs in the work horse RQ forks for each job, so the cap ends with the job.
+    run_job runs in a work horse, which lifts the cap again when the job ends (`SupervisedWorker`).
     """
     cap = int((limits.max_job_memory_mb * ADDRESS_SPACE_FACTOR + ADDRESS_SPACE_BASE_MB) * 2**20)
     with contextlib.suppress(ValueError, OSError, AttributeError):  # not Linux, or a lower hard limit
