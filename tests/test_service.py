@@ -254,6 +254,9 @@ def test_cancel_a_running_job(client, worker, shared_models):
     assert client.delete(f"/v1/jobs/{job['id']}").json()["status"] == "canceled"
     time.sleep(1)
     assert client.get(f"/v1/jobs/{job['id']}").json()["status"] == "canceled"
+    # The cancel killed the job's work horse; the worker's next job gets a fresh one.
+    after = client.post("/v1/jobs", files={"mesh": ("s.glb", shared_model(shared_models, "SimpleSkin").read_bytes())})
+    assert wait(client, after.json()["id"])["status"] == "succeeded"
 
 
 def test_idempotency_key_and_content_cache(client, worker, shared_models):
