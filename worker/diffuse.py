@@ -206,8 +206,11 @@ class GridOperator:
         parent : (U,) int32, aggregate of each unknown
         coarse : GridOperator of the aggregates
         """
-        coarse_cells = self.cells >> np.array([0, 1, 1, 1], dtype=self.cells.dtype)  # halve x, y, z
-        columns = np.ascontiguousarray(coarse_cells.T)  # contiguous columns: 3x faster than strided ones
+        # Column by column, contiguous (every pass below reads them), and gathers by np.take: the
+        # studio character's first coarsening 132 -> 113 ms against shifting the (U, 4) cells at
+        # once, transposing them and indexing strided columns.
+        fine = [np.ascontiguousarray(self.cells[:, axis]) for axis in range(1, 4)]
+        columns = [self.cells[:, 0].copy()] + [column >> 1 for column in fine]  # field and halved x, y, z
         extents = [int(column.max()) + 1 for column in columns]
         # int32 keys where they fit (at 256^3 they do): half the memory, and argsort twice as fast
         key_dtype = np.int32 if 2 * math.prod(extents) <= np.iinfo(np.int32).max else np.int64
@@ -216,7 +219,7 @@ class GridOperator:
             key *= extent
             key += column
         order = np.argsort(key, kind="stable")  # timsort: the unknowns come in runs of rising keys (1.7x faster)
-        sorted_key = key[order]
+        sorted_key = np.take(key, order)
         new_block = np.empty(len(key), dtype=bool)
         new_block[0] = True
         np.not_equal(sorted_key[1:], sorted_key[:-1], out=new_block[1:])
@@ -229,10 +232,11 @@ class GridOperator:
         for k in range(3, 6):  # each face once, from its -x, -y or -z side: the operator is symmetric
             # Only an unknown at an odd coordinate along the face's axis (z for k = 3, y, x) has its
             # neighbour on that side in the next block: the others' lies in their own aggregate.
-            crossing = np.flatnonzero((self.cells[:, 6 - k] & 1).astype(bool) & (self.neighbours[:, k] >= 0))
-            below = parent[crossing]
-            neighbours[below, k] = parent[self.neighbours[crossing, k]]  # one aggregate lies across each face
-            couplings[:, k] = np.bincount(below, weights=self.couplings[crossing, k], minlength=n)
+            across = self.neighbours[:, k]
+            crossing = np.flatnonzero((fine[5 - k] & 1).astype(bool) & (across >= 0))
+            below = np.take(parent, crossing)
+            neighbours[below, k] = np.take(parent, np.take(across, crossing))  # one aggregate lies across each face
+            couplings[:, k] = np.bincount(below, weights=np.take(self.couplings[:, k], crossing), minlength=n)
             # The other side's coupling is the same face seen from across: mirror it on the coarse level.
             here = np.flatnonzero(neighbours[:, k] >= 0)
             neighbours[neighbours[here, k], 5 - k] = here
@@ -244,7 +248,8 @@ class GridOperator:
         row_sums = self.diagonal + np.einsum("ij->i", self.couplings)
         diagonal = np.bincount(parent, weights=row_sums, minlength=n) - couplings.sum(axis=1, dtype=np.float64)
         diagonal = diagonal.astype(self.diagonal.dtype)
-        return parent, GridOperator(neighbours, couplings, diagonal, np.take(coarse_cells, first, axis=0))
+        coarse_cells = np.stack([np.take(column, first) for column in columns], axis=1)
+        return parent, GridOperator(neighbours, couplings, diagonal, coarse_cells)
 
 
 def block_system(
