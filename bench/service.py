@@ -3,8 +3,8 @@
 Starts `heatskin serve` on its embedded defaults (private Redis, 2 workers) in a temporary data
 dir, then measures: API overhead from upload to queued for the 2 MB Soldier.glb (median of N
 uploads, each with distinct params so the content cache cannot answer), the time from upload to
-downloaded result for each shared model with warm workers against the engine's own time for it,
-and jobs per minute with 2 workers.
+downloaded result for each shared model with warm workers against the engine's own time for it
+(medians of jobs taking turns with in-process runs), and jobs per minute with 2 workers.
 """
 
 import argparse
@@ -39,29 +39,43 @@ STUDIO_MODEL = "platformer_game-Character_Gun"
 STUDIO_JOBS = 24
 
 
-def _one_job(client: httpx.Client, path: Path, params: dict) -> dict:
-    """One job of `path` from upload to downloaded result against the engine's own in-process time
-    for the same file and params (median of 3), split by where it goes."""
+SINGLE_JOB_ROUNDS = 5
+"""Jobs of each model for its upload-to-download figure, each after an in-process run of the same
+file and params: medians of alternated runs, as the machine's speed drifts between minutes."""
+
+
+def _one_job(client: httpx.Client, path: Path, min_weight: float) -> dict:
+    """A job of `path` from upload to downloaded result against the engine's own in-process time
+    for the same file and params, split by where it goes: medians of SINGLE_JOB_ROUNDS, taking
+    turns (after one in-process warm-up)."""
     data = path.read_bytes()
-    engine = statistics.median(
-        skin_files((path.name, data), SkinParams(**params)).report["engine_seconds"] for _ in range(3)
-    )
-    start = time.perf_counter()
-    answer = client.post("/v1/jobs", files={"mesh": (path.name, data)}, data={"params": json.dumps(params)})
-    final = _wait(client, answer.json()["id"])
-    client.get(f"/v1/jobs/{final['id']}/result")
-    single = time.perf_counter() - start
-    return {
-        "engine_in_process_s": engine,
-        "upload_to_download_s": single,
-        "ratio_to_engine": single / engine,
-        "split": {
-            "queued_s": final["started_at"] - final["created_at"],
-            "in_worker_s": final["finished_at"] - final["started_at"],
-            "engine_in_worker_s": final["report"]["engine_seconds"],
-            # upload, queue, hearing of the end and download: what the service adds to the horse
-            "outside_worker_s": single - (final["finished_at"] - final["started_at"]),
-        },
+    skin_files((path.name, data), SkinParams(min_weight=min_weight))
+    rounds = []
+    for i in range(SINGLE_JOB_ROUNDS):
+        params = {"min_weight": min_weight + i * 1e-5}  # a job each: the content cache must not answer
+        engine = skin_files((path.name, data), SkinParams(**params)).report["engine_seconds"]
+        start = time.perf_counter()
+        answer = client.post("/v1/jobs", files={"mesh": (path.name, data)}, data={"params": json.dumps(params)})
+        final = _wait(client, answer.json()["id"])
+        client.get(f"/v1/jobs/{final['id']}/result")
+        single = time.perf_counter() - start
+        rounds.append(
+            {
+                "engine_in_process_s": engine,
+                "upload_to_download_s": single,
+                "ratio_to_engine": single / engine,
+                "queued_s": final["started_at"] - final["created_at"],
+                "in_worker_s": final["finished_at"] - final["started_at"],
+                "engine_in_worker_s": final["report"]["engine_seconds"],
+                # upload, queue, hearing of the end and download: what the service adds to the horse
+                "outside_worker_s": single - (final["finished_at"] - final["started_at"]),
+            }
+        )
+    median = {key: statistics.median(r[key] for r in rounds) for key in rounds[0]}
+    split = ("queued_s", "in_worker_s", "engine_in_worker_s", "outside_worker_s")
+    return {key: value for key, value in median.items() if key not in split} | {
+        "split": {key: median[key] for key in split},
+        "rounds": SINGLE_JOB_ROUNDS,
     }
 
 
@@ -70,7 +84,7 @@ def _studio(client: httpx.Client) -> dict:
     against the engine's own in-process time for the same file, split by where it goes."""
     path = next(p for p in model_paths("zoo") if p.stem == STUDIO_MODEL)
     data = path.read_bytes()
-    one = _one_job(client, path, {"min_weight": 0.0101})
+    one = _one_job(client, path, 0.0101)
     start = time.perf_counter()
     ids = [
         client.post(
@@ -113,7 +127,7 @@ def main() -> None:
             "max": 1000 * max(overhead),
             "bytes": len(data),
         }
-        results["end_to_end"] = {path.stem: _one_job(client, path, {}) for path in model_paths()}
+        results["end_to_end"] = {path.stem: _one_job(client, path, 0.01) for path in model_paths()}
         results["studio"] = _studio(client)
         start = time.perf_counter()
         batch = [
@@ -139,7 +153,7 @@ def main() -> None:
     )
     for stem, row in results["end_to_end"].items():
         print(
-            f"upload to download {stem:<16} {row['upload_to_download_s']:6.3f} s = "
+            f"upload to download {stem:<16} (median of {row['rounds']}) {row['upload_to_download_s']:6.3f} s = "
             f"{row['ratio_to_engine']:.2f}x the engine in process ({row['engine_in_process_s']:.2f} s): "
             + ", ".join(f"{k} {v:.3f}" for k, v in row["split"].items())
         )
