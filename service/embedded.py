@@ -14,6 +14,7 @@ import logging
 import os
 import random
 import resource
+import select
 import shutil
 import signal
 import subprocess
@@ -30,6 +31,7 @@ from redis.exceptions import RedisError
 from rq import Queue, Worker
 from rq.executions import Execution
 from rq.job import Job
+from rq.worker.base import SHUTDOWN_SIGNAL
 
 from worker.errors import HeatskinError
 from worker.jobs import announce_change
@@ -73,21 +75,23 @@ def _child_of_this_process(signal_number: int) -> Callable[[], None]:
 
 
 HORSE_MAX_RESIDENT_MB = 1024
-"""A work horse that holds more than this after a job is replaced by a fresh one for the next, so
-that no heap a job grew and fragmented is held for good. Measured after jobs (the worker itself
+"""A work horse that holds more than this after a job, or has this much more address space mapped
+than when it started, is replaced by a fresh one for the next: no heap a job grew and fragmented
+is held for good, nor shrinks the next job's address-space cap. Measured after jobs (the worker itself
 holds 130 MiB): 140 MiB after the studio character at 128, 200 after the Soldier at 256, 320
 after the zoo's Tank3 at 128."""
 KEEP_HORSE, END_HORSE = b"k", b"x"
 """A work horse's answer when its job is done: it waits for the next, or it has exited."""
 
 
-def _resident_mb() -> float:
-    """This process's resident memory in MiB (0 where /proc is not there to say)."""
+def _memory_mb() -> tuple[float, float]:
+    """This process's address space and resident memory in MiB (0 where /proc is not there to say)."""
     try:
-        pages = int(Path("/proc/self/statm").read_text().split()[1])
-    except (OSError, IndexError, ValueError):
-        return 0.0
-    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+        size, resident = (int(pages) for pages in Path("/proc/self/statm").read_text().split()[:2])
+    except (OSError, ValueError):
+        return 0.0, 0.0
+    page_mb = os.sysconf("SC_PAGE_SIZE") / 2**20
+    return size * page_mb, resident * page_mb
 
 
 @dataclass
@@ -113,8 +117,8 @@ class SupervisedWorker(Worker):
     writes (47k for the studio character at 128, 11-19k in a warm process) and ran 10-35% slower
     than in the process it was forked from; a horse that stays pays that once. It is still a
     process of its own: a crash, a timeout kill or a cancel ends only the horse, as before, and
-    the next job gets a fresh one, as does the job after one that raised or after a horse past
-    HORSE_MAX_RESIDENT_MB.
+    the next job gets a fresh one, as does the job after one that raised or timed out, or after
+    a horse past HORSE_MAX_RESIDENT_MB.
     """
 
     _horse: _Horse | None = None
@@ -140,24 +144,27 @@ class SupervisedWorker(Worker):
         parent = os.getpid()
         pid = os.fork()
         if pid == 0:
-            os.setpgrp()  # as RQ's own horse: a kill of the worker's group misses it
-            os.close(requests)
-            os.close(replies)
-            die_with_parent(signal.SIGKILL, parent)
-            self._serve_jobs(requests_read, replies_write)
-        os.setpgid(pid, pid)  # here too, so that a kill at once cannot reach the worker's group
+            self._serve_jobs(parent, requests_read, replies_write, (requests, replies))
+        with contextlib.suppress(ProcessLookupError):  # it may have died already: its pipe says so
+            os.setpgid(pid, pid)  # here too, so that a kill at once cannot reach the worker's group
         os.close(requests_read)
         os.close(replies_write)
         return _Horse(pid, requests, replies)
 
-    def _serve_jobs(self, requests: int, replies: int) -> NoReturn:
-        """The horse: RQ's `main_work_horse` for each job line, until the worker closes the pipe."""
-        random.seed()
-        self.setup_work_horse_signals()
-        self._is_horse = True
-        self.log = logging.getLogger("rq.worker")  # as RQ's horse logs
-        address_space = resource.getrlimit(resource.RLIMIT_AS)
+    def _serve_jobs(self, parent: int, requests: int, replies: int, workers_ends: tuple[int, int]) -> NoReturn:
+        """The horse: RQ's `main_work_horse` for each job line, until the worker closes the pipe.
+        Nothing raised here may reach the worker's loop, which this process inherited."""
         try:
+            os.setpgrp()  # as RQ's own horse: a kill of the worker's group misses it
+            for descriptor in workers_ends:
+                os.close(descriptor)
+            die_with_parent(signal.SIGKILL, parent)
+            random.seed()
+            self.setup_work_horse_signals()
+            self._is_horse = True
+            self.log = logging.getLogger("rq.worker")  # as RQ's horse logs
+            cap = resource.getrlimit(resource.RLIMIT_AS)
+            start_mb = _memory_mb()[0]
             for line in os.fdopen(requests, "rb"):
                 job_id, queue_name, execution_id = line.decode().split()
                 os.environ["RQ_JOB_ID"] = job_id
@@ -170,11 +177,19 @@ class SupervisedWorker(Worker):
                     death_penalty_class=self.death_penalty_class,
                 )
                 execution = Execution.fetch(execution_id, job.id, connection=self.connection)
+                execution._job = job  # as RQ's SpawnWorker: else it is fetched again, without the serializer
                 self.execution = None
                 self.execution = execution
                 succeeded = self.perform_job(job, queue, execution)
-                resource.setrlimit(resource.RLIMIT_AS, address_space)  # a job's memory cap ends with it
-                if not succeeded or _resident_mb() > HORSE_MAX_RESIDENT_MB:
+                resource.setrlimit(resource.RLIMIT_AS, cap)  # a job's memory cap ends with it
+                # The cap counts address space a job leaves mapped: a horse past its margin (a job
+                # that ran out of memory, or heap its jobs grew) would shrink the next job's budget.
+                address_space_mb, resident_mb = _memory_mb()
+                if (
+                    not succeeded
+                    or resident_mb > HORSE_MAX_RESIDENT_MB
+                    or address_space_mb > start_mb + HORSE_MAX_RESIDENT_MB
+                ):
                     os.write(replies, END_HORSE)
                     break
                 os.write(replies, KEEP_HORSE)
@@ -190,7 +205,12 @@ class SupervisedWorker(Worker):
         if horse is None:
             return None, None, None
         if horse.reply is None:
-            horse.reply = os.read(horse.replies, 1)
+            select.select([horse.replies], [], [])  # the wait RQ's timeout interrupts: it reads nothing
+            blocked = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGALRM})
+            try:  # so no timeout falls between reading the answer and keeping it
+                horse.reply = os.read(horse.replies, 1)
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, blocked)
         if horse.reply == KEEP_HORSE:
             return horse.pid, 0, None
         return horse.pid, self._end_horse(), None
@@ -201,17 +221,25 @@ class SupervisedWorker(Worker):
         horse = self._horse
         if horse is None:
             return None
-        if horse.requests >= 0:
-            os.close(horse.requests)
-            horse.requests = -1
+        # Each descriptor is forgotten before it is closed: an interruption here is called again.
+        requests, horse.requests = horse.requests, -1
+        if requests >= 0:
+            os.close(requests)
         if horse.status is None:
             with contextlib.suppress(ChildProcessError):  # reaped already: RQ goes by the job's status
                 horse.status = os.waitpid(horse.pid, 0)[1]
-        os.close(horse.replies)
         self._horse = None
+        os.close(horse.replies)
         return horse.status
 
+    def kill_horse(self, sig: signal.Signals = SHUTDOWN_SIGNAL) -> None:
+        # RQ's kills the process group of horse_pid, which is 0 between jobs: its own group.
+        if self.horse_pid:
+            super().kill_horse(sig)
+
     def teardown(self) -> None:
+        if self.horse_pid:  # the worker's loop ended mid-job (Redis lost): the job is retried elsewhere
+            self.kill_horse()
         self._end_horse()
         super().teardown()
 

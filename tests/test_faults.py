@@ -286,10 +286,13 @@ def test_a_work_horse_runs_job_after_job_and_one_that_dies_is_replaced(healthy):
     wait_finished(healthy.base, [first])
     worker = worker_running(healthy, first)
     (horse,) = (horse for horse, parent in horses(healthy.data_dir).items() if parent == worker)
-    for _ in range(3):  # one job at a time: each goes to a worker whose horse waits for it
-        wait_finished(healthy.base, [submit(healthy.base, resolution=next(resolutions))])
-    assert horse in horses(healthy.data_dir)  # the same process ran the jobs after the first
-    assert len(horses(healthy.data_dir)) <= WORKERS
+    ran_on_the_same_worker = 0
+    for _ in range(6):  # one job at a time, each to either worker, whose horse waits for it
+        job_id = submit(healthy.base, resolution=next(resolutions))
+        wait_finished(healthy.base, [job_id])
+        ran_on_the_same_worker += worker_running(healthy, job_id) == worker
+        assert horse in horses(healthy.data_dir)  # the same process ran its worker's jobs
+    assert ran_on_the_same_worker and len(horses(healthy.data_dir)) <= WORKERS
 
     os.kill(horse, signal.SIGKILL)  # while it waits: the next job on its worker takes a fresh one
     wait_until(lambda: horse not in processes_of(healthy.data_dir), "the killed horse is gone")

@@ -259,6 +259,29 @@ def test_cancel_a_running_job(client, worker, shared_models):
     assert wait(client, after.json()["id"])["status"] == "succeeded"
 
 
+def job_process() -> int:
+    """An RQ job: the pid of the process that runs it."""
+    return os.getpid()
+
+
+def test_a_work_horse_runs_jobs_until_one_times_out_and_the_next_gets_a_fresh_one(settings):
+    redis = Redis.from_url(settings.redis_url)
+    single = queue.queues(redis)[0]
+    jobs = [single.enqueue(job_process) for _ in range(2)]
+    jobs.append(single.enqueue(time.sleep, args=(30,), job_timeout=1))
+    jobs.append(single.enqueue(job_process))
+    worker = subprocess.run(
+        [sys.executable, "-m", "service.cli", "worker", "--burst"], env=embedded.worker_env(settings), timeout=120
+    )
+    assert worker.returncode == 0
+    for job in jobs:
+        job.refresh()
+    first, second, timed_out, after = jobs
+    assert first.return_value() == second.return_value()  # one horse ran both
+    assert timed_out.get_status() == "failed" and "JobTimeoutException" in timed_out.latest_result().exc_string
+    assert after.get_status() == "finished" and after.return_value() != first.return_value()
+
+
 def test_idempotency_key_and_content_cache(client, worker, shared_models):
     data = shared_model(shared_models, "RiggedSimple").read_bytes()
     first = client.post("/v1/jobs", files={"mesh": ("r.glb", data)}, headers={"Idempotency-Key": "abc"}).json()
