@@ -202,6 +202,7 @@ def skipped_entry(path: Path) -> dict[str, Any]:
     reason = "hidden file" if path.name.startswith(".") else f"not a model file ({path.suffix or 'no extension'})"
     return {
         "input": path.name,
+        "path": path.name,
         "job_id": None,
         "status": "skipped",
         "error": {"code": "not_a_model", "message": reason},

@@ -41,6 +41,10 @@ class JobRecord(BaseModel):
 
 class BatchEntry(BaseModel):
     input: str
+    """The file's name, distinct within the batch (the result's name comes from it)."""
+    path: str | None = None
+    """Where the file was in the upload (its folders in a zip or a folder batch); none in batches
+    recorded before paths were kept."""
     job_id: str | None
     status: Literal["skipped", "failed"] | None = None
     """Only for an entry that never became a job: "skipped" (no model) or "failed" (refused)."""

@@ -18,7 +18,7 @@ from starlette.datastructures import FormData, UploadFile
 
 from service import archive
 from service.errors import BadRequest, Unprocessable
-from service.filenames import UNSAFE_CATEGORIES, unique_names
+from service.filenames import UNSAFE_CATEGORIES
 from worker import formats
 from worker.errors import HeatskinError
 from worker.formats import gltf
@@ -144,9 +144,8 @@ def gather(
 
 
 def batch_resources(files: list[tuple[str, bytes]]) -> tuple[list[tuple[str, bytes]], dict[str, dict[str, bytes]]]:
-    """A batch's files less those its .gltf files refer to, each named by its last path part (made
-    distinct), and each such .gltf's resources (URI -> bytes), so that a model and its .bin are
-    one job.
+    """A batch's files less those its .gltf files refer to, still named by their paths, and each
+    such .gltf's resources (URI -> bytes), so that a model and its .bin are one job.
 
     A URI is the file at that path from the .gltf's own folder (a zip's entries and the parts of
     `heatskin submit --batch` keep their folders: two models' `textures/skin.png` are two files);
@@ -174,7 +173,4 @@ def batch_resources(files: list[tuple[str, bytes]]) -> tuple[list[tuple[str, byt
             found[uri] = path if path in by_path else same_name[0] if len(same_name) == 1 else None
         resources[name] = {uri: by_path[path] for uri, path in found.items() if path is not None and path != name}
         used |= {path for path in found.values() if path is not None}
-    left = [(n, d) for n, d in files if n not in used or n in resources]
-    flat = unique_names([PurePosixPath(n).name for n, _ in left])
-    resources = {new: resources[old] for (old, _), new in zip(left, flat, strict=True) if old in resources}
-    return [(new, d) for (_, d), new in zip(left, flat, strict=True)], resources
+    return [(n, d) for n, d in files if n not in used or n in resources], resources

@@ -538,7 +538,7 @@ def read_batch(name: str, data: bytes) -> None:
     from service.routes import batches
     from service.settings import Settings
 
-    files = archive.read_zip(data, archive.caps_for_upload(Settings().max_upload_bytes))
+    files = archive.read_zip(data, archive.caps_for_upload(Settings().max_upload_bytes), keep_folders=True)
     for (mesh_name, mesh_data), skeleton in batches._pair_inputs(files)[0]:
         formats.check_upload(mesh_name, mesh_data, "mesh")
         if skeleton is not None:

@@ -18,6 +18,7 @@ from heatskin import Client
 from heatskin.client import referenced_files
 from service import keys, uploads
 from service.errors import BadRequest, Unprocessable
+from tests import synthetic
 from tests.conftest import add_api_key, serving
 from tests.test_service import service, wait
 from worker import formats
@@ -155,15 +156,15 @@ def test_a_batch_counts_a_gltf_and_its_files_as_one_model():
 
 def test_a_batch_finds_each_gltf_s_files_from_its_own_folder():
     """Two models in two folders of one zip, each with its own `textures/skin.png`: each keeps its
-    own texture, and their names are made distinct only once their files are found."""
+    own texture (the batch makes their names distinct only once their files are found)."""
     text, files = gltf_with_files()
     other = one_pixel_png((255, 0, 0))
     entries = [("a/man.gltf", text), ("b/man.gltf", text), ("a/Cesium Man.bin", files["Cesium Man.bin"])]
     entries += [("b/Cesium Man.bin", files["Cesium Man.bin"]), ("a/" + IMAGE_URI, files[IMAGE_URI])]
     entries += [("b/" + IMAGE_URI, other)]
     left, resources = uploads.batch_resources(entries)
-    assert [name for name, _ in left] == ["man.gltf", "man-2.gltf"]
-    assert resources["man.gltf"][IMAGE_URI] == files[IMAGE_URI] and resources["man-2.gltf"][IMAGE_URI] == other
+    assert [name for name, _ in left] == ["a/man.gltf", "b/man.gltf"]
+    assert resources["a/man.gltf"][IMAGE_URI] == files[IMAGE_URI] and resources["b/man.gltf"][IMAGE_URI] == other
     # Sent flat, a file is found by name where no file has the path, and only where one has the name.
     flat = [("a.gltf", text), ("Cesium Man.bin", files["Cesium Man.bin"]), ("skin.png", other), ("x/skin.png", other)]
     _, resources = uploads.batch_resources(flat)
@@ -230,6 +231,44 @@ def test_a_batch_zip_with_a_gltf_and_its_bin_is_one_job(redis_url, tmp_path):
         assert sorted(job["input"] for job in batch.json()["jobs"]) == ["man.gltf", "simple.glb"]
         for job in batch.json()["jobs"]:
             assert wait(client, job["job_id"], headers={"X-API-Key": key})["status"] == "succeeded"
+
+
+def test_a_batch_pairs_each_mesh_with_the_rig_of_its_own_folder(redis_url, tmp_path):
+    """Two folders of a zip each hold a `fig.obj` and its `fig.json`, listed out of order: each
+    mesh is skinned to its own folder's rig (paired before the names are made distinct), and
+    each entry says which folder it came from."""
+    meshes, skel = synthetic.two_legged_figure()
+    obj = meshes[0].export(file_type="obj").encode()
+    rigs = {}
+    for folder in ("a", "b"):
+        rig = synthetic.skeleton_json(skel)
+        for joint in rig["joints"]:
+            joint["name"] = f"{folder}_{joint['name']}"
+            joint["parent"] = joint["parent"] and f"{folder}_{joint['parent']}"
+        rigs[folder] = json.dumps(rig).encode()
+    entries = {"a/fig.obj": obj, "b/fig.json": rigs["b"], "b/fig.obj": obj, "a/fig.json": rigs["a"]}
+    with service(redis_url, tmp_path, require_api_key=True) as client:
+        key = {"X-API-Key": keys.add(Redis.from_url(redis_url), "studio")}
+        batch = client.post(
+            "/v1/batches",
+            files={"mesh": ("figs.zip", zip_of(entries))},
+            data={"params": '{"resolution": 32}'},
+            headers=key,
+        )
+        assert batch.status_code == 202, batch.text
+        jobs = {job["path"]: job for job in batch.json()["jobs"]}
+        assert sorted(jobs) == ["a/fig.obj", "b/fig.obj"]
+        assert sorted(job["input"] for job in jobs.values()) == ["fig-2.obj", "fig.obj"]
+        for folder in ("a", "b"):
+            job_id = jobs[f"{folder}/fig.obj"]["job_id"]
+            assert wait(client, job_id, headers=key)["status"] == "succeeded"
+            weights = client.get(f"/v1/jobs/{job_id}/result", params={"format": "json"}, headers=key).json()
+            assert {name.split("_")[0] for name in weights["joints"]} == {folder}
+        manifest = zipfile.ZipFile(
+            io.BytesIO(client.get(f"/v1/batches/{batch.json()['id']}/result", headers=key).content)
+        )
+        paths = {entry["path"] for entry in json.loads(manifest.read("manifest.json"))}
+        assert paths == {"a/fig.obj", "b/fig.obj"}
 
 
 def test_the_client_sends_the_files_a_gltf_refers_to_alone_and_in_a_folder_batch(tmp_path, validator):

@@ -274,7 +274,7 @@ def test_a_batch_zip_streams_each_result_and_lists_one_swept_meanwhile(store):
     data = os.urandom(3 * CHUNK_BYTES)
     store.put("results/kept/result.glb", data)
     jobs = [
-        {"input": name, "job_id": name, "status": "succeeded", "error": None, "formats": ["glb"]}
+        {"input": name, "path": name, "job_id": name, "status": "succeeded", "error": None, "formats": ["glb"]}
         for name in ("kept", "swept")
     ]
     pieces = list(_zip_chunks(jobs, ["kept.skinned.glb", "swept.skinned.glb"], store))

@@ -8,7 +8,7 @@ import uuid
 import zipfile
 from collections import Counter
 from collections.abc import Iterator
-from pathlib import PurePath
+from pathlib import PurePath, PurePosixPath
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, StreamingResponse
@@ -35,20 +35,26 @@ router = APIRouter(prefix="/v1/batches", tags=["batches"])
 def _pair_inputs(
     files: list[tuple[str, bytes]],
 ) -> tuple[list[tuple[tuple[str, bytes], tuple[str, bytes] | None]], list[BatchEntry]]:
-    """Meshes, each with the skeleton file of the same stem if there is one, and an entry for each
-    file that is no model Heatskin reads (a `notes.txt` beside the meshes), skipped with its reason."""
+    """Meshes, each with the skeleton file of the same stem in the same folder if there is one, and
+    an entry for each file that is no model Heatskin reads (a `notes.txt` beside the meshes),
+    skipped with its reason. Names are paths in the upload: two folders' `man.json` are two rigs."""
     kinds, skipped = {}, []
     for name, data in files:
         try:
             kinds[name] = formats.detect(name, data)
         except HeatskinError as exc:
             skipped.append(BatchEntry(input=name, job_id=None, status="skipped", error=JobError(**exc.as_dict())))
-    skeletons = {PurePath(n).stem: (n, d) for n, d in files if n in kinds and registry.is_skeleton_only(kinds[n])}
+    skeletons = {_without_suffix(n): (n, d) for n, d in files if n in kinds and registry.is_skeleton_only(kinds[n])}
     meshes = [(n, d) for n, d in files if n in kinds and not registry.is_skeleton_only(kinds[n])]
     if not meshes:
         reason = f" ({len(skipped)} files skipped: {skipped[0].error.message})" if skipped and skipped[0].error else ""
         raise BadRequest(f"the batch holds no mesh files{reason}")
-    return [((n, d), skeletons.get(PurePath(n).stem)) for n, d in meshes], skipped
+    return [((n, d), skeletons.get(_without_suffix(n))) for n, d in meshes], skipped
+
+
+def _without_suffix(path: str) -> str:
+    """`a/man.gltf` -> `a/man`: a file's folder and stem."""
+    return str(PurePosixPath(path).parent / PurePosixPath(path).stem)
 
 
 def _create_batch(
@@ -59,16 +65,24 @@ def _create_batch(
     params: SkinParams,
     owner: str | None,
 ) -> BatchRecord:
-    """Store and queue a job per mesh, and the batch that lists them."""
+    """Store and queue a job per mesh, and the batch that lists them. Files are found and paired by
+    their paths in the upload; each entry's input is then the file's name, made distinct (two
+    folders' `man.gltf` are `man.gltf` and `man-2.gltf`), and its path says where it was."""
     batch_id = uuid.uuid4().hex
     files, resources = uploads.batch_resources(files)
-    pairs, entries = _pair_inputs(files)
-    for mesh, skeleton in pairs:
+    pairs, skipped = _pair_inputs(files)
+    paths = [name for name, _ in files]
+    flat = dict(zip(paths, unique_names([PurePosixPath(path).name for path in paths]), strict=True))
+    entries = [entry.model_copy(update={"input": flat[entry.input], "path": entry.input}) for entry in skipped]
+    for (path, data), skeleton in pairs:
+        mesh = (flat[path], data)
+        rig = (flat[skeleton[0]], skeleton[1]) if skeleton else None
         try:
-            record = create_job(redis, store, settings, mesh, skeleton, params, batch_id, owner, resources.get(mesh[0]))
-            entries.append(BatchEntry(input=mesh[0], job_id=record.id))
+            record = create_job(redis, store, settings, mesh, rig, params, batch_id, owner, resources.get(path))
+            entries.append(BatchEntry(input=mesh[0], path=path, job_id=record.id))
         except HeatskinError as exc:
-            entries.append(BatchEntry(input=mesh[0], job_id=None, status="failed", error=JobError(**exc.as_dict())))
+            error = JobError(**exc.as_dict())
+            entries.append(BatchEntry(input=mesh[0], path=path, job_id=None, status="failed", error=error))
     batch = BatchRecord(id=batch_id, created_at=time.time(), owner=owner, entries=entries)
     records.save_batch(redis, batch)
     return batch
@@ -149,6 +163,7 @@ def _statuses(redis: RedisDep, batch: BatchRecord) -> list[dict]:
         out.append(
             {
                 "input": entry.input,
+                "path": entry.path,
                 "job_id": entry.job_id,
                 "status": view.status if view else entry.status or "failed",
                 "error": error.model_dump() if error else None,
@@ -218,6 +233,7 @@ def _zip_chunks(jobs: list[dict], outputs: list[str | None], store: BlobStore) -
             manifest.append(
                 {
                     "input": job["input"],
+                    "path": job["path"],
                     "job_id": job["job_id"],
                     "status": job["status"],
                     "error": job["error"],
