@@ -18,6 +18,7 @@ from heatskin import Client
 from heatskin.client import referenced_files
 from service import keys, uploads
 from service.errors import BadRequest, Unprocessable
+from service.routes import batches
 from tests import synthetic
 from tests.conftest import add_api_key, serving
 from tests.test_service import service, wait
@@ -269,6 +270,17 @@ def test_a_batch_pairs_each_mesh_with_the_rig_of_its_own_folder(redis_url, tmp_p
         )
         paths = {entry["path"] for entry in json.loads(manifest.read("manifest.json"))}
         assert paths == {"a/fig.obj", "b/fig.obj"}
+
+
+def test_a_batch_mesh_takes_the_one_rig_of_its_stem_in_another_folder_and_a_lonely_rig_is_listed():
+    meshes, skel = synthetic.two_legged_figure()
+    obj, rig = meshes[0].export(file_type="obj").encode(), json.dumps(synthetic.skeleton_json(skel)).encode()
+    pairs, skipped = batches._pair_inputs([("meshes/fig.obj", obj), ("rigs/fig.json", rig), ("rigs/extra.json", rig)])
+    assert [(mesh[0], skeleton and skeleton[0]) for mesh, skeleton in pairs] == [("meshes/fig.obj", "rigs/fig.json")]
+    assert [(entry.input, entry.error and entry.error.code) for entry in skipped] == [("rigs/extra.json", "no_mesh")]
+    # Two rigs of that stem in other folders: neither is guessed.
+    pairs, _ = batches._pair_inputs([("meshes/fig.obj", obj), ("a/fig.json", rig), ("b/fig.json", rig)])
+    assert pairs[0][1] is None
 
 
 def test_the_client_sends_the_files_a_gltf_refers_to_alone_and_in_a_folder_batch(tmp_path, validator):

@@ -35,21 +35,39 @@ router = APIRouter(prefix="/v1/batches", tags=["batches"])
 def _pair_inputs(
     files: list[tuple[str, bytes]],
 ) -> tuple[list[tuple[tuple[str, bytes], tuple[str, bytes] | None]], list[BatchEntry]]:
-    """Meshes, each with the skeleton file of the same stem in the same folder if there is one, and
-    an entry for each file that is no model Heatskin reads (a `notes.txt` beside the meshes),
-    skipped with its reason. Names are paths in the upload: two folders' `man.json` are two rigs."""
+    """Meshes, each with its skeleton file if there is one, and an entry for each file skipped with
+    its reason: no model Heatskin reads (a `notes.txt` beside the meshes), or a skeleton no mesh
+    took. Names are paths in the upload. A mesh's skeleton has its stem in its own folder (two
+    folders' `fig.json` are two rigs), else it is the one file of that stem in the batch (a zip of
+    `meshes/` and `rigs/`)."""
     kinds, skipped = {}, []
     for name, data in files:
         try:
             kinds[name] = formats.detect(name, data)
         except HeatskinError as exc:
             skipped.append(BatchEntry(input=name, job_id=None, status="skipped", error=JobError(**exc.as_dict())))
-    skeletons = {_without_suffix(n): (n, d) for n, d in files if n in kinds and registry.is_skeleton_only(kinds[n])}
+    skeletons = [(n, d) for n, d in files if n in kinds and registry.is_skeleton_only(kinds[n])]
     meshes = [(n, d) for n, d in files if n in kinds and not registry.is_skeleton_only(kinds[n])]
     if not meshes:
         reason = f" ({len(skipped)} files skipped: {skipped[0].error.message})" if skipped and skipped[0].error else ""
         raise BadRequest(f"the batch holds no mesh files{reason}")
-    return [((n, d), skeletons.get(_without_suffix(n))) for n, d in meshes], skipped
+    in_folder = {_without_suffix(n): (n, d) for n, d in skeletons}
+    of_stem: dict[str, list[tuple[str, bytes]]] = {}
+    for n, d in skeletons:
+        of_stem.setdefault(PurePosixPath(n).stem, []).append((n, d))
+
+    def skeleton_of(mesh: str) -> tuple[str, bytes] | None:
+        anywhere = of_stem.get(PurePosixPath(mesh).stem, [])
+        return in_folder.get(_without_suffix(mesh)) or (anywhere[0] if len(anywhere) == 1 else None)
+
+    pairs = [((n, d), skeleton_of(n)) for n, d in meshes]
+    taken = {skeleton[0] for _, skeleton in pairs if skeleton is not None}
+    for name, _ in skeletons:
+        if name not in taken:
+            stem = PurePosixPath(name).stem
+            error = JobError(code="no_mesh", message=f"a skeleton with no mesh named {stem} beside it to skin")
+            skipped.append(BatchEntry(input=name, job_id=None, status="skipped", error=error))
+    return pairs, skipped
 
 
 def _without_suffix(path: str) -> str:
