@@ -467,7 +467,7 @@ def test_phone_width_and_labelled_controls(browser, server, shared_models):
 
 def test_a_service_that_requires_a_key_works_once_the_key_is_given(browser, shared_models, tmp_path, validator):
     env = {"HEATSKIN_REQUIRE_API_KEY": "true", "HEATSKIN_API_KEY_HASHES": json.dumps([keys.digest(API_KEY)])}
-    with serving(tmp_path, KEYED_PORT, env=env) as base, opened(browser, base) as page:
+    with serving(tmp_path / "data", KEYED_PORT, env=env) as base, opened(browser, base) as page:
         page.set_input_files("#mesh-input", str(shared_model(shared_models, "SimpleSkin")))
         page.click("#skin")
         expect(page.locator("#error")).to_contain_text("requires an X-API-Key")
@@ -492,6 +492,20 @@ def test_a_service_that_requires_a_key_works_once_the_key_is_given(browser, shar
             timeout=90_000,
         )
         shot(page, "batch")
+        # A folder whose two subfolders each hold a fig.glb: two rows, each following its own job.
+        folder = tmp_path / "props"
+        for sub, model in (("a", "SimpleSkin"), ("b", "RiggedSimple")):
+            (folder / sub).mkdir(parents=True)
+            (folder / sub / "fig.glb").write_bytes(shared_model(shared_models, model).read_bytes())
+        page.set_input_files("#folder-input", str(folder))
+        page.click("#skin")
+        expect(page.locator("#runs li")).to_have_count(2)
+        page.wait_for_function(
+            "[...document.querySelectorAll('#runs li')].every(li => li.dataset.status === 'succeeded')",
+            timeout=90_000,
+        )
+        recent = page.evaluate("JSON.parse(localStorage.getItem('heatskin.recent'))")
+        assert len({job["id"] for job in recent if job["name"] == "fig.glb"}) == 2
 
 
 def test_docs_render_with_no_network(browser, server):

@@ -327,14 +327,17 @@ async function submitMany(models, params, rows) {
   const uploading = (fraction) => rows.forEach((r) => { r.bar.value = fraction; r.text.textContent = `uploading · ${Math.round(100 * fraction)}%`; });
   if (!models.some((m) => m.resources.length)) {
     const body = new FormData();
-    for (const model of models) body.append('mesh', model.mesh, model.mesh.name);
-    for (const skeleton of state.skeletons) body.append('skeleton', skeleton, skeleton.name);
+    // Each file by its path in a dropped folder: the service pairs a mesh with its own folder's
+    // skeleton, and two folders' fig.glb come back as two entries, told apart by their path.
+    for (const model of models) body.append('mesh', model.mesh, pathOf(model.mesh));
+    for (const skeleton of state.skeletons) body.append('skeleton', skeleton, pathOf(skeleton));
     body.append('params', JSON.stringify(params));
     const response = await send('/v1/batches', body, uploading);
     if (response.ok) {
       $('runs-note').textContent = `Sent as batch ${response.json.id}.`;
       return models.map((m) => {
-        const entry = response.json.jobs.find((j) => j.input === m.mesh.name);
+        const entry = response.json.jobs.find((j) => j.path === pathOf(m.mesh))
+          ?? response.json.jobs.find((j) => j.input === m.mesh.name);  // a service from before paths
         return { model: m, id: entry?.job_id ?? null, error: entry ? entry.error?.message : 'the batch skipped this file' };
       });
     }
