@@ -97,6 +97,13 @@ def worker_running(served: "Served", job_id: str) -> int:
     return Worker.find_by_key(Worker.redis_worker_namespace_prefix + name, connection=redis).pid
 
 
+def horse_of(data_dir: Path, worker: int) -> int:
+    """The work horse of the worker process `worker`, once it has one."""
+    wait_until(lambda: worker in horses(data_dir).values(), "a work horse")
+    (horse,) = (horse for horse, parent in horses(data_dir).items() if parent == worker)
+    return horse
+
+
 def assert_nothing_left(data_dir: Path) -> None:
     deadline = time.monotonic() + 15
     while (left := processes_of(data_dir)) and time.monotonic() < deadline:
@@ -269,8 +276,7 @@ def test_worker_killed_mid_job_takes_its_job_along_and_is_replaced(healthy):
     job_id = submit(healthy.base, "Soldier", 256)
     wait_running(healthy.base, job_id)
     worker = worker_running(healthy, job_id)
-    wait_until(lambda: worker in horses(healthy.data_dir).values(), "a work horse")
-    (horse,) = (horse for horse, parent in horses(healthy.data_dir).items() if parent == worker)
+    horse = horse_of(healthy.data_dir, worker)
     os.kill(worker, signal.SIGKILL)
     wait_until(lambda: not Path(f"/proc/{horse}").exists() or parent_of(horse) != worker, "the horse dies")
     assert horse not in processes_of(healthy.data_dir)
@@ -285,7 +291,7 @@ def test_a_work_horse_runs_job_after_job_and_one_that_dies_is_replaced(healthy):
     first = submit(healthy.base, resolution=next(resolutions))
     wait_finished(healthy.base, [first])
     worker = worker_running(healthy, first)
-    (horse,) = (horse for horse, parent in horses(healthy.data_dir).items() if parent == worker)
+    horse = horse_of(healthy.data_dir, worker)
     ran_on_the_same_worker = 0
     for _ in range(6):  # one job at a time, each to either worker, whose horse waits for it
         job_id = submit(healthy.base, resolution=next(resolutions))
@@ -302,8 +308,7 @@ def test_a_work_horse_runs_job_after_job_and_one_that_dies_is_replaced(healthy):
     job_id = submit(healthy.base, "Soldier", 250)  # killed mid-job: the job is retried
     wait_running(healthy.base, job_id)
     worker = worker_running(healthy, job_id)
-    wait_until(lambda: worker in horses(healthy.data_dir).values(), "a work horse")
-    (horse,) = (horse for horse, parent in horses(healthy.data_dir).items() if parent == worker)
+    horse = horse_of(healthy.data_dir, worker)
     os.kill(horse, signal.SIGKILL)
     (final,) = wait_finished(healthy.base, [job_id]).values()
     assert final["status"] == "succeeded"
